@@ -1,0 +1,59 @@
+"""What a mode's controller sees each tick (:class:`Estimate`) and returns (:class:`Action`).
+
+Every mode (hold, balance, balance_round, throw, revolve) is a :class:`Behaviour`: the
+supervisor feeds it the current estimate and turns its action into a motor command
+(a beam-angle reference goes through the cascade motor control; a torque goes to the
+motor directly, plus ``torque_ff``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Best knowledge of the state at tick time ``t`` (SI, world frame at the pivot)."""
+
+    t: float
+    theta: float  # beam angle from the encoder, rad
+    theta_dot: float  # rad/s
+    d: float = NAN  # ball position along the top face (thesis d), m; NaN if not on a face
+    d_dot: float = NAN
+    alpha: float = NAN  # ball angle on the right end (thesis alpha), rad; NaN if not there
+    alpha_dot: float = NAN
+    x: float = NAN  # ball centre, m (latest camera measurement, predicted to t if known)
+    y: float = NAN
+    x_dot: float = NAN
+    y_dot: float = NAN
+    ball_found: bool = False  # the newest camera frame saw the ball
+    ball_age: float = math.inf  # s since the capture of the newest frame with the ball
+    d_measured: float = NAN  # the raw camera d of the newest frame, m
+
+
+@dataclass(frozen=True)
+class Action:
+    """A mode's output for one tick."""
+
+    theta_ref: float | None = None  # beam-angle reference for the cascade, rad
+    theta_dot_ref: float = 0.0  # velocity feed-forward for the cascade, rad/s
+    torque: float | None = None  # direct torque, N m (bypasses the cascade)
+    torque_ff: float = 0.0  # torque feed-forward added to either path, N m
+    d_ref: float = NAN  # the ball reference this tick (for telemetry), m
+    phase: str = ""  # sub-step shown to users, e.g. "wind-up", "flight"
+    done: bool = False  # the manoeuvre finished; the supervisor moves on
+    failed: str = ""  # non-empty: the manoeuvre failed, with the reason
+
+
+class Behaviour(Protocol):
+    """One mode's controller."""
+
+    def start(self, est: Estimate) -> None:
+        """Called once when the mode is entered."""
+        ...
+
+    def update(self, est: Estimate, dt: float) -> Action: ...

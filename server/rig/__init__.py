@@ -1,0 +1,1 @@
+"""Rigs: the seam between control and the world (see :mod:`server.rig.base`)."""
