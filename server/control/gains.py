@@ -1,0 +1,55 @@
+"""The tunable values of each control pipeline: defaults, hard ranges and units.
+
+A preset narrows these ranges and sets initial values; it cannot widen them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Gain:
+    """One tunable value: a number within ``[min, max]`` or an on/off switch."""
+
+    value: float | bool
+    min: float = -math.inf
+    max: float = math.inf
+    unit: str = ""
+    locked: bool = False
+    help: str = ""
+
+    @property
+    def is_switch(self) -> bool:
+        return isinstance(self.value, bool)
+
+
+CASCADE_GAINS = {
+    "angle_kp": Gain(40.0, 0.0, 400.0, "1/s", help="beam angle error -> velocity reference"),
+    "angle_kd": Gain(0.0, 0.0, 5.0, "1", help="derivative of the angle error"),
+    "rate_kp": Gain(0.05, 0.0, 1.0, "N m s/rad", help="velocity error -> torque"),
+    "rate_kd": Gain(0.0, 0.0, 0.01, "N m s^2/rad", help="derivative of the velocity error"),
+    "tilt_limit": Gain(0.35, 0.02, 1.0, "rad", help="largest beam angle the ball loop may ask"),
+}
+
+PIPELINE_GAINS: dict[str, dict[str, Gain]] = {
+    "thesis": {
+        "kp": Gain(0.0031, 0.0, 0.05, "thesis units (7.1)", help="proportional gain"),
+        "ki": Gain(0.0021, 0.0, 0.05, "thesis units (7.1)", help="integral gain"),
+        "kd": Gain(0.0029, 0.0, 0.05, "thesis units (7.1)", help="derivative gain"),
+        "estimator": Gain(True, help="linear estimator between camera frames (7.2)-(7.3)"),
+        "moving_mean": Gain(True, help="6-sample moving mean (7.4)"),
+        "dead_zone": Gain(True, help="1.5 mm dead zone (7.5)"),
+        **CASCADE_GAINS,
+    },
+    "lqr": {
+        "q_d": Gain(4000.0, 0.0, 1e7, "1/m^2", help="LQR weight on the ball position error"),
+        "q_d_dot": Gain(10.0, 0.0, 1e5, "s^2/m^2", help="LQR weight on the ball speed"),
+        "q_theta": Gain(1.0, 0.0, 1e4, "1/rad^2", help="LQR weight on the beam angle"),
+        "q_theta_dot": Gain(0.01, 0.0, 1e3, "s^2/rad^2", help="LQR weight on the beam rate"),
+        "q_int": Gain(20000.0, 0.0, 1e8, "1/(m^2 s^2)", help="LQR weight on the integral"),
+        "r": Gain(400.0, 1e-3, 1e7, "1/(N m)^2", help="LQR weight on the torque"),
+        "kalman": Gain(True, help="delay-compensating Kalman filter (off: raw camera)"),
+    },
+}
