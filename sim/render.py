@@ -1,0 +1,139 @@
+"""Synthetic camera frames of the rig, as the Pi camera sees it (thesis section 3.5).
+
+A dark background, the beam (a stadium: flat faces of length ``d1``, half-round ends of
+radius ``r1``) rotated by ``theta`` about the pivot, and a lit reddish ball of radius
+``r2``, all seen through a :class:`sim.camera.CameraModel` (upside-down pixel frame).
+
+Accuracy: the ball is rendered by 4x4 supersampling of the exact world disc through the
+camera's inverse homography, so its image is anti-aliased to 1/16 px^2 per pixel and a
+moments centroid recovers the projected centre to a few hundredths of a pixel; the beam is
+an anti-aliased polygon with 1/16 px vertex precision.
+
+Colours: the detector's grey image is ``[1, -0.5, -0.5] . RGB`` (the original rig's
+weights for a reddish ball). Background and beam are neutral grey, so both give grey 0:
+the ball's anti-aliased edge blends to the same grey whether it lies over the beam or
+over the background, and a ball partly in front of the beam is not biased.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from sim.camera import CameraModel
+from sim.params import Params
+
+BACKGROUND_RGB = (22, 22, 22)
+BEAM_RGB = (105, 105, 105)
+BALL_RGB = (215, 55, 45)
+
+#: Sub-samples per pixel side for the ball.
+_SUPERSAMPLE = 4
+#: Fixed-point bits for the beam polygon's vertices (cv2 ``shift``).
+_SHIFT = 4
+#: Vertices per half-round end of the beam.
+_END_VERTICES = 24
+#: Brightness at the ball's rim relative to its centre (a sphere lit from the camera).
+_RIM_BRIGHTNESS = 0.6
+
+
+def camera_frame(
+    theta: float,
+    ball_xy: tuple[float, float] | None,
+    camera: CameraModel | None = None,
+    params: Params | None = None,
+    *,
+    noise_std: float = 0.0,
+    rng: np.random.Generator | None = None,
+    background_rgb: tuple[int, int, int] = BACKGROUND_RGB,
+    beam_rgb: tuple[int, int, int] = BEAM_RGB,
+    ball_rgb: tuple[int, int, int] = BALL_RGB,
+) -> np.ndarray:
+    """Render one ``height x width x 3`` uint8 RGB frame.
+
+    ``theta``: beam angle, rad (counter-clockwise as seen facing the rig); ``ball_xy``:
+    ball centre in the world frame, m, or ``None`` for a frame without the ball;
+    ``noise_std``: Gaussian pixel noise in grey levels (0-255) drawn from ``rng``.
+    """
+    camera = camera or CameraModel.default()
+    params = params or Params.thesis()
+    if not math.isfinite(theta):
+        raise ValueError(f"camera_frame theta: must be finite, got {theta!r}")
+    if ball_xy is not None:
+        bx, by = (float(c) for c in ball_xy)
+        if not (math.isfinite(bx) and math.isfinite(by)):
+            raise ValueError(f"camera_frame ball_xy: must be finite (x, y) in m, got {ball_xy!r}")
+    if not 0.0 <= noise_std <= 100.0:
+        raise ValueError(
+            f"camera_frame noise_std: must be in 0..100 grey levels, got {noise_std!r}"
+        )
+    if noise_std > 0 and rng is None:
+        raise ValueError("camera_frame rng: a numpy Generator is needed when noise_std > 0")
+
+    frame = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
+    frame[:] = background_rgb
+    _draw_beam(frame, camera, params, theta, beam_rgb)
+    if ball_xy is not None:
+        _draw_disc(frame, camera, (bx, by), params.r2, ball_rgb)
+    if noise_std > 0:
+        noisy = frame.astype(np.float32)
+        noisy += rng.standard_normal(frame.shape, dtype=np.float32) * np.float32(noise_std)
+        np.clip(noisy, 0, 255, out=noisy)
+        frame = np.rint(noisy).astype(np.uint8)
+    return frame
+
+
+def beam_outline(theta: float, params: Params) -> np.ndarray:
+    """World coordinates (m) of the beam's stadium outline, shape ``(2 * 24, 2)``."""
+    half, r = params.d1 / 2, params.r1
+    a = np.linspace(-math.pi / 2, math.pi / 2, _END_VERTICES)
+    right = np.column_stack((half + r * np.cos(a), r * np.sin(a)))
+    left = np.column_stack((-half - r * np.cos(a), -r * np.sin(a)))
+    pts = np.vstack((right, left))
+    c, s = math.cos(theta), math.sin(theta)
+    return pts @ np.array([[c, s], [-s, c]])
+
+
+def _draw_beam(
+    frame: np.ndarray, camera: CameraModel, params: Params, theta: float, rgb: tuple[int, int, int]
+) -> None:
+    pts = beam_outline(theta, params)
+    u, v = camera.world_to_pixel(pts[:, 0], pts[:, 1])
+    poly = np.rint(np.column_stack((u, v)) * (1 << _SHIFT)).astype(np.int32)
+    cv2.fillPoly(frame, [poly], rgb, lineType=cv2.LINE_AA, shift=_SHIFT)
+
+
+def _draw_disc(
+    frame: np.ndarray,
+    camera: CameraModel,
+    centre: tuple[float, float],
+    radius: float,
+    rgb: tuple[int, int, int],
+) -> None:
+    """Blend a shaded world disc into ``frame`` by supersampling its pixel bounding box."""
+    cx, cy = centre
+    a = np.linspace(0, 2 * math.pi, 32, endpoint=False)
+    u, v = camera.world_to_pixel(cx + radius * np.cos(a), cy + radius * np.sin(a))
+    h, w = frame.shape[:2]
+    u0, u1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, w)
+    v0, v1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, h)
+    if u0 >= u1 or v0 >= v1:
+        return
+    n = _SUPERSAMPLE
+    offsets = (np.arange(n) + 0.5) / n - 0.5
+    su = (np.arange(u0, u1)[:, None] + offsets).ravel()
+    sv = (np.arange(v0, v1)[:, None] + offsets).ravel()
+    x, y = camera.pixel_to_world(su[None, :], sv[:, None])
+    rho2 = ((x - cx) ** 2 + (y - cy) ** 2) / radius**2
+    inside = rho2 < 1.0
+    shade = np.where(
+        inside, _RIM_BRIGHTNESS + (1 - _RIM_BRIGHTNESS) * np.sqrt(np.clip(1 - rho2, 0, 1)), 0.0
+    )
+    rows, cols = v1 - v0, u1 - u0
+    cover = inside.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
+    light = shade.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
+    patch = frame[v0:v1, u0:u1].astype(np.float64)
+    patch = patch * (1 - cover) + light * np.asarray(rgb, dtype=np.float64)
+    frame[v0:v1, u0:u1] = np.rint(np.clip(patch, 0, 255)).astype(np.uint8)
