@@ -1,0 +1,557 @@
+"""The beam's motor: a moteus controller driven through mjbots' ``moteus`` library.
+
+The library is the only protocol implementation here (frames are built by
+``Controller.make_position`` / ``make_stop`` and decoded by the library's parser); this
+module converts at the boundary between our SI beam coordinates (rad, rad/s, N m;
+0 = beam level, counter-clockwise positive) and moteus units (revolutions of the motor,
+rev/s, N m), and turns the controller's fault and timeout modes into a latched
+:class:`MotorFault` that names the cause.
+
+Every tick is one ``transport.cycle([...])`` that commands and queries position,
+velocity, torque, mode, fault, voltage and temperature. Every position-mode command
+carries the watchdog timeout, so a loop that dies leaves the controller in its timeout
+mode within ``watchdog_timeout`` seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import moteus
+from moteus import multiplex as mp
+
+from server.rig.base import MotorCommand, RigFault
+
+TWO_PI = 2.0 * math.pi
+
+#: moteus fault codes (register 0x00f) and their names, from the moteus register
+#: reference (docs/protocol/registers.md, "0x00f - Fault code") and fw/error.h.
+FAULT_NAMES: dict[int, str] = {
+    32: "calibration fault",
+    33: "motor driver fault",
+    34: "over voltage",
+    35: "encoder fault",
+    36: "motor not configured",
+    37: "pwm cycle overrun",
+    38: "over temperature",
+    39: "outside limit",
+    40: "under voltage",
+    41: "config changed",
+    42: "theta invalid",
+    43: "position invalid",
+    44: "driver enable fault",
+    45: "stop position deprecated",
+    46: "timing violation",
+    47: "bemf feedforward no accel",
+    48: "invalid limits",
+    # Codes 96-103 are reported in normal modes: which limit is capping the output.
+    96: "limited by servo.max_velocity",
+    97: "limited by servo.max_power_W",
+    98: "limited by the maximum system voltage",
+    99: "limited by servo.max_current_A",
+    100: "limited by servo.fault_temperature",
+    101: "limited by servo.motor_fault_temperature",
+    102: "limited by the commanded maximum torque",
+    103: "limited by servopos.position_min/max",
+}
+
+
+def fault_name(code: int) -> str:
+    """Name of a moteus fault code ("none" for 0)."""
+    if code == 0:
+        return "none"
+    return FAULT_NAMES.get(code, "unknown fault")
+
+
+def mode_name(mode: int) -> str:
+    """Name of a moteus mode (register 0x000), lower case as moteus documents them."""
+    try:
+        return moteus.Mode(mode).name.lower()
+    except ValueError:
+        return "preparing" if mode in (2, 3, 4) else f"mode {mode}"
+
+
+# -- configuration -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """How our beam maps onto the moteus controller, and the limits the driver enforces.
+
+    ``theta = direction * (motor_angle - zero_offset)`` where ``motor_angle`` is the
+    controller's position in rad. ``moteus_kp`` / ``moteus_kd`` must equal the
+    controller's ``servo.pid_position.kp`` / ``kd`` (moteus units): the driver turns SI
+    position-mode gains into ``kp_scale`` / ``kd_scale`` with them.
+    """
+
+    controller_id: int = 1  # CAN id of the moteus controller
+    direction: int = 1  # +1: motor positive = beam counter-clockwise; -1: reversed
+    zero_offset: float = 0.0  # motor angle with the beam level, rad
+    watchdog_timeout: float = 0.05  # s; the controller enters TIMEOUT after this silence
+    reply_timeout: float = 0.05  # s; no reply within this is a CAN timeout
+    torque_limit: float = 1.0  # largest torque the driver commands, N m
+    angle_min: float = -3.5  # beam angle limits, rad (outside: stop and fault)
+    angle_max: float = 3.5
+    velocity_limit: float = 50.0  # |theta_dot| limit, rad/s (above: stop and fault)
+    moteus_kp: float = 10.0  # servo.pid_position.kp, N m per revolution
+    moteus_kd: float = 1.0  # servo.pid_position.kd, N m s per revolution
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("controller_id", "direction"):
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"MotorConfig.{f.name}: expected an integer, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"MotorConfig.{f.name}: expected a number, got {value!r}")
+            if f.name == "direction":
+                if value not in (-1, 1):
+                    raise ValueError(f"MotorConfig.direction: must be +1 or -1, got {value!r}")
+                continue
+            low, high, unit = _BOUNDS[f.name]
+            if not (math.isfinite(value) and low <= value <= high) or (
+                f.name in _POSITIVE and value <= 0
+            ):
+                lo = "> 0" if f.name in _POSITIVE else f">= {low:g}"
+                raise ValueError(
+                    f"MotorConfig.{f.name}: must be {lo} and <= {high:g} {unit}, got {value!r}"
+                )
+        if self.angle_min >= self.angle_max:
+            raise ValueError(
+                f"MotorConfig.angle_min: must be below angle_max = {self.angle_max:g} rad, "
+                f"got {self.angle_min!r}"
+            )
+
+    @property
+    def kp_max(self) -> float:
+        """Largest SI position gain the controller's configured kp allows, N m/rad."""
+        return self.moteus_kp / TWO_PI
+
+    @property
+    def kd_max(self) -> float:
+        """Largest SI damping gain the controller's configured kd allows, N m s/rad."""
+        return self.moteus_kd / TWO_PI
+
+    def limit_error(self, theta: float, theta_dot: float) -> str:
+        """Why a reading breaks the angle or velocity limit ("" when it does not)."""
+        if not self.angle_min <= theta <= self.angle_max:
+            return (
+                f"beam angle {theta:.3f} rad outside the limits "
+                f"[{self.angle_min:g}, {self.angle_max:g}] rad"
+            )
+        if abs(theta_dot) > self.velocity_limit:
+            return (
+                f"beam velocity {theta_dot:.2f} rad/s beyond the limit "
+                f"{self.velocity_limit:g} rad/s"
+            )
+        return ""
+
+    def replace(self, **changes: Any) -> MotorConfig:
+        """A copy with some fields changed (validated like the constructor)."""
+        _check_keys(changes)
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, int | float]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MotorConfig:
+        """Build from a mapping; unknown keys and bad values raise ``ValueError``."""
+        _check_keys(data)
+        return cls(**data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> MotorConfig:
+        """Read the ``[motor]`` table of a rig config TOML (defaults if it has none)."""
+        return cls.from_dict(read_toml_table(path, "motor"))
+
+    def save(self, path: str | Path) -> None:
+        """Write the ``[motor]`` table into the rig config, keeping its other tables."""
+        update_toml_table(path, "motor", self.to_dict(), "moteus motor (server/rig/motor.py)")
+
+
+#: field -> (low, high, unit); fields in _POSITIVE must also be > 0.
+_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "controller_id": (1, 126, ""),
+    "zero_offset": (-1e4, 1e4, "rad"),
+    "watchdog_timeout": (0.0, 10.0, "s"),
+    "reply_timeout": (0.0, 1.0, "s"),
+    "torque_limit": (0.0, 5.0, "N m"),
+    "angle_min": (-1e4, 1e4, "rad"),
+    "angle_max": (-1e4, 1e4, "rad"),
+    "velocity_limit": (0.0, 500.0, "rad/s"),
+    "moteus_kp": (0.0, 1000.0, "N m/rev"),
+    "moteus_kd": (0.0, 100.0, "N m s/rev"),
+}
+_POSITIVE = {
+    "watchdog_timeout", "reply_timeout", "torque_limit", "velocity_limit", "moteus_kp",
+    "moteus_kd",
+}  # fmt: skip
+
+
+def _check_keys(data: Mapping[str, Any]) -> None:
+    known = {f.name for f in fields(MotorConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"MotorConfig: unknown field(s) {unknown}; known: {sorted(known)}")
+
+
+# -- rig config TOML: one table per subsystem -----------------------------------------------
+
+
+def read_toml_table(path: str | Path, table: str) -> dict[str, Any]:
+    """The ``[table]`` of a TOML file as a dict (empty when the file or table is missing)."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    value = data.get(table, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: [{table}] must be a table")
+    return value
+
+
+def update_toml_table(
+    path: str | Path, table: str, values: Mapping[str, Any], comment: str = ""
+) -> None:
+    """Replace (or append) ``[table]`` in a TOML file, leaving every other line as it was.
+
+    Values are scalars (int, float, bool, str). The rig config is shared by the motor,
+    the camera and the calibrations, so a subsystem rewrites only its own table.
+    """
+    path = Path(path)
+    lines = path.read_text().splitlines() if path.exists() else []
+    kept: list[str] = []
+    inside = False
+    header = re.compile(r"^\s*\[+\s*([^\]]+?)\s*\]+")
+    for line in lines:
+        m = header.match(line)
+        if m:
+            name = m.group(1)
+            inside = name == table or name.startswith(table + ".")
+        if not inside:
+            kept.append(line)
+    while kept and not kept[-1].strip():
+        kept.pop()
+    block = ([""] if kept else []) + ([f"# {comment}"] if comment else []) + [f"[{table}]"]
+    block += [f"{key} = {_toml_value(value)}" for key, value in values.items()]
+    path.write_text("\n".join(kept + block) + "\n")
+    tomllib.loads(path.read_text())  # what we wrote must read back
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+        return repr(value)
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        return f'"{escaped}"'
+    raise ValueError(f"TOML value: expected a number, bool or string, got {value!r}")
+
+
+# -- zero and direction calibration ----------------------------------------------------------
+
+
+def calibrate_zero(
+    level: Sequence[float], turned: Sequence[float], min_turn: float = 0.2
+) -> tuple[float, int]:
+    """Zero offset (rad) and direction from raw motor angles (rad, ``MotorState.raw_position``).
+
+    ``level``: readings with the beam held level; ``turned``: readings after turning the
+    beam by hand in the positive (counter-clockwise, as seen by the camera) direction by
+    at least ``min_turn`` rad.
+    """
+    if not level or not turned:
+        raise ValueError("calibrate_zero: need at least one level and one turned reading")
+    zero = math.fsum(level) / len(level)
+    spread = max(level) - min(level)
+    if spread > 0.05:
+        raise ValueError(
+            f"level readings: must agree within 0.05 rad (the beam moved), spread {spread:.3f}"
+        )
+    turn = math.fsum(turned) / len(turned) - zero
+    if abs(turn) < min_turn:
+        raise ValueError(
+            f"turned readings: the beam must be turned by at least {min_turn:g} rad, "
+            f"got {turn:+.3f} rad"
+        )
+    return zero, 1 if turn > 0 else -1
+
+
+# -- state and faults ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MotorState:
+    """One reading of the controller, in beam coordinates (SI)."""
+
+    theta: float  # beam angle, rad (0 = level)
+    theta_dot: float  # rad/s
+    torque: float  # torque on the beam the controller reports, N m
+    mode: int  # moteus mode (register 0x000)
+    fault: int  # moteus fault code (register 0x00f), 0 = none
+    temperature: float  # board temperature, deg C
+    voltage: float  # bus voltage, V
+    raw_position: float  # motor angle before direction and zero, rad
+
+    @property
+    def mode_name(self) -> str:
+        return mode_name(self.mode)
+
+    @property
+    def fault_name(self) -> str:
+        return fault_name(self.fault)
+
+    @property
+    def ok(self) -> bool:
+        """False in the controller's fault or timeout mode."""
+        return self.mode not in (moteus.Mode.FAULT, moteus.Mode.TIMEOUT)
+
+    def describe_fault(self) -> str:
+        """What users see: e.g. ``"fault 33: motor driver fault"`` ("" when ok)."""
+        if self.mode == moteus.Mode.FAULT:
+            return f"fault {self.fault}: {self.fault_name}"
+        if self.mode == moteus.Mode.TIMEOUT:
+            return "timeout (mode 11): the controller's command watchdog expired"
+        return ""
+
+
+class MotorFault(RigFault):
+    """The motor was stopped: controller fault or timeout, CAN timeout, or a limit trip."""
+
+    def __init__(self, message: str, state: MotorState | None = None) -> None:
+        super().__init__(message)
+        self.state = state
+
+
+# -- the driver ----------------------------------------------------------------------------
+
+
+def make_transport(kind: str = "fdcanusb", **kwargs: Any) -> moteus.Transport:
+    """A moteus transport: ``"fdcanusb"`` (USB adapter; ``path=``) or ``"pythoncan"``.
+
+    ``pythoncan`` passes ``kwargs`` to ``can.Bus`` (default socketcan ``can0``). Call it
+    inside a running event loop: the fdcanusb transport binds to it.
+    """
+    if kind == "fdcanusb":
+        return moteus.Fdcanusb(**kwargs)
+    if kind == "pythoncan":
+        kwargs.setdefault("interface", "socketcan")
+        kwargs.setdefault("channel", "can0")
+        return moteus.PythonCan(**kwargs)
+    raise ValueError(f"transport kind: must be 'fdcanusb' or 'pythoncan', got {kind!r}")
+
+
+def _query_resolution() -> moteus.QueryResolution:
+    qr = moteus.QueryResolution()
+    qr.temperature = mp.INT16  # 0.1 deg C instead of the default 1 deg C
+    qr.voltage = mp.INT16
+    return qr
+
+
+class MoteusMotor:
+    """Async driver of one moteus controller; one ``transport.cycle`` per :meth:`cycle`.
+
+    After a fault, a timeout or a limit trip the driver sends a stop and stays latched:
+    every further command raises :class:`MotorFault` until :meth:`clear_fault`
+    (an operator action). Stop commands always go through.
+    """
+
+    def __init__(self, transport: Any, config: MotorConfig | None = None) -> None:
+        if transport is None:
+            raise ValueError("transport: pass a moteus transport (it is never auto-detected)")
+        self.transport = transport
+        self.config = config or MotorConfig()
+        self.controller = moteus.Controller(
+            id=self.config.controller_id, transport=transport, query_resolution=_query_resolution()
+        )
+        self.fault = ""  # latched fault message, "" when clear
+        self.last_state: MotorState | None = None
+
+    # -- command translation (no I/O) -----------------------------------------------------
+    def make_command(self, cmd: MotorCommand) -> moteus.Command:
+        """The moteus command (with query) for one tick; ValueError on bad input."""
+        if cmd.stop:
+            return self.controller.make_stop(query=True)
+        cfg = self.config
+        for name in ("torque", "velocity", "kp", "kd"):
+            if not math.isfinite(getattr(cmd, name)):
+                raise ValueError(f"MotorCommand.{name}: must be finite, got {getattr(cmd, name)!r}")
+        if not cmd.max_torque > 0:
+            raise ValueError(f"MotorCommand.max_torque: must be > 0 N m, got {cmd.max_torque!r}")
+        limit = min(cmd.max_torque, cfg.torque_limit)
+        d = cfg.direction
+        ff = d * min(max(cmd.torque, -limit), limit)
+        common = dict(
+            feedforward_torque=ff,
+            maximum_torque=limit,
+            watchdog_timeout=cfg.watchdog_timeout,
+            query=True,
+        )
+        if cmd.position is None:  # torque mode: position mode with zero gains
+            return self.controller.make_position(
+                position=math.nan, kp_scale=0.0, kd_scale=0.0, **common
+            )
+        if not (math.isfinite(cmd.position) and cfg.angle_min <= cmd.position <= cfg.angle_max):
+            raise ValueError(
+                f"MotorCommand.position: must be within [{cfg.angle_min:g}, {cfg.angle_max:g}] "
+                f"rad, got {cmd.position!r}"
+            )
+        if not 0.0 <= cmd.kp <= cfg.kp_max:
+            raise ValueError(
+                f"MotorCommand.kp: must be within [0, {cfg.kp_max:.4g}] N m/rad "
+                f"(servo.pid_position.kp = {cfg.moteus_kp:g} N m/rev), got {cmd.kp!r}"
+            )
+        if not 0.0 <= cmd.kd <= cfg.kd_max:
+            raise ValueError(
+                f"MotorCommand.kd: must be within [0, {cfg.kd_max:.4g}] N m s/rad "
+                f"(servo.pid_position.kd = {cfg.moteus_kd:g} N m s/rev), got {cmd.kd!r}"
+            )
+        kp_scale = cmd.kp / cfg.kp_max
+        kd_scale = cmd.kd / cfg.kd_max
+        if kd_scale > kp_scale:
+            raise ValueError(
+                f"MotorCommand.kd: moteus limits kd_scale to kp_scale, so kd must be <= "
+                f"{kp_scale * cfg.kd_max:.4g} N m s/rad for kp = {cmd.kp:g} "
+                f"(raise servo.pid_position.kd), got {cmd.kd!r}"
+            )
+        return self.controller.make_position(
+            position=(cfg.zero_offset + d * cmd.position) / TWO_PI,
+            velocity=d * cmd.velocity / TWO_PI,
+            kp_scale=kp_scale,
+            kd_scale=kd_scale,
+            **common,
+        )
+
+    def parse_state(self, values: Mapping[int, Any]) -> MotorState:
+        """Beam-side state from the library's decoded reply registers."""
+        cfg = self.config
+        d = cfg.direction
+        raw = TWO_PI * values.get(moteus.Register.POSITION, math.nan)
+        return MotorState(
+            theta=d * (raw - cfg.zero_offset),
+            theta_dot=d * TWO_PI * values.get(moteus.Register.VELOCITY, math.nan),
+            torque=d * values.get(moteus.Register.TORQUE, math.nan),
+            mode=int(values.get(moteus.Register.MODE, -1)),
+            fault=int(values.get(moteus.Register.FAULT, 0)),
+            temperature=values.get(moteus.Register.TEMPERATURE, math.nan),
+            voltage=values.get(moteus.Register.VOLTAGE, math.nan),
+            raw_position=raw,
+        )
+
+    # -- I/O ------------------------------------------------------------------------------
+    async def cycle(self, cmd: MotorCommand) -> MotorState:
+        """Command and read the controller in one round trip; MotorFault when it trips."""
+        if self.fault and not cmd.stop:
+            raise MotorFault(f"motor stopped: {self.fault}", self.last_state)
+        state = await self._exchange(self.make_command(cmd))
+        self.last_state = state
+        problem = state.describe_fault() or (
+            self.config.limit_error(state.theta, state.theta_dot) if not cmd.stop else ""
+        )
+        if problem:
+            await self._trip(problem)
+            raise MotorFault(problem, state)
+        return state
+
+    async def stop(self) -> MotorState:
+        """Stop mode (clears the controller's fault or timeout, not the driver's latch)."""
+        state = await self._exchange(self.controller.make_stop(query=True))
+        self.last_state = state
+        return state
+
+    def clear_fault(self) -> None:
+        """Operator action: accept commands again after a trip."""
+        self.fault = ""
+
+    async def _exchange(self, command: moteus.Command) -> MotorState:
+        cfg = self.config
+        try:
+            replies = await asyncio.wait_for(self.transport.cycle([command]), cfg.reply_timeout)
+        except TimeoutError:
+            problem = (
+                f"CAN timeout: no reply from moteus id {cfg.controller_id} "
+                f"within {cfg.reply_timeout * 1e3:g} ms"
+            )
+            await self._trip(problem, expect_reply=False)
+            raise MotorFault(problem, self.last_state) from None
+        for reply in replies:
+            if getattr(reply, "id", None) == cfg.controller_id:
+                return self.parse_state(reply.values)
+        problem = f"CAN: no reply from moteus id {cfg.controller_id} in the cycle"
+        await self._trip(problem, expect_reply=False)
+        raise MotorFault(problem, self.last_state)
+
+    async def _trip(self, problem: str, expect_reply: bool = True) -> None:
+        """Latch the fault and send a stop; never raises (the motor may be unreachable)."""
+        self.fault = problem
+        stop = self.controller.make_stop(query=expect_reply)
+        with contextlib.suppress(Exception):  # best effort: the fault is what we report
+            await asyncio.wait_for(self.transport.cycle([stop]), self.config.reply_timeout)
+
+
+class SyncMoteusMotor:
+    """The async driver for a plain synchronous loop: a private event loop per instance.
+
+    Each call runs ``loop.run_until_complete`` on a loop that lives as long as this
+    object, so the library's notifier and futures stay bound to one loop; create and use
+    the object from the loop's thread only.
+    """
+
+    def __init__(self, config: MotorConfig, make: Callable[[], Any] = make_transport) -> None:
+        self._loop = asyncio.new_event_loop()
+
+        async def open_motor() -> MoteusMotor:
+            return MoteusMotor(make(), config)
+
+        self.motor = self._loop.run_until_complete(open_motor())
+
+    @property
+    def config(self) -> MotorConfig:
+        return self.motor.config
+
+    @property
+    def fault(self) -> str:
+        return self.motor.fault
+
+    def cycle(self, cmd: MotorCommand) -> MotorState:
+        return self._loop.run_until_complete(self.motor.cycle(cmd))
+
+    def stop(self) -> MotorState:
+        return self._loop.run_until_complete(self.motor.stop())
+
+    def clear_fault(self) -> None:
+        self.motor.clear_fault()
+
+    def close(self) -> None:
+        """Send a best-effort stop, close the transport and the event loop."""
+        if self._loop.is_closed():
+            return
+        try:
+            self._loop.run_until_complete(self.motor._trip("closed", expect_reply=False))
+        finally:
+            self.motor.transport.close()
+            self._loop.close()
+
+    def __enter__(self) -> SyncMoteusMotor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
