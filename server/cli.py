@@ -28,6 +28,32 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from server.headless import apply_overrides, find_preset, run_preset
+    from sim import Params
+
+    preset = find_preset(args.preset)
+    params = Params.from_toml(args.params) if args.params else Params.thesis()
+    preset, params = apply_overrides(preset, params, args.set or [])
+    if args.rig != "sim":
+        print(f"flyingball run: error: --rig {args.rig}: only 'sim' runs headless", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else None
+    summary = run_preset(preset, args.duration, args.seed, out, params, progress=not args.quiet)
+    print(f"preset {preset.name}: {summary['duration']:.1f} s simulated, seed {args.seed}")
+    for key in ("settling_time", "overshoot", "steady_state_error", "rms_error", "peak_torque"):
+        print(f"  {key:20s} {summary[key]:.4g}")
+    print(f"  {'ball_lost':20s} {summary['ball_lost']}")
+    for c in summary["criteria"]:
+        mark = "PASS" if c["pass"] else "FAIL"
+        print(f"  [{mark}] {c['name']}: {c['value']} (limit {c['limit']} {c['unit']})")
+    if out:
+        print(f"wrote {out / 'run.csv'}, {out / 'summary.json'}, {out / 'plot.png'}")
+    return 0 if summary["passed"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flyingball", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -36,6 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
     lin.add_argument("--params", help="TOML file of parameters (default: the thesis set)")
     lin.add_argument("--model", choices=("exact", "thesis"), default="exact")
     lin.set_defaults(func=_cmd_linearize)
+    run = sub.add_parser("run", help="run a preset headless on the virtual clock")
+    run.add_argument("--preset", required=True, help="preset name (lab_exercises/) or TOML path")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="override a gain, sensor.<setting> or params.<field>")  # fmt: skip
+    run.add_argument("--duration", type=float, help="seconds (default: the program's length)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--out", help="directory for run.csv, summary.json and plot.png")
+    run.add_argument("--rig", choices=("sim",), default="sim")
+    run.add_argument("--params", help="TOML file of physical parameters")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
     return parser
 
 

@@ -33,6 +33,9 @@ class Estimate:
     ball_found: bool = False  # the newest camera frame saw the ball
     ball_age: float = math.inf  # s since the capture of the newest frame with the ball
     d_measured: float = NAN  # the raw camera d of the newest frame, m
+    alpha_measured: float = NAN  # the raw camera alpha (right end) of the newest frame, rad
+    frame_seq: int = -1  # sequence number of the newest frame (changes on a new frame)
+    t_capture: float = NAN  # exposure time of the newest frame, s
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from server.control.cascade import CascadeGains
+
 
 @dataclass(frozen=True)
 class Gain:
@@ -25,11 +27,12 @@ class Gain:
         return isinstance(self.value, bool)
 
 
+_CASCADE = CascadeGains.default()
 CASCADE_GAINS = {
-    "angle_kp": Gain(40.0, 0.0, 400.0, "1/s", help="beam angle error -> velocity reference"),
-    "angle_kd": Gain(0.0, 0.0, 5.0, "1", help="derivative of the angle error"),
-    "rate_kp": Gain(0.05, 0.0, 1.0, "N m s/rad", help="velocity error -> torque"),
-    "rate_kd": Gain(0.0, 0.0, 0.01, "N m s^2/rad", help="derivative of the velocity error"),
+    "angle_kp": Gain(_CASCADE.kp_angle, 0.0, 400.0, "1/s", help="angle error -> rate reference"),
+    "angle_kd": Gain(_CASCADE.kd_angle, 0.0, 5.0, "1", help="beam rate feedback in the angle loop"),
+    "rate_kp": Gain(_CASCADE.kp_velocity, 0.0, 1.0, "N m s/rad", help="rate error -> torque"),
+    "rate_kd": Gain(_CASCADE.kd_velocity, 0.0, 0.01, "N m s^2/rad", help="beam acceleration"),
     "tilt_limit": Gain(0.35, 0.02, 1.0, "rad", help="largest beam angle the ball loop may ask"),
 }
 

@@ -1,0 +1,205 @@
+"""The supervisor: from a rig reading to a motor command, through the current mode.
+
+Each tick it turns the camera's newest frame into the thesis's coordinates (d on the
+top face, alpha on the right end) using the beam angle *at the frame's capture time*
+(from a short encoder history), hands an :class:`Estimate` to the current mode's
+behaviour, and turns the behaviour's :class:`Action` into a :class:`MotorCommand`:
+a beam-angle reference through the cascade motor loop of section 7.1, or a torque.
+It also runs the mode state machine and the ball-lost safety rule.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from server.control.balance import Hold, ThesisBalance
+from server.control.behaviour import Action, Behaviour, Estimate
+from server.control.cascade import CascadeController, CascadeGains
+from server.control.modes import Mode, ModeMachine, Transition
+from server.control.transforms import end_angle, signed_distance
+from server.rig.base import MotorCommand, RigReading
+from sim.params import Params
+
+#: A ball-controlling mode that has not seen the ball for this long levels the beam.
+BALL_TIMEOUT = 0.2
+_HISTORY = 0.5  # s of encoder history kept for capture-time lookups
+
+
+@dataclass(frozen=True)
+class Tick:
+    """What the supervisor decided at one tick (for telemetry)."""
+
+    command: MotorCommand
+    action: Action
+    estimate: Estimate
+    theta_ref: float
+    mode: Mode
+
+
+class Supervisor:
+    """Mode machine + behaviours + cascade for one pipeline and gain set."""
+
+    def __init__(
+        self,
+        pipeline: str,
+        gains: dict[str, Any],
+        params: Params | None = None,
+        period: float = 0.005,
+        camera_period: float = 0.03,
+        modes: set[Mode] | None = None,
+        initial: Mode = Mode.HOLD,
+        behaviours: dict[Mode, Callable[..., Behaviour]] | None = None,
+    ) -> None:
+        self.params = params or Params.thesis()
+        self.pipeline = pipeline
+        self.period = period
+        self.camera_period = camera_period
+        self.gains = dict(gains)
+        self.d_ref = 0.0
+        self.factories: dict[Mode, Callable[..., Behaviour]] = {
+            Mode.HOLD: lambda **_: Hold(),
+            Mode.BALANCE: lambda **_: self._balance(),
+            **(behaviours or {}),
+        }
+        available = set(self.factories) | {Mode.STOP}
+        self.machine = ModeMachine(Mode.HOLD, (modes or set(Mode)) & available)
+        self._history: deque[tuple[float, float]] = deque()
+        self._last_found_capture = -math.inf
+        self._mode_since = 0.0
+        self._build()
+        self.behaviour: Behaviour = Hold()
+        self.events: list[dict[str, Any]] = []
+        self._pending_start = True
+        if initial != Mode.HOLD:
+            self.request_mode(initial.value, 0.0, "initial mode of the exercise")
+
+    # -- configuration ----------------------------------------------------------------------
+    def _build(self) -> None:
+        g = self.gains
+        base = CascadeGains.default(self.params)
+        self.cascade = CascadeController(
+            replace(
+                base,
+                kp_angle=g.get("angle_kp", base.kp_angle),
+                kd_angle=g.get("angle_kd", base.kd_angle),
+                kp_velocity=g.get("rate_kp", base.kp_velocity),
+                kd_velocity=g.get("rate_kd", base.kd_velocity),
+            )
+        )
+
+    def _balance(self) -> Behaviour:
+        if self.pipeline == "thesis":
+            b = ThesisBalance(self.gains, self.camera_period, self.period)
+        else:
+            from server.control.lqr_balance import LqrBalance
+
+            b = LqrBalance(self.gains, self.params, self.period)
+        b.d_ref = self.d_ref
+        return b
+
+    def set_gains(self, values: dict[str, Any], t: float) -> None:
+        """Apply validated gains; the current mode restarts with them."""
+        self.gains.update(values)
+        self._build()
+        if self.machine.mode in (Mode.BALANCE, Mode.HOLD):
+            self.behaviour = self.factories[self.machine.mode]()
+            self._pending_start = True
+
+    def set_reference(self, d: float) -> None:
+        self.d_ref = d
+        if hasattr(self.behaviour, "d_ref"):
+            self.behaviour.d_ref = d
+
+    @property
+    def mode(self) -> Mode:
+        return self.machine.mode
+
+    def request_mode(self, mode: str, t: float, reason: str, **kwargs: Any) -> Transition:
+        """Enter ``mode`` (raises :class:`~server.control.modes.ModeError` if illegal)."""
+        tr = self.machine.request(mode, t, reason)
+        self._mode_since = t
+        self.behaviour = Hold() if tr.after == Mode.STOP else self.factories[tr.after](**kwargs)
+        self._pending_start = True
+        self.cascade.reset()
+        self.events.append(
+            {"kind": "mode", "t": t, "mode": tr.after.value, "before": tr.before.value,
+             "message": f"{tr.before.value} -> {tr.after.value}: {reason}"}
+        )  # fmt: skip
+        return tr
+
+    # -- the tick ---------------------------------------------------------------------------
+    def estimate(self, r: RigReading) -> Estimate:
+        """The raw measurement in the thesis's coordinates, at the capture-time angle."""
+        self._history.append((r.t, r.theta))
+        while self._history and self._history[0][0] < r.t - _HISTORY:
+            self._history.popleft()
+        cam = r.camera
+        if cam is None:
+            return Estimate(r.t, r.theta, r.theta_dot)
+        if not cam.found:
+            return Estimate(
+                r.t, r.theta, r.theta_dot, frame_seq=cam.seq, t_capture=cam.t_capture,
+                ball_age=r.t - self._last_found_capture,
+            )  # fmt: skip
+        self._last_found_capture = cam.t_capture
+        theta_c = self._theta_at(cam.t_capture, r.theta)
+        d = signed_distance(cam.x, cam.y, theta_c)
+        alpha = end_angle(cam.x, cam.y, theta_c)
+        return Estimate(
+            r.t, r.theta, r.theta_dot, x=cam.x, y=cam.y, ball_found=True,
+            ball_age=r.t - cam.t_capture, d_measured=d, alpha_measured=alpha,
+            frame_seq=cam.seq, t_capture=cam.t_capture,
+        )  # fmt: skip
+
+    def _theta_at(self, t: float, default: float) -> float:
+        h = self._history
+        if not h or t < h[0][0]:
+            return h[0][1] if h else default
+        times = [p[0] for p in h]
+        i = bisect.bisect_right(times, t)
+        if i >= len(h):
+            return h[-1][1]
+        (t0, a0), (t1, a1) = h[i - 1], h[i]
+        return a0 + (a1 - a0) * (t - t0) / (t1 - t0) if t1 > t0 else a1
+
+    def step(self, r: RigReading) -> Tick:
+        est = self.estimate(r)
+        mode = self.machine.mode
+        if mode == Mode.STOP:
+            return Tick(MotorCommand(stop=True), Action(phase="stopped"), est, math.nan, mode)
+        if self._pending_start:
+            self.behaviour.start(est)
+            self._pending_start = False
+        unseen = r.t - max(self._last_found_capture, self._mode_since)
+        if mode not in (Mode.HOLD, Mode.THROW) and unseen > BALL_TIMEOUT:
+            self.request_mode("hold", r.t, f"ball not seen for more than {BALL_TIMEOUT * 1e3:g} ms")
+            self.events.append(
+                {"kind": "safety", "t": r.t, "message": "ball not found: beam level"}
+            )
+            self.behaviour.start(est)
+            self._pending_start = False
+        action = self.behaviour.update(est, self.period)
+        if action.failed:
+            self.request_mode("hold", r.t, f"{mode.value} failed: {action.failed}")
+            self.events.append({"kind": "safety", "t": r.t, "message": action.failed})
+        elif action.done:
+            self.request_mode("balance", r.t, f"{mode.value} finished")
+        if action.torque is not None:
+            tau = action.torque + action.torque_ff
+            theta_ref = math.nan if action.theta_ref is None else action.theta_ref
+        else:
+            theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
+            tau = self.cascade.update(
+                theta_ref, r.theta, r.theta_dot, self.period,
+                theta_dot_ref=action.theta_dot_ref, torque_ff=action.torque_ff,
+            )  # fmt: skip
+        return Tick(MotorCommand(torque=tau), action, est, theta_ref, mode)
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        out, self.events = self.events, []
+        return out

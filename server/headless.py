@@ -1,0 +1,146 @@
+"""Headless runs: one preset on the virtual clock, written to run.csv, summary.json, plot.png."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.lab import COLUMNS, LabCore
+from server.loop import run_virtual
+from server.metrics import check_criteria, summarize
+from server.presets import SENSOR_LIMITS, Preset, PresetError, load_presets, shipped_presets_dir
+from sim.params import Params
+
+
+def find_preset(name: str, folders: list[Path] | None = None) -> Preset:
+    """A preset by name (or a path to a TOML file); the error lists the valid names."""
+    if name.endswith(".toml") and Path(name).exists():
+        return Preset.load(name)
+    presets: dict[str, Preset] = {}
+    for folder in folders or [shipped_presets_dir()]:
+        found, _ = load_presets(folder)
+        presets.update(found)
+    if name not in presets:
+        raise PresetError("preset", f"unknown preset {name!r}; valid: {', '.join(sorted(presets))}")
+    return presets[name]
+
+
+def apply_overrides(preset: Preset, params: Params, items: list[str]) -> tuple[Preset, Params]:
+    """``key=value`` overrides: a gain name, ``sensor.<setting>`` or ``params.<field>``."""
+    data = preset.to_dict()
+    param_changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise PresetError("--set", f"expected key=value, got {item!r}")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        if isinstance(value, float) and not math.isfinite(value):
+            raise PresetError(key, f"must be a finite number, got {text!r}")
+        if key.startswith("params."):
+            param_changes[key[7:]] = value
+        elif key.startswith("sensor."):
+            if key[7:] not in SENSOR_LIMITS:
+                raise PresetError(
+                    key, f"unknown; valid: {', '.join('sensor.' + k for k in SENSOR_LIMITS)}"
+                )
+            data.setdefault("sensor", {})[key[7:]] = value
+        elif key in data["gains"]:
+            data["gains"][key]["value"] = value
+        else:
+            valid = [*sorted(data["gains"]), "sensor.<setting>", "params.<field>"]
+            raise PresetError(key, f"unknown key for --set; valid: {', '.join(valid)}")
+    return Preset.from_dict(data, source=preset.source), params.replace(**param_changes)
+
+
+def run_preset(
+    preset: Preset,
+    duration: float | None = None,
+    seed: int = 0,
+    out: Path | None = None,
+    params: Params | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Run ``preset`` on the simulated rig; returns the summary (and writes files to ``out``)."""
+    core = LabCore(preset, seed=seed, params=params)
+    rows: list[dict[str, Any]] = []
+    duration = preset.length if duration is None else duration
+    if not (0 < duration <= 3600):
+        raise PresetError("duration", f"must be within (0, 3600] s, got {duration!r}")
+    events: list[dict[str, Any]] = []
+
+    def collect(sample: dict[str, Any]) -> None:
+        rows.append(sample)
+        events.extend(core.drain_events())
+
+    run_virtual(core, duration, collect, progress=progress)
+    events.extend(core.drain_events())
+    cols = {c: np.array([r[c] for r in rows]) for c in COLUMNS}
+    summary = summarize(cols, events)
+    summary.update(preset=preset.name, seed=seed, params=core.params.to_dict())
+    summary["criteria"] = check_criteria(summary, preset.criteria)
+    summary["passed"] = all(c["pass"] for c in summary["criteria"])
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv(out / "run.csv", rows)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json))
+        plot_run(cols, out / "plot.png", title=f"{preset.name} (seed {seed})")
+    return summary
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        for r in rows:
+            w.writerow([_cell(r[c]) for c in COLUMNS])
+
+
+def _cell(v: Any) -> Any:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.9g}"
+    return v
+
+
+def _json(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)
+
+
+def plot_run(cols: dict[str, np.ndarray], path: Path, title: str = "") -> None:
+    """Ball position, beam angle and torque against time (as the thesis's figures)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = cols["t"]
+    fig, ax = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    ax[0].plot(t, 1e3 * cols["d"], label="d")
+    ax[0].plot(t, 1e3 * cols["d_ref"], "--", label="d_ref")
+    ax[0].plot(t, 1e3 * cols["d_measured"], ".", ms=1, alpha=0.4, label="camera")
+    ax[0].set_ylabel("ball position (mm)")
+    ax[1].plot(t, np.degrees(cols["theta"]), label="theta")
+    ax[1].plot(t, np.degrees(cols["theta_ref"]), "--", label="theta_ref")
+    ax[1].set_ylabel("beam angle (deg)")
+    ax[2].plot(t, cols["tau"])
+    ax[2].set_ylabel("torque (N m)")
+    ax[2].set_xlabel("time (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    ax[0].legend(loc="upper right")
+    ax[1].legend(loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

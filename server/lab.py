@@ -1,0 +1,278 @@
+"""LabCore: one exercise on one rig, as the loop runs it tick by tick.
+
+It builds the rig and the supervisor from a preset, plays the preset's reference
+program, applies validated commands between ticks, keeps the safety rules and turns
+every tick into a telemetry sample (the columns of ``run.csv`` and of recordings).
+The server's loop process and ``flyingball run`` both drive it through
+:mod:`server.loop`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from server.control.manoeuvres import manoeuvre_factories
+from server.control.modes import Mode, ModeError
+from server.control.supervisor import Supervisor
+from server.presets import SENSOR_LIMITS, Preset, PresetError
+from server.rig.base import MotorCommand, Rig
+from server.rig.simrig import SimRig
+from sim.params import Params
+from sim.sensors import SensorSettings
+
+#: Telemetry columns, in this order (run.csv, recordings, the WebSocket ``samples``).
+COLUMNS = (
+    "t", "mode", "phase", "contact", "theta", "theta_ref", "theta_dot", "ball_x", "ball_y",
+    "d", "d_ref", "d_measured", "alpha", "tau", "normal_force", "ball_found",
+)  # fmt: skip
+#: Beyond this beam angle in a flat mode the rig stops, rad.
+ANGLE_LIMIT = 1.2
+
+
+class CommandError(ValueError):
+    """A command the lab refuses; ``field`` names what is wrong."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+class LabCore:
+    """The loop side of the lab for one preset."""
+
+    def __init__(
+        self,
+        preset: Preset,
+        rig: str | Rig = "sim",
+        seed: int = 0,
+        rate_hz: float = 200.0,
+        params: Params | None = None,
+    ) -> None:
+        if not (50.0 <= rate_hz <= 1000.0):
+            raise ValueError(f"rate_hz: must be within [50, 1000] Hz, got {rate_hz!r}")
+        self.period = 1.0 / rate_hz
+        self.params = params or Params.thesis()
+        self.seed = seed
+        self._events: list[dict[str, Any]] = []
+        self.t = 0.0
+        self.safety = {"ok": True, "reason": ""}
+        if isinstance(rig, str):
+            if rig != "sim":
+                raise ValueError(f"rig: LabCore builds only 'sim' by name, got {rig!r}")
+            settings = SensorSettings(torque_limit=self.params.torque_limit, **preset.sensor)
+            rig = SimRig(
+                self.params,
+                settings,
+                seed=seed,
+                x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0,
+                    "d": preset.ball_initial, "d_dot": 0.0},
+            )  # fmt: skip
+        self.rig = rig
+        self._physics_seen = 0
+        self.configure(preset)
+
+    # -- configuration ----------------------------------------------------------------------
+    def configure(self, preset: Preset) -> None:
+        """(Re)build the supervisor for ``preset`` and restart its program."""
+        self.preset = preset
+        self.program = list(preset.program)
+        self._program_start = self.t
+        self.supervisor = Supervisor(
+            preset.pipeline,
+            preset.gain_values(),
+            self.params,
+            self.period,
+            camera_period=preset.sensor["frame_period"],
+            modes={Mode(m) for m in preset.modes},
+            behaviours=manoeuvre_factories(self.params, self.period),
+        )
+        self.supervisor.set_reference(preset.d_initial)
+        if preset.initial_mode != "hold":
+            self.supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
+
+    # -- the tick ---------------------------------------------------------------------------
+    def tick(self, t: float) -> dict[str, Any]:
+        self.t = t
+        self._play_program(t)
+        r = self.rig.read(t)
+        sup = self.supervisor
+        tk = sup.step(r)
+        cmd = tk.command
+        if tk.mode in (Mode.HOLD, Mode.BALANCE) and abs(r.theta) > ANGLE_LIMIT:
+            self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
+            cmd = MotorCommand(stop=True)
+        self.rig.command(cmd)
+        est = tk.estimate
+        sample: dict[str, Any] = {
+            "t": t, "mode": tk.mode.value, "phase": tk.action.phase, "contact": "unknown",
+            "theta": r.theta, "theta_ref": tk.theta_ref, "theta_dot": r.theta_dot,
+            "ball_x": est.x, "ball_y": est.y, "d": est.d_measured,
+            "d_ref": tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref,
+            "d_measured": est.d_measured, "alpha": est.alpha_measured, "tau": cmd.torque,
+            "normal_force": math.nan, "ball_found": est.ball_found,
+        }  # fmt: skip
+        if isinstance(self.rig, SimRig):
+            truth = self.rig.truth()
+            sample.update(
+                contact=truth.contact, ball_x=truth.x, ball_y=truth.y, d=truth.d,
+                alpha=truth.alpha, normal_force=self.rig.normal_force(), tau=self.rig.tau,
+            )  # fmt: skip
+            if truth.contact == "lost" and self.safety["ok"]:
+                self._trip("the ball fell off the beam")
+        self.rig.advance(t + self.period)
+        return sample
+
+    def _play_program(self, t: float) -> None:
+        while self.program and self.program[0].t <= t - self._program_start + 1e-9:
+            ev = self.program.pop(0)
+            try:
+                if ev.d is not None:
+                    self.supervisor.set_reference(ev.d)
+                if ev.mode is not None and ev.mode != self.supervisor.mode.value:
+                    kwargs = {k: getattr(ev, k) for k in ("release", "target")}
+                    kwargs = {k: v for k, v in kwargs.items() if v is not None}
+                    self.supervisor.request_mode(ev.mode, t, "reference program", **kwargs)
+            except ModeError as exc:
+                self._events.append({"kind": "error", "t": t, "message": f"program: {exc}"})
+
+    def _trip(self, reason: str) -> None:
+        self.safety = {"ok": False, "reason": reason}
+        if self.supervisor.mode != Mode.STOP:
+            self.supervisor.request_mode("stop", self.t, reason)
+        self._events.append({"kind": "safety", "t": self.t, "message": reason})
+
+    def safe_stop(self, reason: str = "stop requested") -> None:
+        """Beam to its safe state now (motor off), whatever the mode."""
+        self.rig.safe_stop()
+        self._trip(reason)
+
+    def close(self) -> None:
+        self.rig.safe_stop()
+        self.rig.close()
+
+    # -- commands ---------------------------------------------------------------------------
+    def apply(self, command: dict[str, Any]) -> dict[str, Any]:
+        """Apply one command between ticks; raises :class:`CommandError` if refused."""
+        kind = command.get("type")
+        try:
+            handler = getattr(self, f"_cmd_{kind}", None) if isinstance(kind, str) else None
+            if handler is None:
+                kinds = sorted(n[5:] for n in dir(self) if n.startswith("_cmd_"))
+                raise CommandError("type", f"unknown command {kind!r}; valid: {', '.join(kinds)}")
+            result = handler(command)
+        except (PresetError, ModeError) as exc:
+            field = getattr(exc, "field", "mode")
+            raise CommandError(field, getattr(exc, "message", str(exc))) from exc
+        except ValueError as exc:
+            if isinstance(exc, CommandError):
+                raise
+            raise CommandError(kind or "command", str(exc)) from exc
+        return {"ok": True, **(result or {})}
+
+    def _cmd_gains(self, c: dict[str, Any]) -> dict[str, Any]:
+        values = self.preset.check_gains(c.get("values"), teacher=bool(c.get("teacher")))
+        self.supervisor.set_gains(values, self.t)
+        return {"gains": self.supervisor.gains}
+
+    def _cmd_reference(self, c: dict[str, Any]) -> dict[str, Any]:
+        d = self.preset.check_reference(c.get("d"))
+        self.supervisor.set_reference(d)
+        return {"d": d}
+
+    def _cmd_mode(self, c: dict[str, Any]) -> dict[str, Any]:
+        mode = self.preset.check_mode(c.get("mode"))
+        kwargs = {}
+        for key in ("release", "target"):
+            if c.get(key) is not None:
+                kwargs[key] = self.preset.check_reference(c[key])
+        if mode == "stop":
+            return self._cmd_stop({"reason": c.get("reason", "stop requested")})
+        if self.supervisor.mode == Mode.STOP and mode != "hold":
+            raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
+        if mode == "hold" and self.supervisor.mode == Mode.STOP:
+            self.safety = {"ok": True, "reason": ""}
+        self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
+        return {"mode": mode}
+
+    def _cmd_stop(self, c: dict[str, Any]) -> dict[str, Any]:
+        reason = str(c.get("reason") or "stop requested")[:200]
+        if self.supervisor.mode != Mode.STOP:
+            self.supervisor.request_mode("stop", self.t, reason)
+        return {"mode": "stop"}
+
+    def _sim(self) -> SimRig:
+        if not isinstance(self.rig, SimRig):
+            raise CommandError("type", "only the simulated rig accepts this command")
+        return self.rig
+
+    def _cmd_sim_reset(self, c: dict[str, Any]) -> dict[str, Any]:
+        d = c.get("d", self.preset.ball_initial)
+        if isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
+            raise CommandError("d", f"must be within [-0.085, 0.085] m, got {d!r}")
+        self._sim().reset_ball(float(d))
+        self.safety = {"ok": True, "reason": ""}
+        if self.supervisor.mode == Mode.STOP:
+            self.supervisor.request_mode("hold", self.t, "ball reset")
+        return {"d": float(d)}
+
+    def _cmd_sim_push(self, c: dict[str, Any]) -> dict[str, Any]:
+        v = c.get("velocity")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not abs(v) <= 0.5:
+            raise CommandError("velocity", f"must be within [-0.5, 0.5] m/s, got {v!r}")
+        try:
+            self._sim().push(float(v))
+        except ValueError as exc:
+            raise CommandError("velocity", str(exc)) from exc
+        return {"velocity": float(v)}
+
+    def _cmd_sensor(self, c: dict[str, Any]) -> dict[str, Any]:
+        changes = {}
+        for key, value in c.items():
+            if key in ("type", "id"):
+                continue
+            if key not in SENSOR_LIMITS:
+                raise CommandError(
+                    key, f"unknown sensor setting; valid: {', '.join(SENSOR_LIMITS)}"
+                )
+            lo, hi, unit = SENSOR_LIMITS[key]
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not lo <= value <= hi
+            ):
+                raise CommandError(key, f"must be within [{lo:g}, {hi:g}] {unit}, got {value!r}")
+            changes[key] = float(value)
+        settings = self._sim().set_sensor(**changes)
+        if "frame_period" in changes:
+            self.supervisor.camera_period = changes["frame_period"]
+        return {k: getattr(settings, k) for k in SENSOR_LIMITS}
+
+    def _cmd_preset(self, c: dict[str, Any]) -> dict[str, Any]:
+        preset = c.get("preset")
+        if not isinstance(preset, Preset):
+            preset = Preset.from_dict(preset or {})
+        self.configure(preset)
+        return {"preset": preset.name}
+
+    # -- views ------------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        sup = self.supervisor
+        return {
+            "t": self.t, "mode": sup.mode.value, "phase": "", "gains": dict(sup.gains),
+            "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
+            "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
+        }  # fmt: skip
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        out = self.supervisor.drain_events() + self._events
+        self._events = []
+        if isinstance(self.rig, SimRig):
+            new = self.rig.events[self._physics_seen :]
+            self._physics_seen = len(self.rig.events)
+            out += [
+                {"kind": "physics", "t": e.t, "message": f"{e.kind}: {e.before} -> {e.after}"}
+                for e in new
+            ]
+        return sorted(out, key=lambda e: e["t"])

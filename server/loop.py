@@ -1,0 +1,118 @@
+"""The one fixed-rate control loop, on a virtual or a wall clock, with its watchdog.
+
+``core`` is anything with ``period`` (s), ``tick(t) -> sample`` and ``safe_stop()``
+(in practice :class:`server.lab.LabCore`): one tick reads the rig, estimates,
+controls, commands and returns a telemetry sample.
+
+- :func:`run_virtual`: ticks at ``t_k = k * period`` as fast as the CPU allows;
+  deterministic for a seed. Used by ``flyingball run`` and the tests.
+- :func:`run_realtime`: ticks on absolute deadlines of ``time.perf_counter`` (sleep,
+  then spin for the last ``spin`` seconds, as NOTES.md measured best), counts missed
+  deadlines and re-bases after an overrun; more than ``max_missed`` consecutive missed
+  deadlines, or an exception from the tick, stops the rig and reports why.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+
+class Core(Protocol):
+    period: float
+
+    def tick(self, t: float) -> dict[str, Any]: ...
+
+    def safe_stop(self, reason: str = "") -> None: ...
+
+
+def run_virtual(
+    core: Core,
+    duration: float,
+    on_sample: Callable[[dict[str, Any]], None] | None = None,
+    progress: bool = False,
+) -> int:
+    """Run ``duration`` seconds of loop time; returns the number of ticks."""
+    n = round(duration / core.period)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="tick", desc="simulating", mininterval=0.5)
+    for k in range(n):
+        sample = core.tick(k * core.period)
+        if on_sample is not None:
+            on_sample(sample)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return n
+
+
+@dataclass
+class LoopStats:
+    """Timing of a real-time run (lateness = start of a tick after its deadline)."""
+
+    ticks: int = 0
+    missed: int = 0  # ticks that started more than one period late
+    consecutive_missed: int = 0
+    lateness: list[float] = field(default_factory=list)  # s, a bounded recent window
+    tripped: str = ""
+
+    def record(self, late: float, period: float, keep: int = 20000) -> None:
+        self.ticks += 1
+        self.lateness.append(late)
+        if len(self.lateness) > keep:
+            del self.lateness[: keep // 2]
+        if late > period:
+            self.missed += 1
+            self.consecutive_missed += 1
+        else:
+            self.consecutive_missed = 0
+
+
+def run_realtime(
+    core: Core,
+    stop: threading.Event,
+    on_tick: Callable[[dict[str, Any], LoopStats], None] | None = None,
+    max_missed: int = 5,
+    spin: float = 3e-4,
+    clock: Callable[[], float] = time.perf_counter,
+) -> LoopStats:
+    """Tick ``core`` on the wall clock until ``stop`` is set or the watchdog trips."""
+    stats = LoopStats()
+    period = core.period
+    start = clock()
+    k = 0
+    while not stop.is_set():
+        deadline = start + k * period
+        now = clock()
+        if deadline - now > spin:
+            time.sleep(deadline - now - spin)
+        while clock() < deadline:
+            pass
+        late = clock() - deadline
+        stats.record(late, period)
+        try:
+            sample = core.tick(k * period)
+        except Exception as exc:  # the rig or a controller failed: stop safely, say why
+            stats.tripped = f"loop error: {type(exc).__name__}: {exc}"
+            core.safe_stop(stats.tripped)
+            break
+        if stats.consecutive_missed > max_missed:
+            stats.tripped = f"watchdog: {stats.consecutive_missed} consecutive deadlines missed"
+            core.safe_stop(stats.tripped)
+            break
+        if on_tick is not None:
+            on_tick(sample, stats)
+        k += 1
+        behind = clock() - (start + k * period)
+        if behind > period:  # re-base after an overrun instead of bursting to catch up
+            skipped = math.floor(behind / period)
+            start += skipped * period
+    return stats

@@ -1,0 +1,131 @@
+"""SimRig: the simulated ball and beam behind the ``Rig`` interface.
+
+The physics (:class:`sim.Plant`) runs in lockstep with the loop: ``advance(t)`` steps
+it to ``t``, cutting the interval at every camera exposure and every time a delayed
+command takes effect, so each frame samples the ball exactly at its capture time and
+each command acts exactly from its arrival (see the timing contract in
+:mod:`server.rig.base`). In position mode the controller's law is re-evaluated every
+``substep`` seconds, as the motor controller's own fast loop would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from server.rig.base import CameraMeasurement, MotorCommand, RigReading
+from sim.params import Params
+from sim.plant import Plant
+from sim.sensors import Actuator, CameraSensor, Encoder, SensorSettings
+from sim.state import Event, State
+
+
+class SimRig:
+    """A deterministic (per seed) simulated rig."""
+
+    kind = "sim"
+
+    def __init__(
+        self,
+        params: Params | None = None,
+        settings: SensorSettings | None = None,
+        seed: int = 0,
+        x0: State | Mapping[str, Any] | None = None,
+        model: str = "exact",
+        substep: float = 1e-3,
+    ) -> None:
+        self.params = params or Params.thesis()
+        self.settings = settings or SensorSettings(torque_limit=self.params.torque_limit)
+        self.rng = np.random.default_rng(seed)
+        self.plant = Plant(self.params, model=model, x0=x0, max_step=substep)
+        self.substep = substep
+        self.camera = CameraSensor(self.settings, self.rng)
+        self.encoder = Encoder(self.settings.encoder_counts)
+        self.actuator = Actuator(self.settings)
+        self.t = 0.0
+        self.tau = 0.0
+        self.events: list[Event] = []
+
+    # -- Rig interface ----------------------------------------------------------------------
+    def read(self, t: float) -> RigReading:
+        plant = self.plant
+        theta, theta_dot = self.encoder.read(plant.th, plant.thd)
+        frame = self.camera.read(t)
+        cam = None if frame is None else CameraMeasurement(**dataclasses.asdict(frame))
+        return RigReading(t=t, theta=theta, theta_dot=theta_dot, torque=self.tau, camera=cam)
+
+    def command(self, cmd: MotorCommand) -> None:
+        self.actuator.command(self.t, cmd)
+
+    def advance(self, t: float) -> None:
+        """Run the physics (and the sensors) up to time ``t``."""
+        plant, cam, act = self.plant, self.camera, self.actuator
+        while self.t < t - 1e-12:
+            if cam.due(self.t):
+                cam.capture(self.t, self._ball_xy())
+            t_next = min(t, cam.next_capture, act.next_change())
+            active = act.active
+            if active is not None and active.position is not None and not active.stop:
+                t_next = min(t_next, self.t + self.substep)
+            if t_next <= self.t:  # a due item at this very instant
+                t_next = min(t, self.t + self.substep)
+            self.tau = act.torque(self.t, plant.th, plant.thd)
+            plant.step(self.tau, t_next - self.t)
+            self.t = t_next
+        if cam.due(self.t):
+            cam.capture(self.t, self._ball_xy())
+        self._collect_events()
+
+    def safe_stop(self) -> None:
+        self.actuator = Actuator(self.settings)
+        self.actuator.active = MotorCommand(stop=True)
+
+    def close(self) -> None:
+        """Nothing to release for a simulation."""
+
+    # -- simulation-only controls -----------------------------------------------------------
+    def truth(self) -> State:
+        return self.plant.state
+
+    def normal_force(self) -> float:
+        return self.plant.normal_force()
+
+    def reset_ball(self, d: float = 0.0, theta: float = 0.0) -> None:
+        """Put the ball at rest at ``d`` on the top face with the beam at ``theta``."""
+        half = 0.5 * self.params.d1
+        if not (math.isfinite(d) and -half <= d <= half):
+            raise ValueError(f"d: must be within [-{half:g}, {half:g}] m, got {d!r}")
+        self._collect_events()
+        self.plant.reset(
+            {"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0}, t=self.t
+        )
+
+    def push(self, velocity: float) -> None:
+        """A disturbance: add ``velocity`` (m/s, along the beam) to a ball on a face."""
+        st = self.plant.state
+        if st.contact != "flat":
+            raise ValueError("push: the ball must be on a flat face")
+        if not (math.isfinite(velocity) and abs(velocity) <= 1.0):
+            raise ValueError(f"velocity: must be within [-1, 1] m/s, got {velocity!r}")
+        self._collect_events()
+        self.plant.reset(dataclasses.replace(st, d_dot=st.d_dot + velocity), t=self.t)
+
+    def set_sensor(self, **changes: Any) -> SensorSettings:
+        """Change sensor settings (``frame_period``, ``latency``, ``noise``, ...)."""
+        self.settings = self.settings.replace(**changes)
+        self.camera.reconfigure(self.settings)
+        self.actuator.settings = self.settings
+        return self.settings
+
+    def _ball_xy(self) -> tuple[float, float] | None:
+        st = self.plant.state
+        return None if st.contact == "lost" else (st.x, st.y)
+
+    def _collect_events(self) -> None:
+        if self.plant.events:
+            self.events.extend(self.plant.events)
+            self.plant.events.clear()
