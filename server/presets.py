@@ -41,7 +41,8 @@ SENSOR_LIMITS = {
     "noise": (0.0, 0.01, "m"),
     "drop_rate": (0.0, 0.9, "fraction"),
 }
-SENSOR_DEFAULTS = {"frame_period": 0.03, "latency": 0.03, "noise": 0.0005, "drop_rate": 0.0}
+#: The thesis saw the ball's d fluctuate +-0.5 mm at rest (section 7.2): sigma 0.25 mm.
+SENSOR_DEFAULTS = {"frame_period": 0.03, "latency": 0.03, "noise": 0.00025, "drop_rate": 0.0}
 REFERENCE_LIMIT = 0.08  # |d| a reference may ever ask for, m (d1/2 = 85 mm)
 
 
@@ -131,8 +132,8 @@ class Preset:
         raw_sensor = data.get("sensor", {})
         _no_unknown("sensor", raw_sensor, set(SENSOR_LIMITS))
         for key, value in raw_sensor.items():
-            lo, hi, _ = SENSOR_LIMITS[key]
-            sensor[key] = _number(f"sensor.{key}", value, lo, hi)
+            lo, hi, unit = SENSOR_LIMITS[key]
+            sensor[key] = _number(f"sensor.{key}", value, lo, hi, unit)
         program = _program(data.get("program", {}), modes, d_min, d_max)
         duration = _number("duration", data.get("duration", 0.0), 0.0, 3600.0)
         criteria = {}

@@ -31,7 +31,7 @@ class SensorSettings:
 
     frame_period: float = 0.03  # s between camera frames (thesis: 30 ms)
     latency: float = 0.03  # s from exposure to the measurement reaching the loop
-    noise: float = 0.0005  # standard deviation of the ball position, m
+    noise: float = 0.00025  # standard deviation of the ball position, m (+-0.5 mm seen)
     drop_rate: float = 0.0  # fraction of frames lost
     quantization: float = 0.1  # centroid resolution, px (0: none)
     encoder_counts: int = 16384  # encoder counts per revolution

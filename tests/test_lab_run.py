@@ -1,0 +1,142 @@
+"""LabCore commands and the headless ``flyingball run`` (outputs and errors)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from server.cli import main
+from server.lab import COLUMNS, CommandError, LabCore
+from server.loop import run_virtual
+from server.presets import Preset
+
+REQUIRED = "t mode contact theta theta_ref ball_x ball_y d d_ref d_measured alpha tau normal_force"
+
+
+def core(**extra) -> LabCore:
+    return LabCore(Preset.from_dict({"name": "x", "modes": ["balance"], **extra}))
+
+
+def test_commands_are_validated_and_refusals_name_the_field():
+    lab = core()
+    run_virtual(lab, 0.1)
+    assert lab.apply({"type": "reference", "d": 0.02}) == {"ok": True, "d": 0.02}
+    assert lab.supervisor.d_ref == 0.02
+    for cmd, field, text in [
+        ({"type": "reference", "d": 0.5}, "d", "within [-0.07, 0.07] m"),
+        ({"type": "reference", "d": "far"}, "d", "number"),
+        ({"type": "gains", "values": {"kp": -1}}, "gains.kp", "within [0, 0.05]"),
+        ({"type": "mode", "mode": "throw"}, "mode", "balance, hold, stop"),
+        ({"type": "sensor", "latency": 5}, "latency", "within [0, 0.3] s"),
+        ({"type": "sim_push", "velocity": float("inf")}, "velocity", "within [-0.5, 0.5]"),
+        ({"type": "warp"}, "type", "unknown command 'warp'"),
+    ]:
+        with pytest.raises(CommandError) as err:
+            lab.apply(cmd)
+        assert err.value.field == field, cmd
+        assert text in str(err.value), cmd
+    assert lab.supervisor.d_ref == 0.02  # nothing invalid reached the loop
+
+
+def test_stop_then_rearm_through_hold():
+    lab = core()
+    run_virtual(lab, 0.05)
+    lab.apply({"type": "stop", "reason": "button"})
+    sample = lab.tick(0.05)
+    assert sample["mode"] == "stop" and sample["tau"] == 0.0
+    with pytest.raises(CommandError, match="hold"):
+        lab.apply({"type": "mode", "mode": "balance"})
+    lab.apply({"type": "mode", "mode": "hold"})
+    lab.apply({"type": "mode", "mode": "balance"})
+    kinds = [(e["kind"], e.get("mode")) for e in lab.drain_events()]
+    assert ("mode", "stop") in kinds and kinds[-1] == ("mode", "balance")
+
+
+def test_ball_falling_off_trips_stop_with_reason():
+    lab = core(initial_mode="hold", reference={"ball": 0.08})
+    lab.apply({"type": "mode", "mode": "stop"})  # motor off: the beam tips, the ball rolls off
+    run_virtual(lab, 2.0)
+    assert lab.safety == {"ok": False, "reason": "the ball fell off the beam"}
+    assert any(e["kind"] == "safety" for e in lab.drain_events())
+
+
+def test_sim_reset_and_sensor_change():
+    lab = core()
+    run_virtual(lab, 0.05)
+    lab.apply({"type": "sim_reset", "d": -0.03})
+    assert lab.rig.truth().d == pytest.approx(-0.03)
+    out = lab.apply({"type": "sensor", "latency": 0.09, "frame_period": 0.02})
+    assert out["latency"] == 0.09 and lab.rig.settings.frame_period == 0.02
+
+
+def test_run_writes_csv_summary_and_plot(tmp_path, capsys):
+    code = main(
+        [
+            "run",
+            "--preset",
+            "thesis-pid",
+            "--duration",
+            "1.0",
+            "--out",
+            str(tmp_path),
+            "--seed",
+            "3",
+            "--quiet",
+            "--set",
+            "kp=0.004",
+            "--set",
+            "sensor.latency=0.02",
+        ]
+    )
+    assert code in (0, 1)  # criteria decide; a 1 s run cannot settle the program
+    with (tmp_path / "run.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 200
+    assert set(REQUIRED.split()) <= set(rows[0]) and list(rows[0]) == list(COLUMNS)
+    assert float(rows[-1]["t"]) == pytest.approx(0.995)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in (
+        "settling_time",
+        "overshoot",
+        "steady_state_error",
+        "rms_error",
+        "peak_torque",
+        "ball_lost",
+        "throw_caught",
+        "revolve_completed",
+        "events",
+        "criteria",
+    ):
+        assert key in summary
+    assert summary["params"]["m2"] == 0.0327
+    assert (tmp_path / "plot.png").stat().st_size > 10_000
+    assert "preset thesis-pid" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "text"),
+    [
+        (["--preset", "nope"], "valid: "),
+        (["--preset", "thesis-pid", "--set", "kq=1"], "valid: angle_kd"),
+        (["--preset", "thesis-pid", "--set", "kp=nan"], "finite"),
+        (["--preset", "thesis-pid", "--set", "kp=inf"], "finite"),
+        (["--preset", "thesis-pid", "--set", "params.m9=1"], "unknown key"),
+        (["--preset", "thesis-pid", "--duration", "-1"], "duration"),
+    ],
+)
+def test_run_rejects_bad_input_with_the_valid_names(args, text, capsys):
+    assert main(["run", "--quiet", *args]) == 2
+    assert text in capsys.readouterr().err
+
+
+def test_deterministic_for_a_seed():
+    def trace(seed):
+        lab = LabCore(Preset.from_dict({"name": "x"}), seed=seed)
+        rows = []
+        run_virtual(lab, 0.5, rows.append)
+        return np.array([r["d_measured"] for r in rows])
+
+    a, b, c = trace(1), trace(1), trace(2)
+    assert np.array_equal(a, b, equal_nan=True)
+    assert not np.array_equal(a, c, equal_nan=True)

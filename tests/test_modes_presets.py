@@ -1,0 +1,94 @@
+"""The mode state machine and preset validation: errors name the field and the range."""
+
+import tomllib
+
+import pytest
+
+from server.control.modes import Mode, ModeError, ModeMachine
+from server.presets import Preset, PresetError, load_presets, shipped_presets_dir
+
+
+def test_transitions_and_log():
+    m = ModeMachine()
+    m.request("balance", 0.1, "student")
+    m.request("throw", 0.2, "student")
+    assert m.mode == Mode.THROW
+    with pytest.raises(ModeError) as err:
+        m.request("revolve", 0.3, "student")
+    msg = str(err.value)
+    assert "'throw'" in msg and "'revolve'" in msg and "balance, hold, stop" in msg
+    m.request("stop", 0.4, "button")
+    with pytest.raises(ModeError, match="allowed from 'stop': hold, stop"):
+        m.request("balance", 0.5, "student")
+    assert [(tr.t, tr.after.value, tr.reason) for tr in m.log] == [
+        (0.1, "balance", "student"),
+        (0.2, "throw", "student"),
+        (0.4, "stop", "button"),
+    ]
+
+
+def test_unknown_mode_and_disabled_mode():
+    m = ModeMachine(enabled={Mode.BALANCE})
+    with pytest.raises(ModeError, match="'fly'"):
+        m.request("fly", 0.0, "x")
+    with pytest.raises(ModeError, match="allowed from 'hold': balance, hold, stop"):
+        m.request("balance_round", 0.0, "x")
+
+
+def test_shipped_presets_load_and_round_trip():
+    presets, errors = load_presets(shipped_presets_dir())
+    assert errors == []
+    assert {"thesis-pid", "lqr"} <= set(presets)
+    for p in presets.values():
+        again = Preset.from_dict(tomllib.loads(p.to_toml()), source=p.source)
+        assert again == p
+    assert presets["thesis-pid"].length == 30.0
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "text"),
+    [
+        ({"pipeline": "pid2"}, "pipeline", "thesis, lqr"),
+        ({"modes": ["fly"]}, "modes", "unknown mode 'fly'"),
+        ({"gains": {"kp": {"value": 0.9}}}, "gains.kp.value", "within [0, 0.05]"),
+        ({"gains": {"kq": 1}}, "gains.kq", "unknown key"),
+        ({"gains": {"kp": {"value": float("nan")}}}, "gains.kp.value", "within"),
+        ({"reference": {"d": 0.5}}, "reference.d", "within [-0.07, 0.07]"),
+        ({"sensor": {"latency": -1}}, "sensor.latency", "within [0, 0.3] s"),
+        ({"criteria": {"fast": 1}}, "criteria.fast", "unknown key"),
+        ({"program": {"steps": [0.0, 0.2]}}, "program.steps[1]", "within"),
+        ({"handout": "../../etc/passwd"}, "handout", "Markdown file name"),
+    ],
+)
+def test_bad_presets_name_the_field(change, field, text):
+    with pytest.raises(PresetError) as err:
+        Preset.from_dict({"name": "x", **change})
+    assert err.value.field == field
+    assert text in str(err.value)
+
+
+def test_broken_file_is_reported_and_skipped(tmp_path):
+    (tmp_path / "good.toml").write_text('name = "good"\n')
+    (tmp_path / "bad.toml").write_text("name = \n")
+    (tmp_path / "worse.toml").write_text('name = "worse"\n[gains.kp]\nvalue = "high"\n')
+    presets, errors = load_presets(tmp_path)
+    assert list(presets) == ["good"]
+    assert len(errors) == 2 and any("gains.kp.value" in e for e in errors)
+
+
+def test_command_checks():
+    p = Preset.from_dict(
+        {"name": "x", "gains": {"kd": {"value": 0.003, "locked": True}}, "modes": ["balance"]}
+    )
+    assert p.check_gains({"kp": 0.01}) == {"kp": 0.01}
+    with pytest.raises(PresetError, match=r"gains.kp: must be within \[0, 0.05\]"):
+        p.check_gains({"kp": 1.0})
+    with pytest.raises(PresetError, match="locked"):
+        p.check_gains({"kd": 0.001})
+    assert p.check_gains({"kd": 0.001}, teacher=True) == {"kd": 0.001}
+    with pytest.raises(PresetError, match="true or false"):
+        p.check_gains({"estimator": 1})
+    with pytest.raises(PresetError, match=r"d: must be within \[-0.07, 0.07\] m"):
+        p.check_reference(0.08)
+    with pytest.raises(PresetError, match="balance, hold, stop"):
+        p.check_mode("throw")

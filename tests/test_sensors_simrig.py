@@ -1,0 +1,101 @@
+"""The sensor model and SimRig's timing contract, on the virtual clock."""
+
+import math
+
+import numpy as np
+import pytest
+
+from server.rig.base import MotorCommand
+from server.rig.simrig import SimRig
+from sim.camera import CameraModel
+from sim.sensors import Actuator, CameraSensor, SensorSettings
+
+
+def test_frames_arrive_after_latency_with_capture_time():
+    cam = CameraSensor(
+        SensorSettings(frame_period=0.03, latency=0.05, noise=0.0), np.random.default_rng(0)
+    )
+    for k in range(10):
+        t = k * 0.01
+        if cam.due(t):
+            cam.capture(t, (0.01 * k, 0.02))
+    assert cam.read(0.049) is None
+    f = cam.read(0.05)
+    assert f.seq == 0 and f.t_capture == 0.0 and f.t_available == pytest.approx(0.05)
+    f = cam.read(0.0899)
+    assert f.seq == 1 and f.t_capture == pytest.approx(0.03)
+    assert f.x == pytest.approx(0.03, abs=1e-4)  # quantized to 0.1 px = 0.067 mm
+
+
+def test_noise_quantization_and_drops():
+    s = SensorSettings(noise=0.0005, drop_rate=0.25, quantization=0.5)
+    cam = CameraSensor(s, np.random.default_rng(1))
+    xs, arrived = [], 0
+    for k in range(4000):
+        cam.capture(k * 0.03, (0.0, 0.02))
+        f = cam.read(k * 0.03 + 0.03)
+        if f is not None and f.seq == k:
+            arrived += 1
+            xs.append(f.x)
+            assert (f.u / 0.5) == pytest.approx(round(f.u / 0.5), abs=1e-9)
+    assert arrived / 4000 == pytest.approx(0.75, abs=0.03)
+    assert np.std(xs) == pytest.approx(0.0005, rel=0.1)
+
+
+def test_no_ball_and_out_of_view_are_not_found():
+    cam = CameraSensor(SensorSettings(latency=0.0), np.random.default_rng(0), CameraModel.default())
+    cam.capture(0.0, None)
+    assert cam.read(0.0).found is False
+    cam.capture(0.03, (1.0, 0.0))  # far outside the 480 px view
+    f = cam.read(0.03)
+    assert f.found is False and math.isnan(f.x)
+
+
+def test_bad_settings_name_the_field():
+    with pytest.raises(ValueError, match=r"sensor.latency: must be within \[0, 1\]"):
+        SensorSettings(latency=2.0)
+    with pytest.raises(ValueError, match=r"sensor\.noise"):
+        SensorSettings(noise=float("nan"))
+
+
+def test_position_mode_actuator_limits():
+    act = Actuator(SensorSettings(command_latency=0.0, torque_limit=0.5))
+    act.command(0.0, MotorCommand(position=0.1, kp=2.0, kd=0.1, torque=0.01))
+    assert act.torque(0.0, 0.0, 0.0) == pytest.approx(0.21)
+    assert act.torque(0.0, 0.0, -10.0) == 0.5
+    act.command(0.0, MotorCommand(stop=True))
+    assert act.torque(0.0, 0.0, 0.0) == 0.0
+
+
+def test_command_at_tick_k_shows_in_encoder_at_tick_k_plus_1():
+    """The timing contract of server.rig.base."""
+    rig = SimRig(
+        settings=SensorSettings(command_latency=0.0005),
+        x0={"contact": "lost", "theta": 0.0, "theta_dot": 0.0},
+    )
+    dt = 0.005
+    r0 = rig.read(0.0)
+    rig.command(MotorCommand(torque=0.05))
+    assert rig.read(0.0).theta_dot == r0.theta_dot == 0.0
+    rig.advance(dt)
+    r1 = rig.read(dt)
+    inertia = rig.params.I1
+    # the torque acts from the command latency on: about 0.05 / I1 * (dt - 0.5 ms)
+    assert r1.theta_dot == pytest.approx(0.05 / inertia * (dt - 0.0005), rel=0.01)
+
+
+def test_camera_frames_sample_the_ball_at_capture_time():
+    rig = SimRig(
+        settings=SensorSettings(noise=0.0, quantization=0.0, latency=0.03),
+        seed=3,
+        x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.03, "d_dot": 0.0},
+    )
+    truth = {}
+    for k in range(40):
+        t = k * 0.005
+        truth[round(t, 6)] = rig.truth().x
+        rig.command(MotorCommand(torque=0.0))
+        rig.advance(t + 0.005)
+    f = rig.read(0.2).camera
+    assert f.t_available == pytest.approx(f.t_capture + 0.03)
+    assert f.x == pytest.approx(truth[round(f.t_capture, 6)], abs=1e-12)
