@@ -188,7 +188,7 @@ class Picamera2Source:
         # picamera2's "BGR888" is stored in R, G, B byte order.
         config = self._cam.create_video_configuration(
             main={"size": (640, 480), "format": "BGR888"},
-            controls={"FrameRate": fps},
+            controls={"FrameDurationLimits": (round(1e6 / fps), round(1e6 / fps))},
             buffer_count=4,
         )
         self._cam.configure(config)
