@@ -5,9 +5,10 @@ radius ``r1``) rotated by ``theta`` about the pivot, and a lit reddish ball of r
 ``r2``, all seen through a :class:`sim.camera.CameraModel` (upside-down pixel frame).
 
 Accuracy: the ball is rendered by 4x4 supersampling of the exact world disc through the
-camera's inverse homography, so its image is anti-aliased to 1/16 px^2 per pixel and a
-moments centroid recovers the projected centre to a few hundredths of a pixel; the beam is
-an anti-aliased polygon with 1/16 px vertex precision.
+camera's inverse homography, so its image is anti-aliased to 1/16 px^2 per pixel (the
+detector's binary-moments centroid finds the projected centre within 0.07 px RMS, see
+``benchmarks/detect_speed.py``); the beam is an anti-aliased polygon with 1/16 px vertex
+precision.
 
 Colours: the detector's grey image is ``[1, -0.5, -0.5] . RGB`` (the original rig's
 weights for a reddish ball). Background and beam are neutral grey, so both give grey 0:
