@@ -26,7 +26,7 @@ from scipy.optimize import brentq
 from sim.geometry import FLAT_SEGMENTS, SEGMENT_NAMES
 from sim.model import Dynamics
 from sim.params import Params
-from sim.state import Event, State
+from sim.state import Event, State, make_state
 
 _MAX_EVENTS_PER_STEP = 64
 _FACE_SEG = {"top": 0, "bottom": 2}
@@ -49,8 +49,13 @@ class Plant:
         self.dyn = Dynamics(self.params, model)
         self.path = self.dyn.path
         self.max_step = max_step
+        self._bounds = self.path.bounds
+        self._torque_limit = self.params.torque_limit
+        self._bilateral = self.params.bilateral
         self.events: list[Event] = []
-        self.reset(x0 or {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0})
+        self.reset(
+            x0 or {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
+        )
 
     # -- state ----------------------------------------------------------------------------
     def reset(self, x0: State | Mapping[str, Any], t: float = 0.0) -> None:
@@ -59,6 +64,7 @@ class Plant:
         self.t = t
         self.tau = 0.0
         self.events = []
+        self._state: State | None = None
         self.th, self.thd = st.theta, st.theta_dot
         self.contact = st.contact
         self._departing = False
@@ -84,20 +90,32 @@ class Plant:
     @property
     def state(self) -> State:
         """The current state in the thesis's coordinates (see :class:`sim.State`)."""
+        if self._state is None:
+            self._state = self._make_state()
+        return self._state
+
+    def _make_state(self) -> State:
+        th, thd = self.th, self.thd
         if self.contact == "contact":
-            q, qd = self.path.to_thesis(self.seg, self.s, self.sd)
-            x, y, vx, vy, w = self.dyn.ball_world(self.seg, self.th, self.thd, self.s, self.sd)
-            common = dict(theta=self.th, theta_dot=self.thd, x=x, y=y, x_dot=vx, y_dot=vy, spin=w)
-            if self.seg in FLAT_SEGMENTS:
-                face = SEGMENT_NAMES[self.seg]
-                return State("flat", d=q, d_dot=qd, face=face, **common)
-            return State("rounded", alpha=q, alpha_dot=qd, end=SEGMENT_NAMES[self.seg], **common)
-        if self.contact == "flight":
-            return State(
-                "flight", self.th, self.thd, x=self.bx, y=self.by,
-                x_dot=self.bvx, y_dot=self.bvy, spin=self.w,
+            seg, s, sd = self.seg, self.s, self.sd
+            q, qd = self.path.to_thesis(seg, s, sd)
+            x, y, vx, vy, w = self.dyn.ball_world(seg, th, thd, s, sd)
+            if seg == 0 or seg == 2:
+                return make_state(
+                    {"contact": "flat", "theta": th, "theta_dot": thd, "d": q, "d_dot": qd,
+                     "x": x, "y": y, "x_dot": vx, "y_dot": vy, "spin": w,
+                     "face": SEGMENT_NAMES[seg]}
+                )  # fmt: skip
+            return make_state(
+                {"contact": "rounded", "theta": th, "theta_dot": thd, "alpha": q, "alpha_dot": qd,
+                 "x": x, "y": y, "x_dot": vx, "y_dot": vy, "spin": w, "end": SEGMENT_NAMES[seg]}
             )  # fmt: skip
-        return State("lost", self.th, self.thd)
+        if self.contact == "flight":
+            return make_state(
+                {"contact": "flight", "theta": th, "theta_dot": thd, "x": self.bx, "y": self.by,
+                 "x_dot": self.bvx, "y_dot": self.bvy, "spin": self.w}
+            )  # fmt: skip
+        return make_state({"contact": "lost", "theta": th, "theta_dot": thd})
 
     @property
     def contact_label(self) -> str:
@@ -132,15 +150,24 @@ class Plant:
     # -- stepping -------------------------------------------------------------------------
     def step(self, tau: float, dt: float) -> State:
         """Advance exactly ``dt`` seconds with motor torque ``tau`` (clipped to the limit)."""
-        if not (dt > 0 and math.isfinite(dt)):
+        if not 0.0 < dt < math.inf:
             raise ValueError(f"dt: must be a positive number of seconds, got {dt!r}")
-        if not math.isfinite(tau):
+        if not -math.inf < tau < math.inf:
             raise ValueError(f"tau: must be a finite torque in N m, got {tau!r}")
-        lim = self.params.torque_limit
-        self.tau = tau = min(max(tau, -lim), lim)
+        lim = self._torque_limit
+        self.tau = tau = float(min(max(tau, -lim), lim))
+        self._state = None
         t_end = self.t + dt
-        remaining = dt
-        events = 0
+        if dt <= self.max_step and self.contact == "contact":
+            # the common case: one sub-step in contact; events fall back to the loop
+            done = self._advance_contact(tau, dt, True)
+            if done == dt:
+                self.t = t_end
+                return self.state
+            self.t += done
+            remaining, events = dt - done, 1
+        else:
+            remaining, events = dt, 0
         while remaining > 1e-12:
             h = min(remaining, self.max_step)
             if self.contact == "contact":
@@ -158,16 +185,17 @@ class Plant:
         return self.state
 
     def _rk4(self, seg: int, y: tuple[float, float, float, float], tau: float, h: float):
-        acc = self.dyn.accel
+        """One classic Runge-Kutta 4 step of length ``h`` on segment ``seg``."""
+        acc = self.dyn.seg_accel[seg]
         th, thd, s, sd = y
         h2 = 0.5 * h
-        a1, b1 = acc(seg, th, thd, s, sd, tau)
-        th2, thd2, s2, sd2 = th + h2 * thd, thd + h2 * a1, s + h2 * sd, sd + h2 * b1
-        a2, b2 = acc(seg, th2, thd2, s2, sd2, tau)
-        th3, thd3, s3, sd3 = th + h2 * thd2, thd + h2 * a2, s + h2 * sd2, sd + h2 * b2
-        a3, b3 = acc(seg, th3, thd3, s3, sd3, tau)
-        th4, thd4, s4, sd4 = th + h * thd3, thd + h * a3, s + h * sd3, sd + h * b3
-        a4, b4 = acc(seg, th4, thd4, s4, sd4, tau)
+        a1, b1 = acc(th, thd, s, sd, tau)
+        thd2, sd2 = thd + h2 * a1, sd + h2 * b1
+        a2, b2 = acc(th + h2 * thd, thd2, s + h2 * sd, sd2, tau)
+        thd3, sd3 = thd + h2 * a2, sd + h2 * b2
+        a3, b3 = acc(th + h2 * thd2, thd3, s + h2 * sd2, sd3, tau)
+        thd4, sd4 = thd + h * a3, sd + h * b3
+        a4, b4 = acc(th + h * thd3, thd4, s + h * sd3, sd4, tau)
         h6 = h / 6.0
         return (
             th + h6 * (thd + 2.0 * (thd2 + thd3) + thd4),
@@ -177,24 +205,29 @@ class Plant:
         )
 
     def _normal(self, seg: int, y: tuple[float, float, float, float], tau: float) -> float:
-        thdd, _ = self.dyn.accel(seg, *y, tau)
-        return self.dyn.normal_force(seg, *y, thdd)
+        return self.dyn.seg_normal[seg](*y, tau)
 
     def _advance_contact(self, tau: float, h: float, events_allowed: bool) -> float:
+        """Integrate up to ``h`` on the current segment; stop at the first event."""
         seg = self.seg
         y0 = (self.th, self.thd, self.s, self.sd)
         y1 = self._rk4(seg, y0, tau, h)
-        if not events_allowed:
+        lo, hi = self._bounds[seg], self._bounds[seg + 1]
+        s1 = y1[2]
+        if not events_allowed or (
+            lo <= s1 <= hi and (self._bilateral or self.dyn.seg_normal[seg](*y1, tau) >= 0.0)
+        ):
             self.th, self.thd, self.s, self.sd = y1
             return h
-        lo, hi = self.path.bounds[seg], self.path.bounds[seg + 1]
         found: list[tuple[float, str]] = []
-        if y1[2] > hi:
+        if s1 > hi:
             found.append((self._locate(lambda y: hi - y[2], y0, seg, tau, h), "up"))
-        elif y1[2] < lo:
+        elif s1 < lo:
             found.append((self._locate(lambda y: y[2] - lo, y0, seg, tau, h), "down"))
-        if not self.params.bilateral and self._normal(seg, y1, tau) < 0:
-            found.append((self._locate(lambda y: self._normal(seg, y, tau), y0, seg, tau, h), "lift"))
+        if not self._bilateral and self._normal(seg, y1, tau) < 0:
+            found.append(
+                (self._locate(lambda y: self._normal(seg, y, tau), y0, seg, tau, h), "lift")
+            )
         if not found:
             self.th, self.thd, self.s, self.sd = y1
             return h
@@ -227,9 +260,7 @@ class Plant:
         elif seg == -1:
             seg, self.s = 3, self.path.perimeter
         self.seg = seg
-        self.events.append(
-            Event(t, "edge", old, self.contact_label, {"segment": float(seg)})
-        )
+        self.events.append(Event(t, "edge", old, self.contact_label, {"segment": float(seg)}))
 
     def _lift_off(self, t: float) -> None:
         x, y, vx, vy, w = self.dyn.ball_world(self.seg, self.th, self.thd, self.s, self.sd)
