@@ -54,6 +54,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0 if summary["passed"] else 1
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from server.api.serve import serve
+
+    return serve(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flyingball", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -73,6 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--params", help="TOML file of physical parameters")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
+    srv = sub.add_parser("serve", help="the lab server: web page, API and 3D view")
+    rig = srv.add_mutually_exclusive_group()
+    rig.add_argument("--sim", action="store_true", help="the simulated rig (the default)")
+    rig.add_argument("--rig", metavar="CONFIG", help="rig config TOML of the real rig")
+    srv.add_argument("--host", default="0.0.0.0")
+    srv.add_argument("--port", type=int, default=8000)
+    srv.add_argument("--viser-port", type=int, default=8080, help="port of the 3D view")
+    srv.add_argument("--data-dir", default="data", help="recordings, teacher presets, password")
+    srv.add_argument("--preset", help="exercise to start with (default: thesis-pid)")
+    srv.set_defaults(func=_cmd_serve)
     return parser
 
 

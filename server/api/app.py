@@ -1,0 +1,620 @@
+"""The FastAPI app: REST and WebSocket on top of the loop process, roles and recordings.
+
+:class:`Lab` is the web side's state (auth, clients, recordings, presets, the latest
+snapshot); :func:`create_app` wires it to routes. The loop's batches arrive on a
+reader thread, which feeds the 3D view and hands them to the event loop; there they
+are recorded, serialised once and queued for every WebSocket client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+from fastapi import Depends, FastAPI, Request, WebSocket
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import TypeAdapter, ValidationError
+
+from server.api import models
+from server.api.auth import Auth, AuthError, load_password_hash
+from server.api.hub import Hub
+from server.api.preset_store import PresetStore
+from server.api.recordings import Recorder, version
+from server.presets import SENSOR_LIMITS, Preset, PresetError
+from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
+
+WEBUI = Path(__file__).resolve().parents[2] / "webui"
+DEFAULT_PRESET = "thesis-pid"
+_WS_ADAPTER: TypeAdapter = TypeAdapter(models.WsMessage)
+_WS_RATE = 20.0  # messages/s a client may send on average
+_WS_BURST = 40.0
+_WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
+
+
+@dataclass
+class ServerConfig:
+    data_dir: Path
+    rig: str = "sim"
+    preset: str | None = None  # name; None: the first shipped preset
+    viser_host: str = "0.0.0.0"
+    viser_port: int | None = 8080  # None: no 3D view; 0: any free port
+    seed: int = 0
+    rate_hz: float = 200.0
+    lease_timeout: float = 60.0
+    presets_dir: Path | None = None  # default: lab_exercises/
+    core_factory: Callable[[dict[str, Any]], Callable[[], Any]] | None = None  # tests
+    ready_message: str = ""  # printed once the loop runs
+
+
+def _bearer(request: Request) -> str | None:
+    header = request.headers.get("authorization", "")
+    return header[7:].strip() or None if header.lower().startswith("bearer ") else None
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe sample values (NaN/inf become null)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class Lab:
+    """Everything the web side holds; methods run on the event loop unless noted."""
+
+    def __init__(self, config: ServerConfig) -> None:
+        self.config = config
+        config.data_dir.mkdir(parents=True, exist_ok=True)
+        self.auth = Auth(load_password_hash(config.data_dir), lease_timeout=config.lease_timeout)
+        self.hub = Hub()
+        self.recorder = Recorder(config.data_dir)
+        self.store = PresetStore(config.data_dir, config.presets_dir)
+        if not self.store.presets:
+            raise ValueError(f"no usable preset: {'; '.join(self.store.errors) or 'none found'}")
+        name = config.preset or (
+            DEFAULT_PRESET
+            if DEFAULT_PRESET in self.store.presets
+            else sorted(self.store.presets)[0]
+        )
+        if name not in self.store.presets:
+            names = ", ".join(sorted(self.store.presets))
+            raise ValueError(f"preset: no preset named {name!r}; available: {names}")
+        self.preset: Preset = self.store.presets[name]
+        self.latest: dict[str, Any] = {}
+        self.events: deque[dict[str, Any]] = deque(maxlen=50)
+        self.scene: Any = None
+        self.runtime: LoopRuntime | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.batches = 0
+
+    # -- start / stop ---------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the 3D view and the loop process (blocking; call from a thread)."""
+        cfg = self.config
+        if cfg.viser_port is not None:
+            from server.viz import Scene
+
+            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
+        preset = self.preset.to_dict()
+        factory = (
+            cfg.core_factory(preset)
+            if cfg.core_factory
+            else functools.partial(make_lab_core, preset, cfg.rig, cfg.seed, cfg.rate_hz)
+        )
+        self.runtime = LoopRuntime(factory, self._on_batch)
+        self.runtime.start()
+
+    def stop(self) -> None:
+        if self.runtime is not None:
+            self.runtime.stop()
+        self.recorder.stop()
+        if self.scene is not None:
+            self.scene.close()
+
+    def recording_paths(self) -> dict[str, Path]:
+        return {r["id"]: self.recorder.path(r["id"], ".csv") for r in self.recorder.list()}
+
+    # -- batches from the loop --------------------------------------------------------------
+    def _on_batch(self, batch: dict[str, Any]) -> None:
+        """Reader thread: update the 3D view, then pass the batch to the event loop."""
+        samples = batch["samples"]
+        if self.scene is not None:
+            for event in batch["events"]:
+                if event.get("kind") == "plan":
+                    self.scene.show_plan(event.get("points"))
+                elif event.get("kind") == "mode" and batch["status"].get("mode") != "throw":
+                    self.scene.show_plan(None)
+            if samples:
+                trail = [(s["ball_x"], s["ball_y"]) for s in samples]
+                self.scene.update(samples[-1], trail)
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._dispatch, batch)
+
+    def _dispatch(self, batch: dict[str, Any]) -> None:
+        self.batches += 1
+        samples = batch["samples"]
+        if samples:
+            self.latest = samples[-1]
+            try:
+                self.recorder.write(samples)
+            except OSError as exc:  # disk full or gone: stop recording, tell everyone
+                self.recorder.stop()
+                self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
+            self.hub.broadcast(
+                json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
+            )
+        for event in batch["events"]:
+            self.publish_event(event)
+
+    def publish_event(self, event: dict[str, Any]) -> None:
+        event = {"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event}
+        self.events.append(event)
+        self.hub.broadcast(json.dumps({"type": "event", **event}, default=str))
+
+    # -- state ----------------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        status = dict(self.runtime.status) if self.runtime else {}
+        return {
+            **status,
+            "loop_running": bool(self.runtime and self.runtime.running),
+            "loop_failure": self.runtime.failure if self.runtime else "",
+            "sample": {k: _finite(v) for k, v in self.latest.items()},
+            "driver": self.auth.driver_info(),
+            "preset": self.preset.name,
+            "preset_title": self.preset.title,
+            "limits": {
+                "d_min": self.preset.d_min,
+                "d_max": self.preset.d_max,
+                "modes": list(self.preset.modes),
+                "gains": {k: v for k, v in self.preset.to_dict()["gains"].items()},
+            },
+            "recording": self.recorder.active,
+            "teacher_enabled": self.auth.teacher_enabled,
+            "viser_port": self.scene.port if self.scene is not None else None,
+            "preset_errors": self.store.errors,
+            "clients": len(self.hub.clients),
+            "version": version(),
+        }
+
+    # -- commands -------------------------------------------------------------------------
+    def validate(self, cmd: Any, role: str) -> dict[str, Any]:
+        """Check a parsed command against the active preset; the dict for the loop."""
+        p = self.preset
+        if isinstance(cmd, models.GainsCommand):
+            teacher = role == "teacher"  # the teacher may change locked gains
+            return {
+                "type": "gains",
+                "values": p.check_gains(cmd.values, teacher),
+                "teacher": teacher,
+            }
+        if isinstance(cmd, models.ReferenceCommand):
+            return {"type": "reference", "d": p.check_reference(cmd.d)}
+        if isinstance(cmd, models.ModeCommand):
+            out: dict[str, Any] = {"type": "mode", "mode": p.check_mode(cmd.mode)}
+            for key in ("release", "target"):
+                value = getattr(cmd, key)
+                if value is not None:
+                    try:
+                        out[key] = p.check_reference(value)
+                    except PresetError as exc:
+                        raise PresetError(key, exc.message) from None
+            return out
+        if isinstance(cmd, models.SensorCommand):
+            out = {"type": "sensor"}
+            for key in ("latency", "noise", "frame_period"):
+                value = getattr(cmd, key)
+                if value is None:
+                    continue
+                lo, hi, unit = SENSOR_LIMITS[key]
+                if not lo <= value <= hi:
+                    raise PresetError(key, f"must be within [{lo:g}, {hi:g}] {unit}")
+                out[key] = value
+            if len(out) == 1:
+                raise PresetError("sensor", "give at least one of latency, noise, frame_period")
+            return out
+        if isinstance(cmd, models.SimResetCommand | models.SimPushCommand) and (
+            self.config.rig != "sim"
+        ):
+            raise AuthError(409, f"{cmd.type} works only on the simulated rig")
+        return cmd.model_dump()
+
+    async def command(self, cmd: Any, token: str | None) -> Any:
+        """Authorise, validate and send one command; returns the loop's reply."""
+        role = "anyone" if isinstance(cmd, models.StopCommand) else self.auth.require_command(token)
+        loop_cmd = self.validate(cmd, role)
+        if self.runtime is None:
+            raise LoopUnavailable("the control loop is not running")
+        result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
+        return _jsonable(result)
+
+    async def activate(self, preset: Preset) -> None:
+        assert self.runtime is not None
+        fut = self.runtime.submit({"type": "preset", "preset": preset.to_dict()})
+        await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
+        self.preset = preset
+        self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})
+
+    # -- driver ---------------------------------------------------------------------------
+    def driver_lost(self, why: str) -> None:
+        """Announce that the lease ended; a throw or revolve in progress is stopped."""
+        self.publish_event({"kind": "driver", "message": why, "driver": None})
+        mode = self.runtime.status.get("mode") if self.runtime else None
+        if self.runtime is not None and self.runtime.running and mode in ("throw", "revolve"):
+            self.runtime.submit({"type": "stop", "reason": f"{why} during {mode}"})
+
+    async def housekeeping(self) -> None:
+        """Lease expiry (1 Hz check) and a state message to every client at 2 Hz."""
+        while True:
+            await asyncio.sleep(0.5)
+            if self.auth.expire() is not None:
+                self.driver_lost("the driver lease expired (inactivity)")
+            self.hub.broadcast(json.dumps({"type": "state", **self.state()}, default=str))
+
+
+def _jsonable(value: Any) -> Any:
+    """A loop reply made JSON-safe: NaN/inf become null, tuples lists, the rest strings."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, float):
+        return _finite(value)
+    return str(value)
+
+
+def _unprocessable(field: str, message: str) -> JSONResponse:
+    return JSONResponse(
+        {
+            "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
+            "field": field,
+            "message": f"{field}: {message}",
+        },
+        status_code=422,
+    )
+
+
+def create_app(config: ServerConfig) -> FastAPI:
+    """The lab's ASGI app; the loop process starts with the app's lifespan."""
+    lab = Lab(config)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        lab.loop = asyncio.get_running_loop()
+        await asyncio.to_thread(lab.start)
+        if config.ready_message:
+            print(config.ready_message, flush=True)
+        task = asyncio.create_task(lab.housekeeping())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            await asyncio.to_thread(lab.stop)
+
+    app = FastAPI(
+        title="Flying Ball and Beam lab",
+        version=version(),
+        lifespan=lifespan,
+        description="REST and WebSocket API of the lab server. SI units: m, rad, s, N m.",
+    )
+    app.state.lab = lab
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the input, which fails on NaN: name the field only
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
+        first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
+        field = ".".join(str(p) for p in first["loc"][1:]) or "body"
+        return JSONResponse(
+            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {first['msg']}"},
+            status_code=422,
+        )
+
+    @app.exception_handler(AuthError)
+    async def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
+        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(PresetError)
+    async def _preset_error(request: Request, exc: PresetError) -> JSONResponse:
+        return _unprocessable(exc.field, exc.message)
+
+    @app.exception_handler(CommandRejected)
+    async def _rejected(request: Request, exc: CommandRejected) -> JSONResponse:
+        return _unprocessable(exc.field, exc.message)
+
+    @app.exception_handler(LoopUnavailable)
+    async def _unavailable(request: Request, exc: LoopUnavailable) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=503)
+
+    @app.exception_handler(TimeoutError)
+    async def _timeout(request: Request, exc: TimeoutError) -> JSONResponse:
+        return JSONResponse({"detail": "the control loop did not answer in time"}, 503)
+
+    token_dep = Depends(_bearer)
+
+    # -- status -----------------------------------------------------------------------
+    @app.get("/healthz")
+    async def healthz() -> dict[str, Any]:
+        running = bool(lab.runtime and lab.runtime.running)
+        return {"ok": running, "loop": running, "batches": lab.batches}
+
+    @app.get("/api/state")
+    async def get_state() -> dict[str, Any]:
+        return lab.state()
+
+    @app.get("/api/events")
+    async def get_events() -> list[dict[str, Any]]:
+        return list(lab.events)
+
+    # -- roles ------------------------------------------------------------------------
+    @app.post("/api/driver")
+    async def take_lease(request: Request) -> dict[str, Any]:
+        owner = request.client.host if request.client else "someone"
+        token = lab.auth.acquire(f"driver at {owner}")
+        lab.publish_event({"kind": "driver", "message": f"{owner} drives", "driver": owner})
+        return {"token": token, "expires_in": lab.auth.lease_timeout}
+
+    @app.delete("/api/driver")
+    async def release_lease(token: str | None = token_dep) -> dict[str, Any]:
+        released = lab.auth.release(token)
+        if released:
+            lab.driver_lost("the driver lease was released")
+        return {"released": released}
+
+    @app.post("/api/login")
+    async def login(body: models.LoginBody, request: Request) -> dict[str, Any]:
+        client = request.client.host if request.client else "?"
+        token = await asyncio.to_thread(lab.auth.login, body.password, client)
+        return {"token": token, "expires_in": lab.auth.session_ttl}
+
+    @app.delete("/api/login")
+    async def logout(token: str | None = token_dep) -> dict[str, Any]:
+        lab.auth.logout(token or "")
+        return {"ok": True}
+
+    # -- commands ---------------------------------------------------------------------
+    @app.put("/api/reference")
+    async def put_reference(body: models.ReferenceCommand, token: str | None = token_dep):
+        return {"ok": True, "result": await lab.command(body, token)}
+
+    @app.put("/api/gains")
+    async def put_gains(body: dict[str, float | bool], token: str | None = token_dep):
+        cmd = models.GainsCommand(values=body)
+        return {"ok": True, "result": await lab.command(cmd, token)}
+
+    @app.post("/api/mode")
+    async def post_mode(body: models.ModeCommand, token: str | None = token_dep):
+        return {"ok": True, "result": await lab.command(body, token)}
+
+    @app.post("/api/stop")
+    async def post_stop(body: models.StopCommand | None = None):
+        return {"ok": True, "result": await lab.command(body or models.StopCommand(), None)}
+
+    @app.post("/api/sim/reset")
+    async def sim_reset(body: models.SimResetCommand, token: str | None = token_dep):
+        return {"ok": True, "result": await lab.command(body, token)}
+
+    @app.post("/api/sim/push")
+    async def sim_push(body: models.SimPushCommand, token: str | None = token_dep):
+        return {"ok": True, "result": await lab.command(body, token)}
+
+    @app.put("/api/sim/sensor")
+    async def sim_sensor(body: models.SensorCommand, token: str | None = token_dep):
+        return {"ok": True, "result": await lab.command(body, token)}
+
+    # -- presets ----------------------------------------------------------------------
+    @app.get("/api/presets")
+    async def list_presets() -> dict[str, Any]:
+        return {
+            "active": lab.preset.name,
+            "presets": {n: p.to_dict() for n, p in sorted(lab.store.presets.items())},
+            "errors": lab.store.errors,
+        }
+
+    @app.get("/api/presets/{name}")
+    async def get_preset(name: str) -> dict[str, Any]:
+        if name not in lab.store.presets:
+            return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
+        return lab.store.get(name).to_dict()
+
+    @app.put("/api/presets/{name}")
+    async def put_preset(name: str, body: dict[str, Any], token: str | None = token_dep):
+        lab.auth.require_teacher(token)
+        preset = lab.store.save(name, body)
+        if preset.name == lab.preset.name:
+            await lab.activate(preset)
+        return {"ok": True, "preset": preset.to_dict()}
+
+    @app.post("/api/presets/{name}/activate")
+    async def activate_preset(name: str, token: str | None = token_dep):
+        lab.auth.require_teacher(token)
+        if name not in lab.store.presets:
+            return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
+        await lab.activate(lab.store.get(name))
+        return {"ok": True, "active": name}
+
+    @app.get("/api/handout")
+    async def handout() -> dict[str, Any]:
+        return {"preset": lab.preset.name, "title": lab.preset.title,
+                "html": lab.store.handout_html(lab.preset)}  # fmt: skip
+
+    # -- recordings -------------------------------------------------------------------
+    @app.get("/api/recordings")
+    async def list_recordings() -> list[dict[str, Any]]:
+        return lab.recorder.list()
+
+    @app.post("/api/recordings")
+    async def start_recording(
+        body: models.RecordingStart | None = None, token: str | None = token_dep
+    ):
+        lab.auth.require_command(token)
+        if lab.recorder.active:
+            return JSONResponse({"detail": f"recording {lab.recorder.active} is running"}, 409)
+        meta = {
+            "preset_name": lab.preset.name,
+            "preset": lab.preset.to_dict(),
+            "gains": (lab.runtime.status.get("gains") if lab.runtime else None),
+            "params": _params_dict(),
+            "rig": config.rig,
+            "rate_hz": config.rate_hz,
+        }
+        rec_id = lab.recorder.start(body.name if body else None, meta)
+        lab.publish_event({"kind": "recording", "message": f"recording {rec_id} started"})
+        return {"id": rec_id}
+
+    @app.post("/api/recordings/stop")
+    async def stop_recording(token: str | None = token_dep):
+        lab.auth.require_command(token)
+        rec_id = lab.recorder.stop()
+        if rec_id:
+            lab.publish_event({"kind": "recording", "message": f"recording {rec_id} stopped"})
+        return {"id": rec_id}
+
+    def _recording_file(rec_id: str, suffix: str, media: str):
+        try:
+            path = lab.recorder.path(rec_id, suffix)
+        except ValueError as exc:
+            return _unprocessable("id", str(exc).removeprefix("recording id: "))
+        except KeyError:
+            return JSONResponse({"detail": f"no recording {rec_id!r}"}, 404)
+        return FileResponse(path, media_type=media, filename=path.name)
+
+    @app.get("/api/recordings/{rec_id}.csv")
+    async def recording_csv(rec_id: str):
+        return _recording_file(rec_id, ".csv", "text/csv")
+
+    @app.get("/api/recordings/{rec_id}.json")
+    async def recording_json(rec_id: str):
+        return _recording_file(rec_id, ".json", "application/json")
+
+    # -- WebSocket --------------------------------------------------------------------
+    @app.websocket("/ws")
+    async def ws_endpoint(websocket: WebSocket) -> None:
+        origin = websocket.headers.get("origin")
+        if origin and urlparse(origin).netloc != websocket.headers.get("host"):
+            await websocket.close(code=1008, reason="cross-origin WebSocket refused")
+            return
+        await websocket.accept()
+        address = websocket.client.host if websocket.client else "?"
+        client = lab.hub.add(websocket, address)
+        lab.hub.send(client, json.dumps({"type": "state", **lab.state()}, default=str))
+        allowance, stamp, violations = _WS_BURST, time.monotonic(), 0
+        try:
+            while not client.closed:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    break
+                now = time.monotonic()
+                allowance = min(_WS_BURST, allowance + (now - stamp) * _WS_RATE)
+                stamp = now
+                if allowance < 1.0:
+                    violations += 1
+                    if violations > _WS_MAX_VIOLATIONS:
+                        await websocket.close(code=1008, reason="too many messages")
+                        break
+                    _ws_error(lab, client, None, 429, "rate", "too many messages; slow down")
+                    continue
+                allowance -= 1.0
+                await _ws_message(lab, client, message)
+        finally:
+            await lab.hub.remove(client)
+            _unbind(lab, client)
+
+    if WEBUI.is_dir():
+        app.mount("/static", StaticFiles(directory=WEBUI), name="static")
+
+    @app.get("/", response_class=HTMLResponse)
+    async def index():
+        return FileResponse(WEBUI / "index.html", media_type="text/html")
+
+    @app.get("/vendor/plotly.min.js")
+    async def plotly_js():
+        import plotly
+
+        path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
+        return FileResponse(path, media_type="text/javascript")
+
+    return app
+
+
+def _params_dict() -> dict[str, Any]:
+    from sim import Params
+
+    return Params.thesis().to_dict()
+
+
+def _ws_error(lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str) -> None:
+    lab.hub.send(client, json.dumps({"type": "error", "id": msg_id, "status": status,
+                                     "field": field, "message": message}))  # fmt: skip
+
+
+def _unbind(lab: Lab, client: Any) -> None:
+    """A closed WebSocket that held the lease releases it (if no other socket holds it)."""
+    lease = lab.auth.lease
+    if lease is None or client.token != lease.token:
+        return
+    lease.ws_bound -= 1
+    if lease.ws_bound <= 0:
+        lab.auth.lease = None
+        lab.driver_lost("the driver disconnected")
+
+
+async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
+    """Handle one client message; every failure becomes an ``error`` message."""
+    if message.get("bytes") is not None:
+        _ws_error(lab, client, None, 400, "message", "binary frames are not supported")
+        return
+    try:
+        raw = json.loads(message.get("text") or "")
+    except ValueError:
+        _ws_error(lab, client, None, 400, "message", "not valid JSON")
+        return
+    msg_id = raw.get("id") if isinstance(raw, dict) else None
+    if not isinstance(msg_id, str | int | None) or isinstance(msg_id, bool):
+        msg_id = None
+    try:
+        msg = _WS_ADAPTER.validate_python(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "message"
+        _ws_error(lab, client, msg_id, 422, field, f"{field}: {err['msg']}")
+        return
+    if isinstance(msg, models.AuthMessage):
+        _unbind(lab, client)
+        client.token = msg.token
+        if lab.auth.is_driver(msg.token):
+            lab.auth.lease.ws_bound += 1
+            role = "driver"
+        else:
+            role = "teacher" if lab.auth.is_teacher(msg.token) else "observer"
+        lab.hub.send(client, json.dumps({"type": "ack", "id": msg_id, "result": {"role": role}}))
+        return
+    try:
+        result = await lab.command(msg.command, client.token)
+    except AuthError as exc:
+        _ws_error(lab, client, msg_id, exc.status, "token", exc.message)
+    except (PresetError, CommandRejected) as exc:
+        _ws_error(lab, client, msg_id, 422, exc.field, f"{exc.field}: {exc.message}")
+    except (LoopUnavailable, TimeoutError) as exc:
+        _ws_error(lab, client, msg_id, 503, "loop", str(exc) or "the loop did not answer")
+    else:
+        lab.hub.send(client, json.dumps({"type": "ack", "id": msg_id, "result": result}))

@@ -1,0 +1,61 @@
+"""``flyingball serve``: the API, the page and the 3D view under uvicorn.
+
+Ctrl-C or SIGTERM shut uvicorn down gracefully; the app's lifespan then stops the loop
+process, which puts the rig in its safe state first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+from pathlib import Path
+
+import uvicorn
+
+from server.api.app import ServerConfig, create_app
+
+WS_MAX_SIZE = 64 * 1024  # bytes; larger WebSocket frames are refused
+
+
+def _lan_address() -> str:
+    """This machine's address on the local network (no packet is sent)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("10.255.255.255", 1))
+            return s.getsockname()[0]
+        except OSError:
+            return "127.0.0.1"
+
+
+def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
+    """The uvicorn settings of the lab (small WebSocket frames; pings find dead clients)."""
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level="warning",
+        ws_max_size=WS_MAX_SIZE,
+        ws_ping_interval=10.0,
+        ws_ping_timeout=10.0,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    shown = _lan_address() if args.host in ("0.0.0.0", "::") else args.host
+    config = ServerConfig(
+        data_dir=Path(args.data_dir),
+        rig=args.rig or "sim",
+        preset=args.preset,
+        viser_host=args.host,
+        viser_port=args.viser_port,
+        ready_message=f"Flying Ball and Beam lab ready: open http://{shown}:{args.port}/",
+    )
+    try:
+        app = create_app(config)
+    except ValueError as exc:
+        print(f"flyingball serve: error: {exc}", file=sys.stderr)
+        return 2
+    server = uvicorn.Server(uvicorn_config(app, args.host, args.port))
+    server.run()
+    return 0 if server.started else 1

@@ -1,0 +1,272 @@
+"""The control loop in its own process, and the web side's handle on it.
+
+A busy Python thread beside the loop costs milliseconds of jitter through the GIL
+(NOTES.md), so the loop runs in a child process that owns the ``LabCore``. The web
+process talks to it through two queues: validated commands go in (each with an id, the
+reply echoes it); batches come out about every 33 ms with the samples since the last
+batch, the core's status, its new events and the loop's tick timing. The loop never
+blocks on the web side: it polls for commands without waiting and drops a batch if the
+outgoing queue is full (the count travels in the next batch).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import gc
+import itertools
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+BATCH_PERIOD = 1.0 / 30.0  # s between batches sent to the web side
+_OUT_QUEUE_LEN = 120  # batches (4 s) before the loop starts dropping
+
+
+class CommandRejected(Exception):
+    """The loop refused a command; names the field like ``server.lab.CommandError``."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+class LoopUnavailable(RuntimeError):
+    """The loop process is not running or did not answer in time."""
+
+
+def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -> Any:
+    """Build the lab's ``LabCore`` inside the loop process (a picklable factory)."""
+    from server.lab import LabCore
+    from server.presets import Preset
+
+    return LabCore(Preset.from_dict(preset), rig=rig, seed=seed, rate_hz=rate_hz)
+
+
+def _realtime_priority() -> None:
+    """Ask for SCHED_FIFO (works as root or with CAP_SYS_NICE; harmless otherwise)."""
+    with contextlib.suppress(AttributeError, OSError, PermissionError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+
+
+def _loop_main(
+    factory: Callable[[], Any],
+    commands: mp.Queue,
+    out: mp.Queue,
+    stop: Any,
+    batch_period: float,
+) -> None:
+    """The loop process: build the core, run it on the wall clock, talk through queues."""
+    from server.loop import run_realtime
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    parent = os.getppid()
+    try:
+        core = factory()
+    except Exception as exc:
+        out.put({"kind": "fatal", "message": f"cannot start the loop: {exc}"})
+        return
+    _realtime_priority()
+    gc.collect()
+    gc.freeze()  # the core's long-lived objects no longer cost the collector time
+    samples: list[dict] = []
+    lateness: list[float] = []
+    dropped = 0
+    last_batch = time.perf_counter()
+
+    def on_tick(sample: dict, stats: Any) -> None:
+        nonlocal dropped, last_batch
+        now = time.perf_counter()
+        samples.append(sample)
+        if stats.lateness:
+            lateness.append(stats.lateness[-1])
+        while True:
+            try:
+                cmd_id, cmd = commands.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                reply = {"kind": "reply", "id": cmd_id, "ok": True, "result": core.apply(cmd)}
+            except Exception as exc:  # CommandError names a field; anything else is "command"
+                field = getattr(exc, "field", "command")
+                message = getattr(exc, "message", str(exc))
+                reply = {"kind": "reply", "id": cmd_id, "ok": False, "field": field,
+                         "message": message}  # fmt: skip
+            with contextlib.suppress(queue.Full):  # a lost reply times out on the web side
+                out.put_nowait(reply)
+        if now - last_batch >= batch_period:
+            batch = {
+                "kind": "batch",
+                "wall": time.time(),  # when the newest sample left the loop (latency checks)
+                "samples": samples[:],
+                "lateness": lateness[:],  # s, each tick's start after its deadline
+                "missed": stats.missed,
+                "ticks": stats.ticks,
+                "status": core.status(),
+                "events": core.drain_events(),
+                "dropped": dropped,
+            }
+            try:
+                out.put_nowait(batch)
+                dropped = 0
+            except queue.Full:
+                dropped += 1
+            samples.clear()
+            lateness.clear()
+            last_batch = now
+            if os.getppid() != parent:  # the web process died: stop the beam
+                stop.set()
+
+    out.put({"kind": "ready", "status": core.status(), "period": core.period})
+    try:
+        while not stop.is_set():
+            stats = run_realtime(core, stop, on_tick)
+            if stats.tripped:  # the core is in its safe state; keep serving status and commands
+                out.put({"kind": "tripped", "message": stats.tripped})
+                stop.wait(1.0)
+    except Exception as exc:
+        out.put({"kind": "fatal", "message": f"the loop stopped: {exc}"})
+    finally:
+        core.safe_stop("server stopping")
+        out.put({"kind": "exit", "status": core.status(), "events": core.drain_events()})
+        core.close()
+
+
+class LoopRuntime:
+    """The web side's handle on the loop process.
+
+    ``on_batch`` is called from a reader thread with every batch, plus synthetic batches
+    with an "error" event when the process stops on its own.
+    """
+
+    def __init__(
+        self,
+        factory: Callable[[], Any],
+        on_batch: Callable[[dict], None],
+        batch_period: float = BATCH_PERIOD,
+    ) -> None:
+        ctx = mp.get_context("spawn")
+        self._commands: mp.Queue = ctx.Queue()
+        self._out: mp.Queue = ctx.Queue(_OUT_QUEUE_LEN)
+        self._stop = ctx.Event()
+        self._proc = ctx.Process(
+            target=_loop_main,
+            args=(factory, self._commands, self._out, self._stop, batch_period),
+            name="flyingball-loop",
+            daemon=True,
+        )
+        self._on_batch = on_batch
+        self._pending: dict[int, concurrent.futures.Future] = {}
+        self._ids = itertools.count(1)
+        self._reader: threading.Thread | None = None
+        self.status: dict[str, Any] = {}
+        self.period = 0.0
+        self.running = False
+        self.failure = ""
+
+    def start(self, timeout: float = 20.0) -> dict[str, Any]:
+        """Spawn the loop process and wait until its core is built; returns its status."""
+        self._proc.start()
+        try:
+            msg = self._out.get(timeout=timeout)
+        except queue.Empty:
+            self._proc.kill()
+            raise LoopUnavailable(f"the loop process did not start within {timeout} s") from None
+        if msg["kind"] != "ready":
+            self._proc.join(2.0)
+            raise LoopUnavailable(msg.get("message", "the loop process failed"))
+        self.status, self.period, self.running = msg["status"], msg["period"], True
+        self._reader = threading.Thread(target=self._read, name="loop-reader", daemon=True)
+        self._reader.start()
+        return self.status
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def submit(self, command: dict[str, Any]) -> concurrent.futures.Future:
+        """Send one command; the future resolves with the core's reply (thread-safe)."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        if not self.running:
+            fut.set_exception(LoopUnavailable(self.failure or "the control loop is not running"))
+            return fut
+        cmd_id = next(self._ids)
+        self._pending[cmd_id] = fut
+        self._commands.put((cmd_id, command))
+        return fut
+
+    def call(self, command: dict[str, Any], timeout: float = 2.0) -> Any:
+        """:meth:`submit` and wait (for scripts and threads, not the event loop)."""
+        try:
+            return self.submit(command).result(timeout)
+        except concurrent.futures.TimeoutError:
+            raise LoopUnavailable(f"the loop did not answer within {timeout} s") from None
+
+    def _read(self) -> None:
+        while True:
+            try:
+                msg = self._out.get(timeout=0.5)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    self._died("the control loop process ended unexpectedly")
+                    return
+                continue
+            except (EOFError, OSError):
+                self._died("the control loop process ended unexpectedly")
+                return
+            kind = msg["kind"]
+            if kind == "reply":
+                fut = self._pending.pop(msg["id"], None)
+                if fut is None:
+                    continue
+                if msg["ok"]:
+                    fut.set_result(msg["result"])
+                else:
+                    fut.set_exception(CommandRejected(msg["field"], msg["message"]))
+            elif kind == "batch":
+                self.status = msg["status"]
+                self._on_batch(msg)
+            elif kind == "tripped":
+                self._on_batch(self._error_batch(msg["message"], "safety"))
+            elif kind == "fatal":
+                self.failure = msg["message"]
+                self._on_batch(self._error_batch(msg["message"]))
+            elif kind == "exit":
+                self.status = msg["status"]
+                self._on_batch({"kind": "batch", "samples": [], "lateness": [], "dropped": 0,
+                                "status": msg["status"], "events": msg["events"]})  # fmt: skip
+                self._died(self.failure or "the control loop stopped")
+                return
+
+    def _error_batch(self, message: str, kind: str = "error") -> dict:
+        event = {"kind": kind, "t": self.status.get("t", 0.0), "message": message}
+        return {"kind": "batch", "samples": [], "lateness": [], "dropped": 0,
+                "status": self.status, "events": [event]}  # fmt: skip
+
+    def _died(self, message: str) -> None:
+        was_running, self.running = self.running, False
+        self.failure = self.failure or message
+        for fut in self._pending.values():
+            fut.set_exception(LoopUnavailable(self.failure))
+        self._pending.clear()
+        if was_running and not self._stop.is_set():
+            self._on_batch(self._error_batch(self.failure))
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the loop (the core puts the rig in its safe state) and the process."""
+        self._stop.set()
+        if self._proc.pid is not None:
+            self._proc.join(timeout)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(1.0)
+        if self._reader is not None:
+            self._reader.join(2.0)
+        self.running = False

@@ -1,0 +1,224 @@
+"""The viser 3D view: beam, ball, reference, trail and planned throw, live or replayed.
+
+The physics works in the vertical x-y plane (x along the level beam, y up); the scene
+shows it with viser's z up, so a physics point (x, y) is drawn at (x, 0, y) and the beam
+turns about the scene's y axis. The beam is its real stadium: flat faces of length
+``d1`` joined by half-round ends of radius ``r1``, ``w1`` wide. Only poses and small line
+sets are sent per update; the mesh is sent once. The scene is shared by every viewer and
+read-only: commands stay on the FastAPI side. A "Replay" panel in the viser GUI plays a
+recording back with a time slider.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from sim import Params
+
+CONTACT_COLOURS = {
+    "flat": (40, 120, 230),
+    "rounded": (240, 150, 20),
+    "flight": (220, 40, 40),
+    "lost": (130, 130, 130),
+}
+TRAIL_LENGTH = 60  # points (2 s at 30 Hz)
+
+
+def stadium_mesh(d1: float, r1: float, w1: float, n_arc: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) and triangles (F, 3) of the beam: a stadium prism ``w1`` thick."""
+    outline = []
+    for cx, start in ((0.5 * d1, -0.5 * math.pi), (-0.5 * d1, 0.5 * math.pi)):
+        for k in range(n_arc + 1):
+            a = start + math.pi * k / n_arc
+            outline.append((cx + r1 * math.cos(a), r1 * math.sin(a)))
+    n = len(outline)
+    front = [(x, -0.5 * w1, y) for x, y in outline]
+    back = [(x, 0.5 * w1, y) for x, y in outline]
+    vertices = np.array([*front, *back, (0.0, -0.5 * w1, 0.0), (0.0, 0.5 * w1, 0.0)])
+    cf, cb = 2 * n, 2 * n + 1
+    faces = []
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [(cf, j, i), (cb, n + i, n + j), (i, j, n + j), (i, n + j, n + i)]
+    return vertices.astype(np.float32), np.array(faces, dtype=np.uint32)
+
+
+def beam_wxyz(theta: float) -> tuple[float, float, float, float]:
+    """The scene rotation for beam angle ``theta`` (counter-clockwise in the x-y plane)."""
+    return (math.cos(0.5 * theta), 0.0, -math.sin(0.5 * theta), 0.0)
+
+
+def _segments(points: list[tuple[float, float]]) -> np.ndarray:
+    if len(points) < 2:
+        return np.zeros((1, 2, 3), dtype=np.float32)
+    p = np.array([(x, 0.0, y) for x, y in points], dtype=np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def read_recording(path: Path) -> dict[str, np.ndarray]:
+    """The numeric columns of a recording CSV (empty cells become NaN)."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    out: dict[str, np.ndarray] = {}
+    for key in ("t", "theta", "ball_x", "ball_y", "d_ref"):
+        out[key] = np.array([float(r[key]) if r.get(key) else math.nan for r in rows])
+    out["contact"] = np.array([r.get("contact", "flat") for r in rows])
+    return out
+
+
+class Scene:
+    """The 3D view of one lab; feed it with :meth:`update` (any thread)."""
+
+    def __init__(
+        self,
+        host: str = "0.0.0.0",
+        port: int = 8080,
+        params: Params | None = None,
+        recordings: Callable[[], dict[str, Path]] | None = None,
+    ) -> None:
+        self.params = p = params or Params.thesis()
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.port = self.server.get_port()
+        self._lock = threading.Lock()
+        self._recordings = recordings or dict
+        self._replay: dict[str, np.ndarray] | None = None
+        self._trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_LENGTH)
+        self.updates = 0
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        scene.add_grid("/grid", width=0.4, height=0.4, cell_size=0.02, position=(0, 0, -0.1))
+        self.beam = scene.add_frame("/beam", show_axes=False)
+        vertices, faces = stadium_mesh(p.d1, p.r1, p.w1)
+        scene.add_mesh_simple("/beam/body", vertices, faces, color=(170, 170, 180))
+        self.ref = scene.add_box(
+            "/beam/reference", color=(20, 180, 60), dimensions=(0.003, p.w1 * 1.2, 0.006),
+            position=(0.0, 0.0, p.r1 + 0.003),
+        )  # fmt: skip
+        self.ball = scene.add_icosphere(
+            "/ball", radius=p.r2, color=CONTACT_COLOURS["flat"], position=(0.0, 0.0, p.R)
+        )
+        self.trail = scene.add_line_segments(
+            "/trail", _segments([]), colors=(90, 90, 220), thickness=0.002
+        )
+        self.plan = scene.add_line_segments(
+            "/plan", _segments([]), colors=(230, 60, 200), thickness=0.0025, visible=False
+        )
+        self._add_replay_gui()
+
+    # -- live -----------------------------------------------------------------------------
+    def update(self, sample: dict[str, Any], trail: list[tuple[float, float]]) -> None:
+        """Show one loop sample; ``trail`` are the ball positions since the last update."""
+        self._trail.extend(trail)
+        if self._replay is None:
+            self._show(sample, list(self._trail))
+
+    def show_plan(self, points: list[list[float]] | None) -> None:
+        """Draw the planned throw parabola (world x, y points), or hide it with None."""
+        with self._lock:
+            if points:
+                self.plan.points = _segments([(float(x), float(y)) for x, y in points])
+                self.plan.visible = True
+            else:
+                self.plan.visible = False
+
+    def _show(self, s: dict[str, Any], trail: list[tuple[float, float]]) -> None:
+        with self._lock, self.server.atomic():
+            theta = float(s.get("theta", 0.0))
+            self.beam.wxyz = beam_wxyz(theta if math.isfinite(theta) else 0.0)
+            d_ref = float(s.get("d_ref", math.nan))
+            self.ref.visible = math.isfinite(d_ref)
+            if math.isfinite(d_ref):
+                self.ref.position = (d_ref, 0.0, self.params.r1 + 0.003)
+            x, y = float(s.get("ball_x", math.nan)), float(s.get("ball_y", math.nan))
+            self.ball.visible = math.isfinite(x) and math.isfinite(y)
+            if self.ball.visible:
+                self.ball.position = (x, 0.0, y)
+            colour = CONTACT_COLOURS.get(str(s.get("contact")), CONTACT_COLOURS["lost"])
+            if tuple(self.ball.color) != colour:
+                self.ball.color = colour
+            pts = [(a, b) for a, b in trail if math.isfinite(a) and math.isfinite(b)]
+            self.trail.points = _segments(pts)
+            self.updates += 1
+
+    # -- replay ---------------------------------------------------------------------------
+    def _add_replay_gui(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Replay", expand_by_default=False):
+            self._pick = gui.add_dropdown("Recording", options=("(none)",))
+            refresh = gui.add_button("Refresh list")
+            self._slider = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.01, initial_value=0)
+            play = gui.add_button("Play")
+            live = gui.add_button("Back to live")
+
+        @refresh.on_click
+        def _(_: Any) -> None:
+            self._pick.options = ("(none)", *sorted(self._recordings(), reverse=True))
+
+        @self._pick.on_update
+        def _(_: Any) -> None:
+            self.load_replay(None if self._pick.value == "(none)" else self._pick.value)
+
+        @self._slider.on_update
+        def _(_: Any) -> None:
+            self.replay_at(self._slider.value)
+
+        @play.on_click
+        def _(_: Any) -> None:
+            threading.Thread(target=self._play, daemon=True).start()
+
+        @live.on_click
+        def _(_: Any) -> None:
+            self.load_replay(None)
+
+    def load_replay(self, rec_id: str | None) -> float:
+        """Switch the view to a recording (None: back to live); returns its duration, s."""
+        if rec_id is None:
+            self._replay = None
+            return 0.0
+        data = read_recording(self._recordings()[rec_id])
+        if len(data["t"]) == 0:
+            return 0.0
+        t0 = data["t"][0]
+        data["t"] = data["t"] - t0
+        self._replay = data
+        duration = float(data["t"][-1])
+        self._slider.max = max(duration, 0.01)
+        self._slider.value = 0.0
+        self.replay_at(0.0)
+        return duration
+
+    def replay_at(self, t: float) -> None:
+        """Show the replayed recording at time ``t`` from its start, with a 1 s trail."""
+        data = self._replay
+        if data is None:
+            return
+        i = int(np.clip(np.searchsorted(data["t"], t), 0, len(data["t"]) - 1))
+        j = int(np.searchsorted(data["t"], data["t"][i] - 1.0))
+        sample = {k: data[k][i] for k in ("theta", "ball_x", "ball_y", "d_ref", "contact")}
+        trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
+        self._show(sample, trail)
+
+    def _play(self) -> None:
+        data = self._replay
+        if data is None:
+            return
+        start = time.monotonic() - float(self._slider.value)
+        while self._replay is data:
+            t = time.monotonic() - start
+            if t > data["t"][-1]:
+                break
+            self._slider.value = round(t, 2)  # on_update shows the frame
+            time.sleep(1.0 / 30.0)
+
+    def close(self) -> None:
+        self.server.stop()

@@ -1,0 +1,101 @@
+"""Shared fixtures: a real lab server (uvicorn on an ephemeral port) running the sim."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from server.api.app import ServerConfig, create_app
+from server.api.serve import uvicorn_config
+
+TEACHER_PASSWORD = "correct horse battery"
+TEST_PRESET = """
+name = "test-balance"
+title = "Test: balance without a program"
+pipeline = "thesis"
+modes = ["hold", "balance", "throw"]
+initial_mode = "balance"
+handout = "test-handout.md"
+
+[reference]
+min = -0.06
+max = 0.06
+
+[gains.kp]
+value = 0.0031
+min = 0.0
+max = 0.01
+
+[gains.ki]
+value = 0.0021
+locked = true
+"""
+
+
+@dataclass
+class LabServer:
+    url: str
+    data_dir: Path
+    viser_port: int
+    app: object
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=10.0)
+
+    def state(self) -> dict:
+        return httpx.get(f"{self.url}/api/state", timeout=10.0).json()
+
+    def wait_for(self, predicate, timeout: float = 15.0) -> dict:
+        """Poll /api/state until ``predicate(state)`` holds; the last state either way."""
+        end = time.monotonic() + timeout
+        state = self.state()
+        while not predicate(state) and time.monotonic() < end:
+            time.sleep(0.1)
+            state = self.state()
+        return state
+
+
+def _presets(folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "test-balance.toml").write_text(TEST_PRESET)
+    (folder / "broken.toml").write_text("name = 'broken'\npipeline = 'nonsense'\n")
+    (folder / "test-handout.md").write_text("# Balance\n\nMove the **reference** and watch.\n")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
+    """A running ``flyingball serve`` equivalent on 127.0.0.1 with its own data dir."""
+    root = tmp_path_factory.mktemp("lab")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
+    config = ServerConfig(
+        data_dir=root / "data",
+        presets_dir=_presets(root / "presets"),
+        preset="test-balance",
+        viser_host="127.0.0.1",
+        viser_port=0,
+        lease_timeout=30.0,
+    )
+    app = create_app(config)
+    mp.undo()
+    server = uvicorn.Server(uvicorn_config(app, "127.0.0.1", 0))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    end = time.monotonic() + 30
+    while not server.started and thread.is_alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    if not server.started:
+        raise RuntimeError("the lab server did not start")
+    port = server.servers[0].sockets[0].getsockname()[1]
+    lab = app.state.lab
+    yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, lab.scene.port, app)
+    server.should_exit = True
+    thread.join(15)
