@@ -1,15 +1,62 @@
-"""The modes beyond flat balancing, by name, for the supervisor."""
+"""The modes beyond flat balancing, by name, for the supervisor.
+
+The throw is planned on the model when it is requested and runs with the
+delay-compensating :class:`~server.control.trajectory.ModelPredictor` as its estimator
+(it needs the ball's velocity through lift-off, flight and impact, which the raw camera
+measurement in the supervisor's :class:`Estimate` does not give).
+"""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
-from server.control.behaviour import Behaviour
+from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.modes import Mode
+from server.control.throw import ThrowBehaviour, ThrowPlanner
+from server.control.trajectory import ModelPredictor
 from sim.params import Params
+from sim.sensors import Frame
+from sim.state import State
+
+
+class PredictedThrow:
+    """A :class:`ThrowBehaviour` fed by a model predictor started from the measured ball."""
+
+    def __init__(self, params: Params, release: float, target: float) -> None:
+        self.plan = ThrowPlanner(params).plan(release, target)
+        self.throw = ThrowBehaviour(self.plan, params)
+        self.predictor = ModelPredictor(params)
+        self.tau = 0.0
+        self.limit = params.torque_limit
+
+    def start(self, est: Estimate) -> None:
+        d = est.d_measured if math.isfinite(est.d_measured) else 0.0
+        x0 = State("flat", est.theta, est.theta_dot, d=d, d_dot=0.0)
+        self.predictor.start(x0, est.t)
+        self.throw.start(self._predict(est))
+
+    def _predict(self, est: Estimate) -> Estimate:
+        frame = None
+        if est.frame_seq >= 0:
+            frame = Frame(est.frame_seq, est.t_capture, est.t, est.ball_found, est.x, est.y)
+        return self.predictor.update(est.t, est.theta, est.theta_dot, frame, self.tau)
+
+    def update(self, est: Estimate, dt: float) -> Action:
+        action = self.throw.update(self._predict(est), dt)
+        tau = (action.torque or 0.0) + action.torque_ff
+        self.tau = min(max(tau, -self.limit), self.limit)
+        self.predictor.applied(self.tau)
+        return action
 
 
 def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..., Behaviour]]:
-    """Factories for throw, revolve and rounded-end balancing (keyword arguments of a
-    mode request, such as ``release`` and ``target``, pass through)."""
-    return {}
+    """Factories for the manoeuvres (keyword arguments of a mode request pass through).
+
+    Rounded-end balancing and the revolve are not built yet (see issue 3's notes).
+    """
+
+    def throw(release: float = -0.05, target: float = 0.05, **_: float) -> Behaviour:
+        return PredictedThrow(params, release, target)
+
+    return {Mode.THROW: throw}
