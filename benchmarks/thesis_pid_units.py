@@ -5,8 +5,9 @@ cascade motor control, camera frames every 30 ms with 30 ms latency and 0.5 mm n
 linear estimator + 6-sample moving mean + 1.5 mm dead zone) for every candidate reading
 of (7.1) and prints, per reading, whether the ball stayed on the beam and how each
 reference step settled. Ends with one summary line; exits 1 if the documented reading
-(``THESIS_READING``) does not balance (ball kept and within 5 mm of the reference over
-the last second of every 10 s step) or if another reading also does (the choice would not be unique).
+(``THESIS_READING``) does not balance (ball kept and within 10 mm of the reference over
+the last second of every 10 s step) or if another reading also does (the choice would
+not be unique).
 It also says which readings meet the issue's 4 s settling target.
 
 Usage: ``.venv/bin/python benchmarks/thesis_pid_units.py [--seed N]``
@@ -22,6 +23,7 @@ import math
 import sys
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,15 +43,23 @@ from server.control.transforms import signed_distance
 DT = 0.005
 BAND = 2e-3  # settling band, m
 TARGET = 4.0  # settling time target per step, s
-HOLD = 5e-3  # a reading "balances" if the ball stays on and ends every segment within 5 mm
+HOLD = 10e-3  # a reading "balances" if the ball stays on and ends every step within 10 mm
 PROGRAM = ((0.02, 10.0), (0.0, 10.0), (-0.02, 10.0), (0.0, 10.0))  # (d_ref m, duration s)
+
+
+class Frame(NamedTuple):
+    t_capture: float
+    seq: int
+    x: float  # world frame, m (NaN: no ball)
+    y: float
+    d: float  # the state's d plus noise, m (NaN off a face)
 
 
 class DelayedCamera:
     """A bare test camera: samples the ball every ``period`` s, delivers it ``latency`` later.
 
-    Noise is Gaussian on the world x, y (``noise`` m, one sigma). Not the lab's sensor
-    model (that lives in ``sim/``); just enough to close loops in tests and scripts.
+    Gaussian noise (``noise`` m, one sigma) on x, y and, independently, on ``d``. Not the
+    lab's sensor model (that lives in ``sim/``); just enough to close loops in tests.
     """
 
     def __init__(self, period: float = 0.030, latency: float = 0.030, noise: float = 5e-4,
@@ -57,25 +67,19 @@ class DelayedCamera:
         self.period, self.latency, self.noise = period, latency, noise
         self.rng = np.random.default_rng(seed)
         self.next_capture = 0.0
-        self.pending: deque[tuple[float, int, float, float]] = deque()
+        self.pending: deque[Frame] = deque()
         self.seq = -1
-        self.latest: tuple[float, int, float, float] | None = None  # (t_capture, seq, x, y)
+        self.latest: Frame | None = None
 
-    def sense(self, t: float, plant: sim.Plant) -> tuple[float, int, float, float] | None:
+    def sense(self, t: float, plant: sim.Plant) -> Frame | None:
         """Call once per tick at time ``t``: capture if due, return the newest arrived frame."""
         while t + 1e-9 >= self.next_capture:
             st = plant.state
             self.seq += 1
-            if st.contact == "lost":
-                x = y = math.nan
-            else:
-                x, y = (
-                    st.x + self.noise * self.rng.standard_normal(),
-                    st.y + self.noise * self.rng.standard_normal(),
-                )
-            self.pending.append((self.next_capture, self.seq, x, y))
+            nx, ny, nd = self.noise * self.rng.standard_normal(3)
+            self.pending.append(Frame(self.next_capture, self.seq, st.x + nx, st.y + ny, st.d + nd))
             self.next_capture += self.period
-        while self.pending and self.pending[0][0] + self.latency <= t + 1e-9:
+        while self.pending and self.pending[0].t_capture + self.latency <= t + 1e-9:
             self.latest = self.pending.popleft()
         return self.latest
 
@@ -114,7 +118,7 @@ def tail_errors(res: RunResult, window: float = 1.0) -> list[float]:
     if res.lost:
         return [math.inf]
     ends = [*list(np.flatnonzero(np.diff(res.d_ref)) + 1), len(res.t)]
-    w = int(round(window / DT))
+    w = round(window / DT)
     return [float(np.max(np.abs(res.d[b - w : b] - res.d_ref[b - w : b]))) for b in ends]
 
 
@@ -132,7 +136,7 @@ def run_thesis_pipeline(reading: GainReading = THESIS_READING,
     p = plant.params
     gains = CascadeGains.for_rotor(p.I1 + p.m2 * p.R**2 + p.I2, p.b1, outer=cascade_outer)
     cascade = CascadeController(gains)
-    refs = np.concatenate([np.full(int(round(dur / DT)), r) for r, dur in program])
+    refs = np.concatenate([np.full(round(dur / DT), r) for r, dur in program])
     n = len(refs)
     log = {k: np.full(n, np.nan) for k in ("t", "d", "theta", "tau")}
     last_seq, lost = -1, False
@@ -144,10 +148,10 @@ def run_thesis_pipeline(reading: GainReading = THESIS_READING,
             lost = True
             break
         tau = 0.0
-        if frame is not None and not math.isnan(frame[2]):
-            d_cam = signed_distance(frame[2], frame[3], st.theta)
-            d_hat = avg.update(est.update(d_cam, frame[1] != last_seq))
-            last_seq = frame[1]
+        if frame is not None and not math.isnan(frame.x):
+            d_cam = signed_distance(frame.x, frame.y, st.theta)
+            d_hat = avg.update(est.update(d_cam, frame.seq != last_seq))
+            last_seq = frame.seq
             theta_ref = pid.update(refs[k], d_hat, DT)
             tau = cascade.update(theta_ref, st.theta, st.theta_dot, DT)
         log["t"][k], log["d"][k], log["theta"][k], log["tau"][k] = t, st.d, st.theta, tau

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import ClassVar
 
 from server.control.pid import PID, check_dt
 
@@ -124,8 +125,8 @@ class GainReading:
     angle_unit: str  # "rad" or "deg"
     sign: int  # +1 or -1
 
-    _LENGTH = {"m": 1.0, "mm": 1e-3}
-    _ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
+    _LENGTH: ClassVar[dict[str, float]] = {"m": 1.0, "mm": 1e-3}
+    _ANGLE: ClassVar[dict[str, float]] = {"rad": 1.0, "deg": math.pi / 180.0}
 
     def __post_init__(self) -> None:
         if self.error_unit not in self._LENGTH:
