@@ -140,3 +140,12 @@ def test_deterministic_for_a_seed():
     a, b, c = trace(1), trace(1), trace(2)
     assert np.array_equal(a, b, equal_nan=True)
     assert not np.array_equal(a, c, equal_nan=True)
+
+
+def test_unplannable_throw_is_refused_and_the_mode_stays():
+    lab = core(modes=["balance", "throw"], reference={"d": -0.05, "ball": -0.05})
+    run_virtual(lab, 0.05)
+    with pytest.raises(CommandError) as err:
+        lab.apply({"type": "mode", "mode": "throw", "release": -0.05, "target": -0.06})
+    assert "target" in str(err.value)
+    assert lab.supervisor.mode.value == "balance"

@@ -59,8 +59,8 @@ class ModeMachine:
     def allowed(self) -> list[str]:
         return sorted(m.value for m in TRANSITIONS[self.mode] if m in self.enabled)
 
-    def request(self, requested: str | Mode, t: float, reason: str) -> Transition:
-        """Move to ``requested`` or raise :class:`ModeError`."""
+    def check(self, requested: str | Mode) -> Mode:
+        """The mode ``requested`` names if it may be entered now, else :class:`ModeError`."""
         value = requested.value if isinstance(requested, Mode) else requested
         try:
             target = Mode(value)
@@ -68,6 +68,11 @@ class ModeMachine:
             raise ModeError(self.mode, str(value), self.allowed()) from None
         if target not in TRANSITIONS[self.mode] or target not in self.enabled:
             raise ModeError(self.mode, target.value, self.allowed())
+        return target
+
+    def request(self, requested: str | Mode, t: float, reason: str) -> Transition:
+        """Move to ``requested`` or raise :class:`ModeError`."""
+        target = self.check(requested)
         tr = Transition(t, self.mode, target, reason)
         self.mode = target
         self.log.append(tr)

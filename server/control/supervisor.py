@@ -121,9 +121,12 @@ class Supervisor:
 
     def request_mode(self, mode: str, t: float, reason: str, **kwargs: Any) -> Transition:
         """Enter ``mode`` (raises :class:`~server.control.modes.ModeError` if illegal)."""
-        tr = self.machine.request(mode, t, reason)
+        target = self.machine.check(mode)
+        # build first: a manoeuvre that cannot be planned leaves the mode unchanged
+        behaviour = Hold() if target == Mode.STOP else self.factories[target](**kwargs)
+        tr = self.machine.request(target, t, reason)
         self._mode_since = t
-        self.behaviour = Hold() if tr.after == Mode.STOP else self.factories[tr.after](**kwargs)
+        self.behaviour = behaviour
         self._pending_start = True
         self.cascade.reset()
         self.events.append(
