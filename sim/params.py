@@ -158,5 +158,6 @@ def _check_keys(data: dict[str, Any]) -> None:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(
-            f"Params: unknown key(s) {', '.join(unknown)}; valid keys are {', '.join(sorted(known))}"
+            f"Params: unknown key(s) {', '.join(unknown)}; "
+            f"valid keys are {', '.join(sorted(known))}"
         )

@@ -66,7 +66,7 @@ def simulate(
     """
     if not (duration >= 0 and math.isfinite(duration)):
         raise ValueError(f"duration: must be a non-negative number of seconds, got {duration!r}")
-    n = int(round(duration / dt))
+    n = round(duration / dt)
     plant = Plant(params, model=model, x0=x0, max_step=dt)
     if callable(torque):
         law = torque
@@ -78,10 +78,12 @@ def simulate(
     else:
         values = np.asarray(torque, dtype=float)
         if len(values) not in (n, n + 1):
-            raise ValueError(f"torque: expected {n} or {n + 1} values on the grid, got {len(values)}")
+            raise ValueError(
+                f"torque: expected {n} or {n + 1} values on the grid, got {len(values)}"
+            )
 
         def law(t: float, st: State) -> float:
-            return float(values[min(int(round(t / dt)), len(values) - 1)])
+            return float(values[min(round(t / dt), len(values) - 1)])
 
     out = {name: np.full(n + 1, np.nan) for name in FIELDS}
     contact: list[str] = []

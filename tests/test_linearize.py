@@ -72,7 +72,7 @@ def test_refit_of_the_tuned_frictions_from_the_printed_damping_entries() -> None
 
 
 def test_exact_model_differs_where_the_thesis_energies_are_wrong() -> None:
-    A_t, B_t = linearize("balancing", model="thesis")
+    A_t = linearize("balancing", model="thesis")[0]
     A_e, B_e = linearize("balancing", model="exact")
     # ball on the centreline: only the gravity stiffness m2 g R and the mass matrix differ
     assert A_e[1, 0] == pytest.approx(1.78, abs=0.01)  # thesis 11.9: the 4 I2 spin term

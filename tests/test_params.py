@@ -50,7 +50,7 @@ def test_invalid_values_raise_value_error_naming_the_field(changes: dict, field:
 
 
 def test_unknown_key_is_named() -> None:
-    with pytest.raises(ValueError, match="unknown key.*mass_ball"):
+    with pytest.raises(ValueError, match=r"unknown key.*mass_ball"):
         Params.from_dict({"mass_ball": 0.03})
 
 
@@ -69,7 +69,7 @@ def test_toml_round_trip(tmp_path) -> None:
     [
         ("m2 = = 3\n", "not valid TOML"),
         ("m2 = -1.0\n", r"Params\.m2"),
-        ("r3 = 1.0\n", "unknown key.*r3"),
+        ("r3 = 1.0\n", r"unknown key.*r3"),
         ('m1 = "heavy"\n', r"Params\.m1"),
     ],
 )
