@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from server import tomlio
 from server.control.gains import PIPELINE_GAINS, Gain
 
 MODES = ("hold", "balance", "balance_round", "throw", "revolve", "stop")
@@ -240,7 +241,8 @@ class Preset:
         return out
 
     def to_toml(self) -> str:
-        return dumps_toml(self.to_dict())
+        """The preset as a TOML document (:meth:`load` reads it back)."""
+        return tomlio.dumps(self.to_dict())
 
 
 def load_presets(folder: str | Path) -> tuple[dict[str, Preset], list[str]]:
@@ -333,34 +335,3 @@ def _program(raw: Any, modes: tuple[str, ...], d_min: float, d_max: float):
         events.append(ProgramEvent(t, mode=mode, **vals))
     events.sort(key=lambda e: e.t)
     return tuple(events)
-
-
-def dumps_toml(data: dict[str, Any]) -> str:
-    """A small TOML writer for the preset layout (tables, arrays of tables, scalars)."""
-    lines: list[str] = []
-
-    def scalar(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int | float):
-            return repr(float(v)) if isinstance(v, float) else str(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(scalar(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {scalar(x)}" for k, x in v.items()) + " }"
-        raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        simple = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        nested = {k: v for k, v in d.items() if isinstance(v, dict)}
-        if prefix and (simple or not nested):
-            lines.append(f"\n[{prefix}]")
-        for k, v in simple.items():
-            lines.append(f"{k} = {scalar(v)}")
-        for k, v in nested.items():
-            table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", data)
-    return "\n".join(lines).lstrip("\n") + "\n"

@@ -14,10 +14,10 @@ from server.rig.calibration import (
     marker_world_points,
     run_terminal_calibration,
     save_calibration,
-    toml_dumps,
 )
 from server.rig.camera import RenderedCameraSource
 from server.rig.detect import BallDetector, DetectorConfig
+from server.tomlio import dumps
 from sim.camera import CameraModel
 from sim.params import Params
 
@@ -117,39 +117,26 @@ def test_save_and_load_keeps_other_tables(tmp_path):
     assert load_calibration(empty) is None  # not calibrated yet
 
 
-def test_toml_writer_round_trips_mixed_content():
-    data = {
-        "a": 1,
-        "b": -2.5e-7,
-        "s": 'quote " and \\ and ü',
-        "t": True,
-        "lst": [[1.0, 2.0], [3.0, 4.0]],
-        "x.y": {"k": "v"},
-        "runs": [{"n": 1}, {"n": 2}],
-        "inf": math.inf,
-    }
-    assert tomllib.loads(toml_dumps(data)) == data
-
-
 @pytest.mark.parametrize(
     ("edit", "field"),
     [
         (lambda t: t.update(H=[[1.0, 0.0], [0.0, 1.0]]), "camera.H"),
-        (lambda t: t["H"][0].__setitem__(0, math.nan), "camera.H"),
+        (lambda t: t["H"][0].__setitem__(0, "nan"), "camera.H"),
         (lambda t: t.update(H=[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]]), "camera.H"),
         (lambda t: t.pop("date"), "camera.date: missing"),
         (lambda t: t.update(date="yesterday"), "camera.date"),
-        (lambda t: t.update(rms_mm=math.nan), "camera.rms_mm"),
+        (lambda t: t.update(rms_mm="nan"), "camera.rms_mm"),
         (lambda t: t.update(max_mm="big"), "camera.max_mm"),
         (lambda t: t.update(points=[[0.0, 0.0, 1.0]]), "camera.points"),
-        (lambda t: t["points"][2].__setitem__(3, math.inf), "camera.points"),
+        (lambda t: t["points"][2].__setitem__(3, "inf"), "camera.points"),
     ],
 )
 def test_corrupt_calibration_names_the_field(tmp_path, edit, field):
     table = _calibration().to_table()
     edit(table)
     path = tmp_path / "rig.toml"
-    path.write_text(toml_dumps({"camera": table}))
+    # The writer refuses nan and inf; a hand-edited file may still hold them.
+    path.write_text(dumps({"camera": table}).replace('"nan"', "nan").replace('"inf"', "inf"))
     with pytest.raises(ValueError, match=field):
         load_calibration(path)
 

@@ -16,7 +16,8 @@ from server.rig.identify import (
     simulate_velocity,
 )
 from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
-from server.rig.motor import MotorConfig, SyncMoteusMotor, read_toml_table
+from server.rig.motor import MotorConfig, SyncMoteusMotor
+from server.tomlio import read_table
 from sim import Params
 
 DT = 0.005
@@ -51,10 +52,10 @@ def test_recovers_the_parameters_through_moteus_and_the_emulator(tmp_path):
     config = tmp_path / "rig.toml"
     config.write_text("[motor]\ncontroller_id = 1\n")
     result.save(config, source="emulated")
-    stored = read_toml_table(config, "identification")
+    stored = read_table(config, "identification")
     assert stored["I1"] == result.I1 and stored["b1"] == result.b1
     assert stored["source"] == "emulated"
-    assert read_toml_table(config, "motor") == {"controller_id": 1}
+    assert read_table(config, "motor") == {"controller_id": 1}
 
 
 def test_fit_tolerates_velocity_noise():

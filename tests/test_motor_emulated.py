@@ -22,8 +22,8 @@ from server.rig.motor import (
     calibrate_zero,
     fault_name,
     mode_name,
-    read_toml_table,
 )
+from server.tomlio import read_table
 
 R = moteus.Register
 DT = 0.005
@@ -208,7 +208,7 @@ def test_zero_and_direction_calibration_through_the_emulator(tmp_path):
     MotorConfig().replace(zero_offset=zero, direction=direction).save(path)
     loaded = MotorConfig.load(path)
     assert loaded.zero_offset == zero and loaded.direction == -1
-    assert read_toml_table(path, "camera") == {"exposure_us": 5000}  # other tables kept
+    assert read_table(path, "camera") == {"exposure_us": 5000}  # other tables kept
     with pytest.raises(ValueError, match=r"turned by at least 0\.2 rad"):
         calibrate_zero(level, level)
 

@@ -10,11 +10,8 @@ config TOML as a ``[camera]`` table.
 
 from __future__ import annotations
 
-import json
 import math
-import re
 import statistics
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -24,6 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from server import tomlio
 from server.rig.camera import CameraSource
 from server.rig.detect import BallDetector
 from sim.camera import CameraModel
@@ -144,83 +142,13 @@ def calibrate(
 # -- the rig config file -----------------------------------------------------------------
 def load_calibration(path: str | Path) -> Calibration | None:
     """The ``[camera]`` calibration of a rig config, or None when it has none."""
-    data = _read_toml(path)
-    if "camera" not in data:
-        return None
-    return Calibration.from_table(data["camera"])
+    table = tomlio.read_table(path, "camera")
+    return Calibration.from_table(table) if table else None
 
 
 def save_calibration(path: str | Path, calibration: Calibration) -> None:
-    """Write the ``[camera]`` table into the rig config, keeping its other tables.
-
-    The file is rewritten from its parsed content (comments are not kept).
-    """
-    path = Path(path)
-    data = _read_toml(path) if path.exists() else {}
-    data["camera"] = calibration.to_table()
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(toml_dumps(data))
-    tmp.replace(path)
-
-
-def toml_dumps(data: dict[str, Any]) -> str:
-    """Serialise nested dicts of numbers, strings, booleans, dates and lists as TOML."""
-    lines: list[str] = []
-    _dump_table(data, [], lines)
-    return "\n".join(lines).lstrip("\n") + "\n"
-
-
-def _dump_table(table: dict[str, Any], prefix: list[str], lines: list[str]) -> None:
-    scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_tables(v)}
-    if prefix and (scalars or not table):
-        lines += ["", f"[{'.'.join(map(_key, prefix))}]"]
-    lines += [f"{_key(k)} = {_value(v)}" for k, v in scalars.items()]
-    for k, v in table.items():
-        if isinstance(v, dict):
-            _dump_table(v, [*prefix, k], lines)
-        elif _is_tables(v):
-            for item in v:
-                lines += ["", f"[[{'.'.join(map(_key, [*prefix, k]))}]]"]
-                inner: list[str] = []
-                _dump_table(item, [], inner)
-                lines += inner
-    if not prefix and not table:
-        lines.append("")
-
-
-def _is_tables(value: Any) -> bool:
-    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
-
-
-def _key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
-
-
-def _value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
-    if isinstance(value, datetime):
-        return value.isoformat()
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_value(v) for v in value) + "]"
-    raise ValueError(f"toml: cannot write a value of type {type(value).__name__}")
-
-
-def _read_toml(path: str | Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(Path(path).read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    """Write the ``[camera]`` table into the rig config, keeping its other tables."""
+    tomlio.update_table(path, "camera", calibration.to_table())
 
 
 # -- the terminal procedure ----------------------------------------------------------------

@@ -25,8 +25,9 @@ from typing import Protocol
 import numpy as np
 from scipy.optimize import least_squares
 
+from server import tomlio
 from server.rig.base import MotorCommand
-from server.rig.motor import SyncMoteusMotor, update_toml_table
+from server.rig.motor import SyncMoteusMotor
 from sim import Plant
 
 #: Section 4.1's limit on the identification torques, N m.
@@ -130,7 +131,7 @@ class IdentificationResult:
             "source": source,
             "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         }
-        update_toml_table(path, "identification", values, "motor model (4.2), flyingball identify")
+        tomlio.update_table(path, "identification", values)
 
 
 def fit_motor_model(

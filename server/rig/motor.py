@@ -19,8 +19,6 @@ import asyncio
 import contextlib
 import dataclasses
 import math
-import re
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -29,6 +27,7 @@ from typing import Any
 import moteus
 from moteus import multiplex as mp
 
+from server import tomlio
 from server.rig.base import MotorCommand, RigFault
 
 TWO_PI = 2.0 * math.pi
@@ -172,11 +171,11 @@ class MotorConfig:
     @classmethod
     def load(cls, path: str | Path) -> MotorConfig:
         """Read the ``[motor]`` table of a rig config TOML (defaults if it has none)."""
-        return cls.from_dict(read_toml_table(path, "motor"))
+        return cls.from_dict(tomlio.read_table(path, "motor"))
 
     def save(self, path: str | Path) -> None:
         """Write the ``[motor]`` table into the rig config, keeping its other tables."""
-        update_toml_table(path, "motor", self.to_dict(), "moteus motor (server/rig/motor.py)")
+        tomlio.update_table(path, "motor", self.to_dict())
 
 
 #: field -> (low, high, unit); fields in _POSITIVE must also be > 0.
@@ -203,67 +202,6 @@ def _check_keys(data: Mapping[str, Any]) -> None:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"MotorConfig: unknown field(s) {unknown}; known: {sorted(known)}")
-
-
-# -- rig config TOML: one table per subsystem -----------------------------------------------
-
-
-def read_toml_table(path: str | Path, table: str) -> dict[str, Any]:
-    """The ``[table]`` of a TOML file as a dict (empty when the file or table is missing)."""
-    path = Path(path)
-    if not path.exists():
-        return {}
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    value = data.get(table, {})
-    if not isinstance(value, dict):
-        raise ValueError(f"{path}: [{table}] must be a table")
-    return value
-
-
-def update_toml_table(
-    path: str | Path, table: str, values: Mapping[str, Any], comment: str = ""
-) -> None:
-    """Replace (or append) ``[table]`` in a TOML file, leaving every other line as it was.
-
-    Values are scalars (int, float, bool, str). The rig config is shared by the motor,
-    the camera and the calibrations, so a subsystem rewrites only its own table.
-    """
-    path = Path(path)
-    lines = path.read_text().splitlines() if path.exists() else []
-    kept: list[str] = []
-    inside = False
-    header = re.compile(r"^\s*\[+\s*([^\]]+?)\s*\]+")
-    for line in lines:
-        m = header.match(line)
-        if m:
-            name = m.group(1)
-            inside = name == table or name.startswith(table + ".")
-        if not inside:
-            kept.append(line)
-    while kept and not kept[-1].strip():
-        kept.pop()
-    block = ([""] if kept else []) + ([f"# {comment}"] if comment else []) + [f"[{table}]"]
-    block += [f"{key} = {_toml_value(value)}" for key, value in values.items()]
-    path.write_text("\n".join(kept + block) + "\n")
-    tomllib.loads(path.read_text())  # what we wrote must read back
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
-        return repr(value)
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
-        return f'"{escaped}"'
-    raise ValueError(f"TOML value: expected a number, bool or string, got {value!r}")
 
 
 # -- zero and direction calibration ----------------------------------------------------------
