@@ -1,0 +1,240 @@
+"""The emulated rig: the unchanged HardwareRig against the emulated moteus controller and a
+rendered camera, in lockstep with the loop's virtual clock."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from server.lab import LabCore
+from server.loop import run_realtime
+from server.presets import Preset
+from server.rig.base import MotorCommand, RigFault
+from server.rig.camera import RenderedCameraSource
+from server.rig.detect import BallDetector
+from server.rig.emulated import build_emulated_rig
+from server.rig.hardware import HardwareRig
+from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+from server.rig.motor import MotorConfig, SyncMoteusMotor
+from sim.camera import CameraModel
+from sim.params import Params
+from sim.plant import Plant
+
+P = 0.005  # loop period, s
+AT_REST = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
+BALANCE = Preset.from_dict({"name": "x", "modes": ["hold", "balance"]})
+
+
+@pytest.fixture(scope="module")
+def closer():
+    """Close callables run at the end of the module, in parallel: closing a moteus
+    python-can transport waits up to 1 s for its ``can.Notifier`` thread."""
+    todo: list = []
+    yield todo
+    threads = [threading.Thread(target=close) for close in todo]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(10.0)
+
+
+@pytest.fixture
+def rigs(closer):
+    """Builds emulated rigs (closed by ``closer``)."""
+
+    def build(**kw):
+        rig = build_emulated_rig(**kw)
+        closer.append(rig.close)
+        return rig
+
+    return build
+
+
+def tick(rig, k, cmd=None):
+    r = rig.read(k * P)
+    rig.command(cmd or MotorCommand(torque=0.0))
+    rig.advance((k + 1) * P)
+    return r
+
+
+class StepClock:
+    """A fake ``perf_counter`` for ``run_realtime``: every call moves it on by 0.1 ms."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        self.t += 1e-4
+        return self.t
+
+
+def run_lab_until_stopped(core: LabCore, inject, at_tick: int = 10, limit: int = 100):
+    """``run_realtime`` on a fake clock; ``inject()`` after tick ``at_tick``."""
+    stop = threading.Event()
+    ticks = []
+
+    def on_tick(sample, stats):
+        ticks.append(sample["t"])
+        if len(ticks) == at_tick:
+            inject()
+        if len(ticks) >= limit:
+            stop.set()
+
+    stats = run_realtime(core, stop, on_tick=on_tick, clock=StepClock())
+    return stats, ticks
+
+
+def test_a_torque_command_shows_in_the_encoder_at_the_next_tick(rigs):
+    rig = rigs(x0=AT_REST)
+    ref = Plant(Params.thesis(), x0=AT_REST)
+    tau = 0.05
+    for k in range(10):
+        r = tick(rig, k)
+        assert r.theta == 0.0 and r.theta_dot == 0.0  # ball centred, level beam: at rest
+        ref.step(0.0, P)
+    r = tick(rig, 10, MotorCommand(torque=tau))
+    assert r.theta_dot == 0.0  # the command of this tick has not acted yet
+    ref.step(float(np.float32(tau)), P)  # the frame carries the torque as float32
+    r = rig.read(11 * P)
+    assert r.theta_dot == pytest.approx(ref.thd, abs=1e-5)  # float32 on the wire
+    assert r.theta == pytest.approx(ref.th, abs=1e-6)
+    assert r.theta_dot > 0.05  # ~ tau * P / (I1 + ball): the beam really moved
+    assert r.torque == pytest.approx(tau, rel=1e-6)
+    assert r.motor_ok and r.fault == "" and r.temperature == pytest.approx(31.5, abs=0.1)
+
+
+def test_the_ball_is_measured_within_1_mm_through_render_detect_and_homography(rigs):
+    rig = rigs(x0={**AT_REST, "d": 0.03}, latency=0.02)
+    truth = {}  # tick index -> (x, y) of the plant
+    measured = {}  # frame seq -> camera measurement
+    for k in range(90):  # the unheld beam tips and the ball rolls along it
+        st = rig.truth()
+        truth[k] = (st.x, st.y)
+        r = tick(rig, k)
+        if r.camera is not None:
+            measured[r.camera.seq] = r.camera
+            assert r.camera.t_available <= k * P + 1e-12
+    assert len(measured) == 15  # exposed at 0, 30, ..., 420 ms, arrived by 445 ms
+    errors = []
+    xs = []
+    for m in measured.values():
+        assert m.found
+        assert m.t_available - m.t_capture == pytest.approx(0.02, abs=1e-9)
+        x, y = truth[round(m.t_capture / P)]
+        errors.append(math.hypot(m.x - x, m.y - y))
+        xs.append(m.x)
+    assert max(errors) < 1e-3
+    assert max(xs) - min(xs) > 0.005  # the ball moved across many pixels
+
+
+def test_a_ball_off_the_beam_is_not_found(rigs):
+    rig = rigs(x0={"contact": "lost", "theta": 0.0, "theta_dot": 0.0}, latency=0.0)
+    for k in range(20):
+        r = tick(rig, k)
+    assert r.camera.seq == 3  # frames at 0, 30, 60, 90 ms
+    assert not r.camera.found and math.isnan(r.camera.x) and math.isnan(r.camera.y)
+
+
+def test_a_motor_fault_is_reported_and_stops_the_lab(rigs):
+    rig = rigs(x0=AT_REST)
+    for k in range(3):
+        assert tick(rig, k).motor_ok
+    rig.emulator.inject_fault(33)
+    r = tick(rig, 3)
+    assert not r.motor_ok and r.fault == "fault 33: motor driver fault"
+    assert math.isfinite(r.theta)  # the encoder is still read (through stop commands)
+
+    rig = rigs(x0=AT_REST)
+    core = LabCore(BALANCE, rig=rig)
+    stats, ticks = run_lab_until_stopped(core, lambda: rig.emulator.inject_fault(33))
+    assert "fault 33: motor driver fault" in stats.tripped
+    # the fault shows at tick 11; three refused torque commands later the read raises
+    assert len(ticks) == 10 + 3
+    safety = [e for e in core.drain_events() if e["kind"] == "safety"]
+    assert [e["message"] for e in safety] == [stats.tripped]
+    assert core.safety == {"ok": False, "reason": stats.tripped}
+    assert rig.emulator.mode == 0 and rig.emulator.fault == 0  # safe_stop: stop mode
+
+
+def test_a_can_timeout_is_reported_and_stops_the_lab(rigs):
+    config = MotorConfig(reply_timeout=0.02)
+    rig = rigs(x0=AT_REST, motor_config=config)
+    assert tick(rig, 0).motor_ok
+    rig.emulator.silent = True
+    r = rig.read(P)
+    assert not r.motor_ok
+    assert r.fault == "CAN timeout: no reply from moteus id 1 within 20 ms"
+
+    rig = rigs(x0=AT_REST, motor_config=config)
+    core = LabCore(BALANCE, rig=rig)
+    stats, ticks = run_lab_until_stopped(core, lambda: setattr(rig.emulator, "silent", True))
+    assert "CAN timeout: no reply from moteus id 1" in stats.tripped
+    assert len(ticks) == 10 + 3
+    assert [e["message"] for e in core.drain_events() if e["kind"] == "safety"] == [stats.tripped]
+
+
+def test_a_camera_stall_levels_the_beam(rigs):
+    rig = rigs(x0=AT_REST)
+    core = LabCore(Preset.from_dict({"name": "x", "modes": ["hold", "balance"],
+                                     "initial_mode": "balance"}), rig=rig)  # fmt: skip
+    for k in range(60):  # 0.3 s of balancing: the last frame is exposed at 0.3 s
+        core.tick(k * P)
+    assert core.supervisor.mode.value == "balance"
+    rig.camera_stalled = True
+    for k in range(60, 160):
+        core.tick(k * P)
+    events = core.drain_events()
+    safety = [e for e in events if e["kind"] == "safety"]
+    assert [e["message"] for e in safety] == ["ball not found: beam level"]
+    assert safety[0]["t"] == pytest.approx(0.505)  # first tick more than 0.2 s after 0.3 s
+    assert core.supervisor.mode.value == "hold"
+    r = rig.read(160 * P)
+    assert r.camera.t_capture == pytest.approx(0.3) and r.t - r.camera.t_capture > 0.2
+    assert abs(r.theta) < 0.02  # hold: the beam is level
+
+
+def test_the_threaded_camera_maps_capture_times_onto_the_loop_clock(closer):
+    emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", lost_beam_plant())
+    motor = SyncMoteusMotor(MotorConfig(), emu.make_transport)
+    shots = [(time.monotonic() - 0.01, 0.0, (0.02, 0.015))] * 3
+    end_stream = threading.Event()
+
+    def scene():
+        if shots:
+            return shots.pop()
+        end_stream.wait(10.0)
+        return None  # the stream ends when the test says so
+
+    rig = HardwareRig(motor, RenderedCameraSource(scene), BallDetector(), CameraModel.default())
+    try:
+        r = rig.read(5.0)
+        for _ in range(2000):  # wait for the camera thread (each read is one motor cycle)
+            if r.camera is not None and r.camera.seq == 2:
+                break
+            r = rig.read(5.0)
+        assert r.camera.seq == 2 and r.camera.found
+        assert (r.camera.x, r.camera.y) == pytest.approx((0.02, 0.015), abs=2e-4)
+        assert r.camera.t_capture < r.camera.t_available <= 5.0
+        assert r.camera.t_available - r.camera.t_capture >= 0.01
+        end_stream.set()
+        rig._thread.join(5.0)
+        with pytest.raises(RigFault, match="camera: the stream ended"):
+            rig.read(5.0)
+    finally:
+        end_stream.set()
+        closer.append(lambda: (rig.close(), motor.close(), emu.close()))
+
+
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [({"frame_period": 0.0}, "frame_period"), ({"latency": -0.01}, "latency"),
+     ({"pixel_noise": 500.0}, "pixel_noise")],
+)  # fmt: skip
+def test_bad_settings_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        build_emulated_rig(**kw)
