@@ -21,9 +21,11 @@ from server.rig.emulated import build_emulated_rig
 from server.rig.hardware import HardwareRig
 from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
 from server.rig.motor import MotorConfig, SyncMoteusMotor
+from server.rig.simrig import SimRig
 from sim.camera import CameraModel
 from sim.params import Params
 from sim.plant import Plant
+from sim.sensors import SensorSettings
 
 P = 0.005  # loop period, s
 AT_REST = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
@@ -108,6 +110,35 @@ def test_a_torque_command_shows_in_the_encoder_at_the_next_tick(rigs):
     assert r.motor_ok and r.fault == "" and r.temperature == pytest.approx(31.5, abs=0.1)
 
 
+def test_under_feedback_it_follows_simrig_with_exact_sensors(rigs):
+    """Same frame times, latency and encoder timing: a loop closed on the camera gives the
+    same trajectory on both rigs (the emulated one renders and detects every frame)."""
+    x0 = {**AT_REST, "d": 0.02}
+    params = Params.thesis()
+    exact = SensorSettings(
+        torque_limit=params.torque_limit, noise=0.0, quantization=0.0, command_latency=0.0,
+        encoder_counts=1 << 24,
+    )  # fmt: skip
+
+    def run(rig):
+        rows, x = [], 0.0
+        for k in range(160):
+            r = rig.read(k * P)
+            if r.camera is not None and r.camera.found:
+                x = r.camera.x
+            tau = 0.4 * (3.0 * x - r.theta) - 0.02 * r.theta_dot  # tilt the ball to the middle
+            rig.command(MotorCommand(torque=tau))
+            rig.advance((k + 1) * P)
+            rows.append((rig.truth().d, rig.truth().theta))
+        return np.array(rows)
+
+    sim = run(SimRig(params, exact, x0=x0))
+    emu = run(rigs(x0=x0))
+    assert sim[-1, 0] < 0.011 and np.ptp(sim[:, 1]) > 0.05  # the ball and the beam moved
+    assert np.max(np.abs(emu[:, 0] - sim[:, 0])) < 5e-5  # measured: 5 um
+    assert np.max(np.abs(emu[:, 1] - sim[:, 1])) < 5e-4  # measured: 6e-5 rad
+
+
 def test_the_ball_is_measured_within_1_mm_through_render_detect_and_homography(rigs):
     rig = rigs(x0={**AT_REST, "d": 0.03}, latency=0.02)
     truth = {}  # tick index -> (x, y) of the plant
@@ -148,6 +179,10 @@ def test_a_motor_fault_is_reported_and_stops_the_lab(rigs):
     r = tick(rig, 3)
     assert not r.motor_ok and r.fault == "fault 33: motor driver fault"
     assert math.isfinite(r.theta)  # the encoder is still read (through stop commands)
+    rig.clear_fault()  # the operator re-arms: torque commands act again
+    tick(rig, 4, MotorCommand(torque=0.05))
+    r = rig.read(5 * P)
+    assert r.motor_ok and r.fault == "" and r.theta_dot > 0.05
 
     rig = rigs(x0=AT_REST)
     core = LabCore(BALANCE, rig=rig)

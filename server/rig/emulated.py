@@ -88,6 +88,10 @@ class EmulatedRig:
     def safe_stop(self) -> None:
         self.hardware.safe_stop()
 
+    def clear_fault(self) -> None:
+        """Operator action after a trip: accept motor commands again."""
+        self.hardware.clear_fault()
+
     def close(self) -> None:
         """Release the camera, the driver (best-effort stop) and the emulator's bus."""
         self.hardware.close()
