@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 from sim.geometry import Stadium
 from sim.params import Params
@@ -42,6 +43,128 @@ MODELS = ("exact", "thesis")
 
 #: ``(theta, theta_dot, s, s_dot, tau) -> (theta_ddot, s_ddot)`` on one segment.
 AccelFn = Callable[[float, float, float, float, float], tuple[float, float]]
+
+
+class SegmentConstants(NamedTuple):
+    """Numbers of one segment's equations of motion: floats, or numpy arrays (sim.batch).
+
+    Flat face: ``p = (x0 + tx s, -tx R)``, ``t = (tx, 0)``; ``m11 = m11c + m2 px^2``,
+    ``m12 = m12c``. Rounded end: ``p = (cx + R cos(beta), R sin(beta))`` with
+    ``beta = beta0 + s/R``; ``m11 = m11c + 2 m2 cx R cos(beta)``,
+    ``m12 = m12c + m2 cx cos(beta)``. ``m22 = m2 + I2 b^2``; ``c, e`` of the dissipation.
+    """
+
+    x0: Any
+    tx: Any
+    cx: Any
+    beta0: Any
+    R: Any
+    m11c: Any
+    m12c: Any
+    m22: Any
+    c: Any
+    e: Any
+    b1: Any
+    b2: Any
+    m2: Any
+    g: Any
+
+
+def flat_accel(k: SegmentConstants, cos: Callable, sin: Callable) -> AccelFn:
+    """``M q'' = f`` solved on a flat face: ``P = px^2 (+ R^2)``, ``P' = 2 px tx``, ``W' = 0``.
+
+    The same code serves floats (``math``) and arrays (``numpy``).
+    """
+    x0, tx, m11c, m12, m22, c, e, b1, m2 = k.x0, k.tx, k.m11c, k.m12c, k.m22, k.c, k.e, k.b1, k.m2
+    m2g = m2 * k.g
+    py_m2g = -tx * k.R * m2g
+    cb2, eb2 = c * k.b2, e * k.b2
+    two_m2tx, m2tx, m2gtx, m12sq = 2.0 * m2 * tx, m2 * tx, m2g * tx, m12 * m12
+
+    def accel(th, thd, s, sd, tau):
+        px = x0 + tx * s
+        m11 = m11c + m2 * px * px
+        cth, sth = cos(th), sin(th)
+        rel = c * thd + e * sd
+        f1 = tau - b1 * thd - cb2 * rel - two_m2tx * px * sd * thd
+        f1 = f1 - m2g * cth * px + py_m2g * sth
+        f2 = -eb2 * rel + m2tx * px * thd * thd - m2gtx * sth
+        det = m11 * m22 - m12sq
+        return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+    return accel
+
+
+def end_accel(k: SegmentConstants, cos: Callable, sin: Callable) -> AccelFn:
+    """``M q'' = f`` on a rounded end: ``p.t = -cx sin(beta)``, ``P' = 2 p.t``, ``W' = p.t/R``."""
+    cx, beta0, R, m11c, m12c, m22, c, e, b1, m2 = (
+        k.cx, k.beta0, k.R, k.m11c, k.m12c, k.m22, k.c, k.e, k.b1, k.m2,
+    )  # fmt: skip
+    inv_R, m2g = 1.0 / R, m2 * k.g
+    two_m2cxR, m2cx = 2.0 * m2 * cx * R, m2 * cx
+    cb2, eb2 = c * k.b2, e * k.b2
+
+    def accel(th, thd, s, sd, tau):
+        beta = beta0 + s * inv_R
+        cb, sb = cos(beta), sin(beta)
+        m11 = m11c + two_m2cxR * cb
+        m12 = m12c + m2cx * cb
+        pt = -cx * sb
+        cth, sth = cos(th), sin(th)
+        rel = c * thd + e * sd
+        f1 = tau - b1 * thd - cb2 * rel - m2 * pt * sd * (2.0 * thd + inv_R * sd)
+        f1 = f1 - m2g * (cth * (cx + R * cb) - sth * R * sb)
+        f2 = -eb2 * rel + m2 * pt * thd * thd - m2g * (cth * cb - sth * sb)
+        det = m11 * m22 - m12 * m12
+        return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+    return accel
+
+
+def flat_normal(accel: AccelFn, k: SegmentConstants, cos: Callable, sin: Callable) -> AccelFn:
+    """Normal force on a face: ``p.t = px tx``, ``p x t = R``, ``n_y = -cos(th) tx``."""
+    x0, tx, R, m2, g = k.x0, k.tx, k.R, k.m2, k.g
+
+    def normal(th, thd, s, sd, tau):
+        thdd = accel(th, thd, s, sd, tau)[0]
+        px = x0 + tx * s
+        return m2 * (-tx * (thdd * px + g * cos(th)) - thd * (thd * R + 2.0 * sd))
+
+    return normal
+
+
+def end_normal(accel: AccelFn, k: SegmentConstants, cos: Callable, sin: Callable) -> AccelFn:
+    """Normal force on an end: ``p x t = R + cx cos(beta)``, ``n_y = sin(th + beta)``."""
+    cx, beta0, R, m2, g = k.cx, k.beta0, k.R, k.m2, k.g
+    inv_R = 1.0 / R
+
+    def normal(th, thd, s, sd, tau):
+        thdd = accel(th, thd, s, sd, tau)[0]
+        beta = beta0 + s * inv_R
+        cb, sb = cos(beta), sin(beta)
+        acc_n = thdd * cx * sb - thd * thd * (R + cx * cb) - sd * (2.0 * thd + inv_R * sd)
+        return m2 * (acc_n + g * sin(th + beta))
+
+    return normal
+
+
+def rk4(acc: AccelFn, th, thd, s, sd, tau, h):
+    """One classic Runge-Kutta 4 step of ``(th, s)'' = acc`` (floats or arrays)."""
+    h2 = 0.5 * h
+    a1, b1 = acc(th, thd, s, sd, tau)
+    thd2, sd2 = thd + h2 * a1, sd + h2 * b1
+    a2, b2 = acc(th + h2 * thd, thd2, s + h2 * sd, sd2, tau)
+    thd3, sd3 = thd + h2 * a2, sd + h2 * b2
+    a3, b3 = acc(th + h2 * thd2, thd3, s + h2 * sd2, sd3, tau)
+    thd4, sd4 = thd + h * a3, sd + h * b3
+    a4, b4 = acc(th + h * thd3, thd4, s + h * sd3, sd4, tau)
+    h6 = h / 6.0
+    return (
+        th + h6 * (thd + 2.0 * (thd2 + thd3) + thd4),
+        thd + h6 * (a1 + 2.0 * (a2 + a3) + a4),
+        s + h6 * (sd + 2.0 * (sd2 + sd3) + sd4),
+        sd + h6 * (b1 + 2.0 * (b2 + b3) + b4),
+    )
 
 
 class Dynamics:
@@ -70,92 +193,32 @@ class Dynamics:
         #: ``(theta, theta_dot, s, s_dot, tau) -> N`` per segment (see :meth:`normal_force`)
         self.seg_normal: tuple[AccelFn, ...] = tuple(self._make_normal(seg) for seg in range(4))
 
-    def _make_accel(self, seg: int) -> AccelFn:
-        """The Euler-Lagrange solution of one segment with its constants folded in."""
+    def constants(self, seg: int) -> SegmentConstants:
+        """The numbers of one segment's equations of motion (see :class:`SegmentConstants`)."""
         p, path = self.params, self.path
         a, b, c, e = self.coef[seg]
-        m2, I2, I1, b1, b2, m2g, R = p.m2, p.I2, p.I1, p.b1, p.b2, self.m2g, path.R
+        m2, I2, R = p.m2, p.I2, path.R
         m22 = m2 + I2 * b * b
-        cos, sin = math.cos, math.sin
         if seg in (0, 2):
-            # p = (x0 + tx s, -tx R), t = (tx, 0): P = px^2 (+ R^2 exact), W = R (exact)
             tx = -1.0 if seg == 0 else 1.0
             x0 = 0.5 * path.d1 if seg == 0 else -path.bounds[2] - 0.5 * path.d1
-            py = -tx * R
-            exact = self.model == "exact"
-            m11c = I1 + I2 * a * a + (m2 * R * R if exact else 0.0)
-            m12 = (m2 * R if exact else 0.0) + I2 * a * b
-            m12sq = m12 * m12
-            cb2, eb2 = c * b2, e * b2
-            two_m2tx, m2tx, m2gtx = 2.0 * m2 * tx, m2 * tx, m2g * tx
-
-            def accel_flat(th: float, thd: float, s: float, sd: float, tau: float):
-                px = x0 + tx * s
-                m11 = m11c + m2 * px * px
-                cth, sth = cos(th), sin(th)
-                rel = c * thd + e * sd
-                f1 = tau - b1 * thd - cb2 * rel - two_m2tx * px * sd * thd
-                f1 -= m2g * (cth * px - sth * py)
-                f2 = -eb2 * rel + m2tx * px * thd * thd - m2gtx * sth
-                det = m11 * m22 - m12sq
-                return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
-
-            return accel_flat
-        # rounded end: p = (cx + R cos beta, R sin beta), beta = beta0 + s/R, kappa = 1/R
+            offset = self.model == "exact"  # the thesis's face energy leaves out R
+            m11c = p.I1 + I2 * a * a + (m2 * R * R if offset else 0.0)
+            m12c = (m2 * R if offset else 0.0) + I2 * a * b
+            return SegmentConstants(x0, tx, 0.0, 0.0, R, m11c, m12c, m22, c, e, p.b1, p.b2, m2, p.g)
         cx = -0.5 * path.d1 if seg == 1 else 0.5 * path.d1
         beta0 = (0.5 * math.pi if seg == 1 else -0.5 * math.pi) - path.bounds[seg] / R
-        inv_R = 1.0 / R
-        m11c = I1 + I2 * a * a + m2 * (cx * cx + R * R)
-        two_m2cxR = 2.0 * m2 * cx * R
+        m11c = p.I1 + I2 * a * a + m2 * (cx * cx + R * R)
         m12c = m2 * R + I2 * a * b
-        m2cx = m2 * cx
-        cb2, eb2 = c * b2, e * b2
+        return SegmentConstants(0.0, 0.0, cx, beta0, R, m11c, m12c, m22, c, e, p.b1, p.b2, m2, p.g)
 
-        def accel_end(th: float, thd: float, s: float, sd: float, tau: float):
-            beta = beta0 + s * inv_R
-            cb, sb = cos(beta), sin(beta)
-            m11 = m11c + two_m2cxR * cb  # P = cx^2 + R^2 + 2 cx R cos(beta)
-            m12 = m12c + m2cx * cb  # W = R + cx cos(beta)
-            pt = -cx * sb  # p . t;  P' = 2 pt, W' = pt / R
-            cth, sth = cos(th), sin(th)
-            px, py = cx + R * cb, R * sb
-            rel = c * thd + e * sd
-            f1 = tau - b1 * thd - cb2 * rel - m2 * pt * sd * (2.0 * thd + inv_R * sd)
-            f1 -= m2g * (cth * px - sth * py)
-            f2 = -eb2 * rel + m2 * pt * thd * thd - m2g * (cth * cb - sth * sb)
-            det = m11 * m22 - m12 * m12
-            return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+    def _make_accel(self, seg: int) -> AccelFn:
+        make = flat_accel if seg in (0, 2) else end_accel
+        return make(self.constants(seg), math.cos, math.sin)
 
-        return accel_end
-
-    def _make_normal(self, seg: int) -> Callable[[float, float, float, float, float], float]:
-        """The normal force under torque ``tau`` on one segment, specialised like accel."""
-        accel, path = self.seg_accel[seg], self.path
-        m2, g, R = self.params.m2, self.params.g, path.R
-        cos, sin = math.cos, math.sin
-        if seg in (0, 2):
-            tx = -1.0 if seg == 0 else 1.0
-            x0 = 0.5 * path.d1 if seg == 0 else -path.bounds[2] - 0.5 * path.d1
-
-            def normal_flat(th: float, thd: float, s: float, sd: float, tau: float) -> float:
-                thdd = accel(th, thd, s, sd, tau)[0]
-                px = x0 + tx * s  # p.t = px tx, p x t = R, n_y = -cos(th) tx
-                return m2 * (-tx * (thdd * px + g * cos(th)) - thd * (thd * R + 2.0 * sd))
-
-            return normal_flat
-        cx = -0.5 * path.d1 if seg == 1 else 0.5 * path.d1
-        beta0 = (0.5 * math.pi if seg == 1 else -0.5 * math.pi) - path.bounds[seg] / R
-        inv_R = 1.0 / R
-
-        def normal_end(th: float, thd: float, s: float, sd: float, tau: float) -> float:
-            thdd = accel(th, thd, s, sd, tau)[0]
-            beta = beta0 + s * inv_R
-            cb, sb = cos(beta), sin(beta)
-            # p.t = -cx sin(beta), p x t = R + cx cos(beta), n_y = sin(th + beta)
-            acc_n = thdd * cx * sb - thd * thd * (R + cx * cb) - sd * (2.0 * thd + inv_R * sd)
-            return m2 * (acc_n + g * sin(th + beta))
-
-        return normal_end
+    def _make_normal(self, seg: int) -> AccelFn:
+        make = flat_normal if seg in (0, 2) else end_normal
+        return make(self.seg_accel[seg], self.constants(seg), math.cos, math.sin)
 
     # -- contact ------------------------------------------------------------------------
     def accel(

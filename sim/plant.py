@@ -24,9 +24,9 @@ from typing import Any
 from scipy.optimize import brentq
 
 from sim.geometry import FLAT_SEGMENTS, SEGMENT_NAMES
-from sim.model import Dynamics
+from sim.model import Dynamics, rk4
 from sim.params import Params
-from sim.state import Event, State, make_state
+from sim.state import NAN, Event, State, make_state
 
 _MAX_EVENTS_PER_STEP = 64
 _FACE_SEG = {"top": 0, "bottom": 2}
@@ -50,6 +50,7 @@ class Plant:
         self.path = self.dyn.path
         self.max_step = max_step
         self._bounds = self.path.bounds
+        self._accel, self._normals = self.dyn.seg_accel, self.dyn.seg_normal
         self._torque_limit = self.params.torque_limit
         self._bilateral = self.params.bilateral
         self.events: list[Event] = []
@@ -103,19 +104,21 @@ class Plant:
             if seg == 0 or seg == 2:
                 return make_state(
                     {"contact": "flat", "theta": th, "theta_dot": thd, "d": q, "d_dot": qd,
-                     "x": x, "y": y, "x_dot": vx, "y_dot": vy, "spin": w,
-                     "face": SEGMENT_NAMES[seg]}
+                     "alpha": NAN, "alpha_dot": NAN, "x": x, "y": y, "x_dot": vx, "y_dot": vy,
+                     "spin": w, "face": SEGMENT_NAMES[seg], "end": "right"}
                 )  # fmt: skip
             return make_state(
-                {"contact": "rounded", "theta": th, "theta_dot": thd, "alpha": q, "alpha_dot": qd,
-                 "x": x, "y": y, "x_dot": vx, "y_dot": vy, "spin": w, "end": SEGMENT_NAMES[seg]}
+                {"contact": "rounded", "theta": th, "theta_dot": thd, "d": NAN, "d_dot": NAN,
+                 "alpha": q, "alpha_dot": qd, "x": x, "y": y, "x_dot": vx, "y_dot": vy,
+                 "spin": w, "face": "top", "end": SEGMENT_NAMES[seg]}
             )  # fmt: skip
         if self.contact == "flight":
             return make_state(
-                {"contact": "flight", "theta": th, "theta_dot": thd, "x": self.bx, "y": self.by,
-                 "x_dot": self.bvx, "y_dot": self.bvy, "spin": self.w}
+                {"contact": "flight", "theta": th, "theta_dot": thd, "d": NAN, "d_dot": NAN,
+                 "alpha": NAN, "alpha_dot": NAN, "x": self.bx, "y": self.by, "x_dot": self.bvx,
+                 "y_dot": self.bvy, "spin": self.w, "face": "top", "end": "right"}
             )  # fmt: skip
-        return make_state({"contact": "lost", "theta": th, "theta_dot": thd})
+        return State("lost", th, thd)
 
     @property
     def contact_label(self) -> str:
@@ -185,24 +188,7 @@ class Plant:
         return self.state
 
     def _rk4(self, seg: int, y: tuple[float, float, float, float], tau: float, h: float):
-        """One classic Runge-Kutta 4 step of length ``h`` on segment ``seg``."""
-        acc = self.dyn.seg_accel[seg]
-        th, thd, s, sd = y
-        h2 = 0.5 * h
-        a1, b1 = acc(th, thd, s, sd, tau)
-        thd2, sd2 = thd + h2 * a1, sd + h2 * b1
-        a2, b2 = acc(th + h2 * thd, thd2, s + h2 * sd, sd2, tau)
-        thd3, sd3 = thd + h2 * a2, sd + h2 * b2
-        a3, b3 = acc(th + h2 * thd2, thd3, s + h2 * sd2, sd3, tau)
-        thd4, sd4 = thd + h * a3, sd + h * b3
-        a4, b4 = acc(th + h * thd3, thd4, s + h * sd3, sd4, tau)
-        h6 = h / 6.0
-        return (
-            th + h6 * (thd + 2.0 * (thd2 + thd3) + thd4),
-            thd + h6 * (a1 + 2.0 * (a2 + a3) + a4),
-            s + h6 * (sd + 2.0 * (sd2 + sd3) + sd4),
-            sd + h6 * (b1 + 2.0 * (b2 + b3) + b4),
-        )
+        return rk4(self.dyn.seg_accel[seg], *y, tau, h)
 
     def _normal(self, seg: int, y: tuple[float, float, float, float], tau: float) -> float:
         return self.dyn.seg_normal[seg](*y, tau)
@@ -211,11 +197,11 @@ class Plant:
         """Integrate up to ``h`` on the current segment; stop at the first event."""
         seg = self.seg
         y0 = (self.th, self.thd, self.s, self.sd)
-        y1 = self._rk4(seg, y0, tau, h)
+        y1 = rk4(self._accel[seg], *y0, tau, h)
         lo, hi = self._bounds[seg], self._bounds[seg + 1]
         s1 = y1[2]
         if not events_allowed or (
-            lo <= s1 <= hi and (self._bilateral or self.dyn.seg_normal[seg](*y1, tau) >= 0.0)
+            lo <= s1 <= hi and (self._bilateral or self._normals[seg](*y1, tau) >= 0.0)
         ):
             self.th, self.thd, self.s, self.sd = y1
             return h

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 CONTACTS = ("flat", "rounded", "flight", "lost")
@@ -80,20 +80,18 @@ class State:
         return asdict(self)
 
 
-_DEFAULTS = {f.name: f.default for f in fields(State) if f.default is not MISSING}
 _new = object.__new__
+_set = object.__setattr__
 
 
 def make_state(values: dict[str, Any]) -> State:
-    """A :class:`State` from values already checked (the plant's hot path).
+    """A :class:`State` from a dict of every field, already checked (the plant's hot path).
 
-    Equal to ``State(**values)`` but about four times faster: it skips the frozen
-    dataclass's per-field ``object.__setattr__``.
+    Equal to ``State(**values)`` but several times faster: the dict becomes the
+    instance's ``__dict__`` instead of 14 frozen-dataclass ``__setattr__`` calls.
     """
     st = _new(State)
-    d = st.__dict__
-    d.update(_DEFAULTS)
-    d.update(values)
+    _set(st, "__dict__", values)
     return st
 
 

@@ -66,7 +66,7 @@ def test_energy_drift_below_1e_6_over_10_s(name: str) -> None:
 def test_the_drift_check_catches_a_one_percent_error_in_one_term(name: str) -> None:
     params, x0 = SCENARIOS[name]
     plant = Plant(params, x0=x0)
-    plant.dyn.seg_accel = Dynamics(params.replace(I2=1.01 * params.I2)).seg_accel
+    plant._accel = Dynamics(params.replace(I2=1.01 * params.I2)).seg_accel  # the broken term
     drift, kinetic = _energy_drift(plant, 10.0)
     assert drift / kinetic > 1e-4
 
