@@ -84,7 +84,9 @@ function connect(delay = 500) {
     else if (msg.type === "state") onState(msg);
     else if (msg.type === "event") onEvent(msg);
     else if (msg.type === "error") say(msg.message);
-    else if (msg.type === "ack" && msg.id === "auth") setRole(msg.result.role);
+    else if (msg.type === "ack" && msg.id === "auth") {
+      setRole(msg.result.role === "observer" && app.teacher ? "teacher" : msg.result.role);
+    }
   };
 }
 
@@ -115,7 +117,7 @@ function onTelemetry(samples) {
 function onEvent(msg) {
   const kind = msg.kind;
   if (kind === "safety" || kind === "error") say(`${kind}: ${msg.message}`);
-  else if (kind !== "plan") say(msg.message, "info");
+  else if (kind !== "plan" && kind !== "physics") say(msg.message, "info");
   if (kind === "driver" || kind === "preset") refreshRole();
   if (kind === "preset") loadHandout();
   if (kind === "recording") loadRecordings();
@@ -131,14 +133,14 @@ function onState(st) {
   for (const el of document.querySelectorAll(".sim-only")) el.hidden = st.rig !== "sim";
   const frame = $("viser");
   if (st.viser_port && !frame.src) {
-    frame.src = `${location.protocol}//${location.hostname}:${st.viser_port}/?hideViserLogo`;
+    const camera = "initialCameraPosition=0.0,-0.32,0.06&initialCameraLookAt=0,0,0";
+    frame.src = `${location.protocol}//${location.hostname}:${st.viser_port}/?hideViserLogo&${camera}`;
   }
   const slider = $("ref-slider");
   slider.min = Math.round(st.limits.d_min * 1000);
   slider.max = Math.round(st.limits.d_max * 1000);
   buildModes(st);
   buildGains(st);
-  if (app.token && !st.driver) setRole(app.teacher ? "teacher" : "observer");
   $("rec-start").disabled = !!st.recording || !canCommand();
   $("rec-stop").disabled = !st.recording || !canCommand();
 }
@@ -161,10 +163,13 @@ function setRole(role) {
   $("login-form").hidden = !!app.teacher;
 }
 
+// Ask the server which role our token has; the ack answers (the WebSocket is authoritative).
 function refreshRole() {
-  const st = app.state;
-  if (app.token && st && st.driver) setRole("driver");
-  else setRole(app.teacher ? "teacher" : "observer");
+  if (app.token && app.ws && app.ws.readyState === WebSocket.OPEN) {
+    app.ws.send(JSON.stringify({ type: "auth", id: "auth", token: app.token }));
+  } else {
+    setRole(app.teacher ? "teacher" : "observer");
+  }
 }
 
 $("driver-btn").onclick = async () => {

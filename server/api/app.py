@@ -98,6 +98,8 @@ class Lab:
         self.runtime: LoopRuntime | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self.batches = 0
+        self.lateness: deque[float] = deque(maxlen=12000)  # s, the loop's last 60 s at 200 Hz
+        self.loop_counts = {"ticks": 0, "missed": 0, "dropped_batches": 0}
 
     # -- start / stop ---------------------------------------------------------------------
     def start(self) -> None:
@@ -144,6 +146,11 @@ class Lab:
 
     def _dispatch(self, batch: dict[str, Any]) -> None:
         self.batches += 1
+        self.lateness.extend(batch["lateness"])
+        if "ticks" in batch:
+            self.loop_counts["ticks"] = batch["ticks"]
+            self.loop_counts["missed"] = batch["missed"]
+        self.loop_counts["dropped_batches"] += batch["dropped"]
         samples = batch["samples"]
         if samples:
             self.latest = samples[-1]
@@ -361,6 +368,17 @@ def create_app(config: ServerConfig) -> FastAPI:
     async def get_state() -> dict[str, Any]:
         return lab.state()
 
+    @app.get("/api/loop")
+    async def loop_timing() -> dict[str, Any]:
+        """Loop timing: tick and missed-deadline counts, recent lateness (s) for benchmarks."""
+        return {
+            **lab.loop_counts,
+            "period": lab.runtime.period if lab.runtime else None,
+            "pid": lab.runtime.pid if lab.runtime else None,
+            "slow_clients_dropped": lab.hub.disconnected_slow,
+            "lateness": list(lab.lateness),
+        }
+
     @app.get("/api/events")
     async def get_events() -> list[dict[str, Any]]:
         return list(lab.events)
@@ -551,7 +569,8 @@ def create_app(config: ServerConfig) -> FastAPI:
         import plotly
 
         path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
-        return FileResponse(path, media_type="text/javascript")
+        cache = {"Cache-Control": "public, max-age=86400"}  # 4.6 MB; changes only on upgrade
+        return FileResponse(path, media_type="text/javascript", headers=cache)
 
     return app
 
@@ -599,10 +618,12 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         _ws_error(lab, client, msg_id, 422, field, f"{field}: {err['msg']}")
         return
     if isinstance(msg, models.AuthMessage):
-        _unbind(lab, client)
-        client.token = msg.token
+        if msg.token != client.token:  # a new token: the old one's binding ends
+            _unbind(lab, client)
+            client.token = msg.token
+            if lab.auth.is_driver(msg.token) and lab.auth.lease is not None:
+                lab.auth.lease.ws_bound += 1
         if lab.auth.is_driver(msg.token):
-            lab.auth.lease.ws_bound += 1
             role = "driver"
         else:
             role = "teacher" if lab.auth.is_teacher(msg.token) else "observer"

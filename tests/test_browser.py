@@ -1,0 +1,98 @@
+"""The page in Debian's Chromium (Playwright): live view, lease, commands, STOP, lease race."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import httpx
+import pytest
+
+CHROMIUM = shutil.which("chromium")
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
+)
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        context = b.new_context(viewport={"width": 1280, "height": 1100})
+        yield context  # one context: plotly's bundle is fetched once; each page has its own
+        b.close()  # sessionStorage, so each tab is its own client
+
+
+def _points(page) -> int:
+    return int(page.get_attribute("#plot-d", "data-points") or 0)
+
+
+def test_page_drives_the_lab(lab_server, browser):
+    ARTIFACTS.mkdir(exist_ok=True)
+    page = browser.new_page()
+    page.goto(lab_server.url)
+    page.wait_for_selector("#conn.on")
+    page.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 200")
+    first = _points(page)
+    page.wait_for_function(f"Number(document.querySelector('#plot-d').dataset.points) > {first}")
+    frame = page.frame_locator("#viser")
+    frame.locator("canvas").first.wait_for(timeout=20000)  # the viser client rendered
+    assert f":{lab_server.viser_port}/" in page.get_attribute("#viser", "src")
+    assert "reference" in page.inner_text("#handout-body")
+
+    page.click("#driver-btn")
+    page.wait_for_selector("#role.on")
+    assert page.inner_text("#role") == "driver"
+    page.click("#mode-buttons button[data-mode=hold]")  # re-arms after any earlier trip
+    page.click("#sim-reset")
+    page.click("#mode-buttons button[data-mode=balance]")
+    page.eval_on_selector(
+        "#ref-slider", "el => { el.value = 30; el.dispatchEvent(new Event('change')); }"
+    )
+    state = lab_server.wait_for(lambda s: s["reference"]["d"] == 0.03 and s["mode"] == "balance")
+    assert state["reference"]["d"] == 0.03 and state["mode"] == "balance"
+    page.wait_for_timeout(1500)
+    page.screenshot(path=str(ARTIFACTS / "lab-page.png"), full_page=False)
+    page.eval_on_selector("#viser", "el => el.remove()")  # software WebGL is slow here
+
+    page.click("#stop-btn")
+    state = lab_server.wait_for(lambda s: s["mode"] == "stop")
+    assert state["mode"] == "stop"
+    page.wait_for_selector("#mode:has-text('stop')")
+    page.click("#driver-btn")  # release
+    page.wait_for_selector("#role:not(.on)")
+    assert httpx.get(f"{lab_server.url}/api/state").json()["driver"] is None
+    page.close()
+
+
+def test_two_browsers_race_for_the_lease(lab_server, browser):
+    pages = [browser.new_page() for _ in range(2)]
+    for page in pages:  # no 3D view here: two software-rendered WebGL views starve 2 cores
+        page.route(f"**:{lab_server.viser_port}/**", lambda route: route.abort())
+        page.goto(lab_server.url)
+        page.wait_for_selector("#conn.on")
+    for page in pages:  # both click before either answer can arrive
+        page.evaluate("document.querySelector('#driver-btn').click()")
+    for page in pages:
+        page.wait_for_function(
+            "document.querySelector('#role').textContent === 'driver'"
+            " || document.querySelector('#messages').textContent.includes('driving')"
+        )
+    roles = [page.inner_text("#role") for page in pages]
+    assert sorted(roles) == ["driver", "observer"]
+    loser = pages[roles.index("observer")]
+    assert "is driving" in loser.inner_text("#messages")
+    assert httpx.get(f"{lab_server.url}/api/state").json()["driver"] is not None
+    pages[roles.index("driver")].close()  # the winner's tab goes away
+    state = lab_server.wait_for(lambda s: s["driver"] is None)
+    assert state["driver"] is None  # the lease ended with its WebSocket
+    loser.close()
