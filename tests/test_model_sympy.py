@@ -173,3 +173,34 @@ def test_energy_of_the_code_equals_the_derived_energy() -> None:
             for x in _random_states(dyn, seg, 5, seed=20 + seg):
                 ref = f(*conv(x), *_numbers(P))
                 assert dyn.contact_energy(seg, *x[:4]) == pytest.approx(ref, rel=1e-12)
+
+
+def _printed_minus_derived(seg: int):
+    """(5.12) or (5.20): ``C q' + G`` as printed minus the same from the printed energies."""
+    (T, V, D), (q, qd) = thesis_energies(seg)
+    L, coords, rates = T - V, (th, q), (thd, qd)
+    derived = []
+    for c, r in zip(coords, rates, strict=True):
+        dLdr = sp.diff(L, r)
+        mixed = sum(sp.diff(dLdr, cc) * rr for cc, rr in zip(coords, rates, strict=True))
+        derived.append(mixed - sp.diff(L, c) + sp.diff(D, r))
+    if seg == 0:
+        C = sp.Matrix([[b1 + b2 + 2 * m2 * qd, b2 / r2], [b2 / r2 - m2 * thd, b2 / r2**2]])
+        G = sp.Matrix([m2 * g * q * sp.cos(th) - m2 * g * R * sp.sin(th), m2 * g * sp.sin(th)])
+    else:
+        k = m2 * R * d1 / 2 * sp.sin(q)
+        C = sp.Matrix([[b1 + b2 - 2 * k * qd, b2 * r1 / r2 - k * qd],
+                       [b2 * r1 / r2 + k * thd, b2 * r1**2 / r2**2]])  # fmt: skip
+        G = sp.Matrix([m2 * g * d1 / 2 * sp.cos(th) + m2 * g * R * sp.cos(th + q),
+                       m2 * g * R * sp.cos(th + q)])  # fmt: skip
+    printed = C * sp.Matrix(rates) + G
+    return [sp.simplify(sp.expand_trig(printed[i] - derived[i])) for i in range(2)], (q, qd)
+
+
+def test_printed_C_of_5_12_does_not_follow_from_its_energies_but_5_20_does() -> None:
+    (diff1, diff2), (d, dd) = _printed_minus_derived(0)
+    # printed C11 = b1 + b2 + 2 m2 d', C21 = b2/r2 - m2 th': the energies give 2 m2 d d'
+    # and -m2 d th' (both vanish at d = 0, so (5.14) is unaffected)
+    assert sp.simplify(diff1 - 2 * m2 * dd * thd * (1 - d)) == 0
+    assert sp.simplify(diff2 + m2 * thd**2 * (1 - d)) == 0
+    assert _printed_minus_derived(3)[0] == [0, 0]
