@@ -37,12 +37,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     preset = find_preset(args.preset)
     params = Params.from_toml(args.params) if args.params else Params.thesis()
     preset, params = apply_overrides(preset, params, args.set or [])
-    if args.rig != "sim":
-        print(f"flyingball run: error: --rig {args.rig}: only 'sim' runs headless", file=sys.stderr)
-        return 2
     out = Path(args.out) if args.out else None
-    summary = run_preset(preset, args.duration, args.seed, out, params, progress=not args.quiet)
-    print(f"preset {preset.name}: {summary['duration']:.1f} s simulated, seed {args.seed}")
+    summary = run_preset(
+        preset, args.duration, args.seed, out, params, progress=not args.quiet, rig=args.rig
+    )
+    print(
+        f"preset {preset.name} on the {args.rig} rig: {summary['duration']:.1f} s, seed {args.seed}"
+    )
     for key in ("settling_time", "overshoot", "steady_state_error", "rms_error", "peak_torque"):
         print(f"  {key:20s} {summary[key]:.4g}")
     print(f"  {'ball_lost':20s} {summary['ball_lost']}")
@@ -75,7 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, help="seconds (default: the program's length)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", help="directory for run.csv, summary.json and plot.png")
-    run.add_argument("--rig", choices=("sim",), default="sim")
+    run.add_argument(
+        "--rig", choices=("sim", "emulated"), default="sim",
+        help="sim: the model; emulated: the real driver code over a virtual CAN bus",
+    )  # fmt: skip
     run.add_argument("--params", help="TOML file of physical parameters")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)

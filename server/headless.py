@@ -69,9 +69,11 @@ def run_preset(
     out: Path | None = None,
     params: Params | None = None,
     progress: bool = False,
+    rig: str = "sim",
 ) -> dict[str, Any]:
-    """Run ``preset`` on the simulated rig; returns the summary (and writes files to ``out``)."""
-    core = LabCore(preset, seed=seed, params=params)
+    """Run ``preset`` on the simulated (or emulated) rig; returns the summary and writes
+    run.csv, summary.json and plot.png to ``out``."""
+    core = LabCore(preset, rig=rig, seed=seed, params=params)
     rows: list[dict[str, Any]] = []
     duration = preset.length if duration is None else duration
     if not (0 < duration <= 3600):
@@ -82,11 +84,14 @@ def run_preset(
         rows.append(sample)
         events.extend(core.drain_events())
 
-    run_virtual(core, duration, collect, progress=progress)
+    try:
+        run_virtual(core, duration, collect, progress=progress)
+    finally:
+        core.close()
     events.extend(core.drain_events())
     cols = {c: np.array([r[c] for r in rows]) for c in COLUMNS}
     summary = summarize(cols, events)
-    summary.update(preset=preset.name, seed=seed, params=core.params.to_dict())
+    summary.update(preset=preset.name, seed=seed, rig=rig, params=core.params.to_dict())
     summary["criteria"] = check_criteria(summary, preset.criteria)
     summary["passed"] = all(c["pass"] for c in summary["criteria"])
     if out is not None:

@@ -30,6 +30,25 @@ COLUMNS = (
 ANGLE_LIMIT = 1.2
 
 
+RIGS = ("sim", "emulated")
+
+
+def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
+    """The simulated rig, or the emulated one (real driver code on a virtual CAN bus)."""
+    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": preset.ball_initial, "d_dot": 0.0}
+    if kind == "sim":
+        settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
+        return SimRig(params, settings, seed=seed, x0=x0)
+    if kind == "emulated":
+        from server.rig.emulated import build_emulated_rig
+
+        s = preset.sensor
+        return build_emulated_rig(
+            params, seed, x0, frame_period=s["frame_period"], latency=s["latency"]
+        )
+    raise ValueError(f"rig: must be one of {', '.join(RIGS)}, got {kind!r}")
+
+
 class CommandError(ValueError):
     """A command the lab refuses; ``field`` names what is wrong."""
 
@@ -59,17 +78,10 @@ class LabCore:
         self.t = 0.0
         self.safety = {"ok": True, "reason": ""}
         if isinstance(rig, str):
-            if rig != "sim":
-                raise ValueError(f"rig: LabCore builds only 'sim' by name, got {rig!r}")
-            settings = SensorSettings(torque_limit=self.params.torque_limit, **preset.sensor)
-            rig = SimRig(
-                self.params,
-                settings,
-                seed=seed,
-                x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0,
-                    "d": preset.ball_initial, "d_dot": 0.0},
-            )  # fmt: skip
+            rig = make_rig(rig, preset, self.params, seed)
         self.rig = rig
+        #: a simulated or emulated rig knows the true state (telemetry shows it)
+        self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         self.configure(preset)
 
@@ -100,7 +112,10 @@ class LabCore:
         sup = self.supervisor
         tk = sup.step(r)
         cmd = tk.command
-        if tk.mode in (Mode.HOLD, Mode.BALANCE) and abs(r.theta) > ANGLE_LIMIT:
+        if not r.motor_ok and self.safety["ok"]:
+            self._trip(f"motor: {r.fault or 'not responding'}")
+            cmd = MotorCommand(stop=True)
+        elif tk.mode in (Mode.HOLD, Mode.BALANCE) and abs(r.theta) > ANGLE_LIMIT:
             self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
@@ -113,8 +128,8 @@ class LabCore:
             "d_measured": est.d_measured, "alpha": est.alpha_measured, "tau": cmd.torque,
             "normal_force": math.nan, "ball_found": est.ball_found,
         }  # fmt: skip
-        if isinstance(self.rig, SimRig):
-            truth = self.rig.truth()
+        if self._truth is not None:
+            truth = self._truth.truth()
             sample.update(
                 contact=truth.contact, ball_x=truth.x, ball_y=truth.y, d=truth.d,
                 alpha=truth.alpha, normal_force=self.rig.normal_force(), tau=self.rig.tau,
@@ -193,6 +208,8 @@ class LabCore:
             raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
         if mode == "hold" and self.supervisor.mode == Mode.STOP:
             self.safety = {"ok": True, "reason": ""}
+            if hasattr(self.rig, "clear_fault"):  # a latched motor fault is re-armed here
+                self.rig.clear_fault()
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
 
@@ -268,7 +285,7 @@ class LabCore:
     def drain_events(self) -> list[dict[str, Any]]:
         out = self.supervisor.drain_events() + self._events
         self._events = []
-        if isinstance(self.rig, SimRig):
+        if self._truth is not None:
             new = self.rig.events[self._physics_seen :]
             self._physics_seen = len(self.rig.events)
             out += [

@@ -36,6 +36,9 @@ CASCADE_GAINS = {
     "tilt_limit": Gain(0.35, 0.02, 1.0, "rad", help="largest beam angle the ball loop may ask"),
 }
 
+#: The thesis pipeline defaults to the printed gains (7.1), read as error in mm and angle
+#: in rad (docs/control.md); the LQR weights were tuned on the exact model with the
+#: default sensor (30 ms frames, 30 ms latency): 0.5 s settling on 50 mm steps.
 PIPELINE_GAINS: dict[str, dict[str, Gain]] = {
     "thesis": {
         "kp": Gain(0.0031, 0.0, 0.05, "thesis units (7.1)", help="proportional gain"),
@@ -47,12 +50,13 @@ PIPELINE_GAINS: dict[str, dict[str, Gain]] = {
         **CASCADE_GAINS,
     },
     "lqr": {
-        "q_d": Gain(4000.0, 0.0, 1e7, "1/m^2", help="LQR weight on the ball position error"),
+        "q_d": Gain(2e5, 0.0, 1e7, "1/m^2", help="LQR weight on the ball position error"),
         "q_d_dot": Gain(10.0, 0.0, 1e5, "s^2/m^2", help="LQR weight on the ball speed"),
-        "q_theta": Gain(1.0, 0.0, 1e4, "1/rad^2", help="LQR weight on the beam angle"),
+        "q_theta": Gain(100.0, 0.0, 1e4, "1/rad^2", help="LQR weight on the beam angle"),
         "q_theta_dot": Gain(0.01, 0.0, 1e3, "s^2/rad^2", help="LQR weight on the beam rate"),
-        "q_int": Gain(20000.0, 0.0, 1e8, "1/(m^2 s^2)", help="LQR weight on the integral"),
+        "q_int": Gain(2000.0, 0.0, 1e8, "1/(m^2 s^2)", help="LQR weight on the integral"),
         "r": Gain(400.0, 1e-3, 1e7, "1/(N m)^2", help="LQR weight on the torque"),
+        "ref_rate": Gain(0.3, 0.005, 1.0, "m/s", help="how fast the set point follows a step"),
         "kalman": Gain(True, help="delay-compensating Kalman filter (off: raw camera)"),
     },
 }

@@ -7,6 +7,8 @@ camera frame is applied at its capture time (the filter rewinds and replays,
 see :class:`~server.control.kalman.BallKalman`); the LQR acts on
 ``(theta, theta_dot, d, d_dot)`` with ``d, d_dot`` from the filter and outputs torque.
 With the ``kalman`` switch off the raw camera ``d`` and its frame-to-frame rate are used.
+A reference step is followed at ``ref_rate`` (m/s): the LQR's set point moves towards
+the new reference at that speed, so a step does not kick the ball with the beam.
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ class LqrBalance:
         )
         self.kalman = BallKalman(A, B) if gains["kalman"] else None
         self.period = period
+        self.ref_rate = gains["ref_rate"]
         self.d_ref = 0.0
+        self.d_set = 0.0  # the reference moved towards d_ref at ref_rate
         self.tau = 0.0
         self._seq = -1
         self._prev: tuple[float, float] | None = None
@@ -44,6 +48,7 @@ class LqrBalance:
     def start(self, est: Estimate) -> None:
         self.lqr.reset()
         d0 = est.d_measured if math.isfinite(est.d_measured) else 0.0
+        self.d_set = d0
         if self.kalman is not None:
             self.kalman.reset(d0, 0.0, est.t)
         self._prev, self._raw, self._raw_rate, self.tau = None, None, 0.0, 0.0
@@ -68,5 +73,8 @@ class LqrBalance:
 
     def update(self, est: Estimate, dt: float) -> Action:
         d, d_dot = self._ball(est)
-        self.tau = self.lqr.update(np.array([est.theta, est.theta_dot, d, d_dot]), self.d_ref, dt)
+        step = self.ref_rate * dt
+        self.d_set += min(max(self.d_ref - self.d_set, -step), step)
+        x = np.array([est.theta, est.theta_dot, d, d_dot])
+        self.tau = self.lqr.update(x, self.d_set, dt)
         return Action(torque=self.tau, d_ref=self.d_ref, phase="balancing")
