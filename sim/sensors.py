@@ -66,7 +66,12 @@ class SensorSettings:
 
 @dataclass(frozen=True)
 class Frame:
-    """A camera measurement as the sensor delivers it."""
+    """A processed camera frame: the ball's position at exposure time, or not found.
+
+    ``seq`` counts frames (also those without the ball); ``t_capture`` is the exposure
+    time and ``t_available`` when the measurement reached the loop (s, loop clock);
+    ``x, y`` are world coordinates at the pivot (m), ``u, v`` pixels; NaN if not found.
+    """
 
     seq: int
     t_capture: float

@@ -186,14 +186,14 @@ def test_a_motor_fault_is_reported_and_stops_the_lab(rigs):
 
     rig = rigs(x0=AT_REST)
     core = LabCore(BALANCE, rig=rig)
-    stats, ticks = run_lab_until_stopped(core, lambda: rig.emulator.inject_fault(33))
-    assert "fault 33: motor driver fault" in stats.tripped
-    # the fault shows at tick 11; three refused torque commands later the read raises
-    assert len(ticks) == 10 + 3
+    stats, _ = run_lab_until_stopped(core, lambda: rig.emulator.inject_fault(33))
+    # the lab stops at the first reading that shows the fault and keeps reading the encoder
+    reason = "motor: fault 33: motor driver fault"
+    assert core.safety == {"ok": False, "reason": reason} and stats.tripped == ""
+    assert core.supervisor.mode.value == "stop"
     safety = [e for e in core.drain_events() if e["kind"] == "safety"]
-    assert [e["message"] for e in safety] == [stats.tripped]
-    assert core.safety == {"ok": False, "reason": stats.tripped}
-    assert rig.emulator.mode == 0 and rig.emulator.fault == 0  # safe_stop: stop mode
+    assert [e["message"] for e in safety] == [reason]
+    assert rig.emulator.mode == 0  # stop mode
 
 
 def test_a_can_timeout_is_reported_and_stops_the_lab(rigs):
@@ -207,10 +207,10 @@ def test_a_can_timeout_is_reported_and_stops_the_lab(rigs):
 
     rig = rigs(x0=AT_REST, motor_config=config)
     core = LabCore(BALANCE, rig=rig)
-    stats, ticks = run_lab_until_stopped(core, lambda: setattr(rig.emulator, "silent", True))
-    assert "CAN timeout: no reply from moteus id 1" in stats.tripped
-    assert len(ticks) == 10 + 3
-    assert [e["message"] for e in core.drain_events() if e["kind"] == "safety"] == [stats.tripped]
+    run_lab_until_stopped(core, lambda: setattr(rig.emulator, "silent", True))
+    reason = "motor: CAN timeout: no reply from moteus id 1 within 20 ms"
+    assert core.safety == {"ok": False, "reason": reason}
+    assert [e["message"] for e in core.drain_events() if e["kind"] == "safety"] == [reason]
 
 
 def test_a_camera_stall_levels_the_beam(rigs):

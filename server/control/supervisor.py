@@ -70,6 +70,8 @@ class Supervisor:
         self.machine = ModeMachine(Mode.HOLD, (modes or set(Mode)) & available)
         self._history: deque[tuple[float, float]] = deque()
         self._last_found_capture = -math.inf
+        self._frame_seq = -1
+        self._frame_coords = (math.nan, math.nan)
         self._mode_since = 0.0
         self._build()
         self.behaviour: Behaviour = Hold()
@@ -150,9 +152,14 @@ class Supervisor:
                 ball_age=r.t - self._last_found_capture,
             )  # fmt: skip
         self._last_found_capture = cam.t_capture
-        theta_c = self._theta_at(cam.t_capture, r.theta)
-        d = signed_distance(cam.x, cam.y, theta_c)
-        alpha = end_angle(cam.x, cam.y, theta_c)
+        if self._frame_seq != cam.seq:  # coordinates of a frame are computed once
+            theta_c = self._theta_at(cam.t_capture, r.theta)
+            self._frame_seq = cam.seq
+            self._frame_coords = (
+                signed_distance(cam.x, cam.y, theta_c),
+                end_angle(cam.x, cam.y, theta_c),
+            )
+        d, alpha = self._frame_coords
         return Estimate(
             r.t, r.theta, r.theta_dot, x=cam.x, y=cam.y, ball_found=True,
             ball_age=r.t - cam.t_capture, d_measured=d, alpha_measured=alpha,
@@ -163,8 +170,7 @@ class Supervisor:
         h = self._history
         if not h or t < h[0][0]:
             return h[0][1] if h else default
-        times = [p[0] for p in h]
-        i = bisect.bisect_right(times, t)
+        i = bisect.bisect_right(h, t, key=lambda p: p[0])
         if i >= len(h):
             return h[-1][1]
         (t0, a0), (t1, a1) = h[i - 1], h[i]

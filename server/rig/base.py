@@ -16,21 +16,15 @@ import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+from sim.sensors import Frame
+
 NAN = math.nan
 
 
-@dataclass(frozen=True)
-class CameraMeasurement:
-    """One processed camera frame: where the ball was at exposure time."""
-
-    seq: int  # frame counter, increments per frame (also for frames with no ball)
-    t_capture: float  # exposure time on the loop clock, s
-    t_available: float  # when the measurement reached the loop, s
-    found: bool  # False: no ball in the frame (x, y, u, v are NaN)
-    x: float = NAN  # world frame at the pivot, m
-    y: float = NAN
-    u: float = NAN  # pixel coordinates in the 480x480 image
-    v: float = NAN
+#: One processed camera frame: where the ball was at exposure time (``seq``,
+#: ``t_capture``, ``t_available``, ``found``, world ``x, y`` in m, pixel ``u, v``). The
+#: simulated sensor model produces the same record, so it is defined once, in sim.
+CameraMeasurement = Frame
 
 
 @dataclass(frozen=True)

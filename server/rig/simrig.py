@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from server.rig.base import CameraMeasurement, MotorCommand, RigReading
+from server.rig.base import MotorCommand, RigReading
 from sim.params import Params
 from sim.plant import Plant
 from sim.sensors import Actuator, CameraSensor, Encoder, SensorSettings
@@ -54,8 +54,7 @@ class SimRig:
     def read(self, t: float) -> RigReading:
         plant = self.plant
         theta, theta_dot = self.encoder.read(plant.th, plant.thd)
-        frame = self.camera.read(t)
-        cam = None if frame is None else CameraMeasurement(**dataclasses.asdict(frame))
+        cam = self.camera.read(t)
         return RigReading(t=t, theta=theta, theta_dot=theta_dot, torque=self.tau, camera=cam)
 
     def command(self, cmd: MotorCommand) -> None:
