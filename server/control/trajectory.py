@@ -27,6 +27,7 @@ from scipy.linalg import expm, solve_discrete_are
 
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.cascade import CascadeController
+from server.control.transforms import end_angle, signed_distance
 from sim import Params, Plant, State
 from sim.model import Dynamics
 from sim.sensors import CameraSensor, SensorSettings
@@ -391,8 +392,10 @@ def run_behaviour(
     (frames, latency, noise) feeds ``estimator``: ``"model"`` is the delay-compensating
     :class:`ModelPredictor` on ``model_params`` (the controller's nominal parameters),
     ``"camera"`` passes the newest frame's ball position as it is (the thesis's PID
-    pipeline adds its own estimator). A ``theta_ref`` action goes through the section
-    7.1 cascade, a ``torque`` action to the motor; both get ``torque_ff``.
+    pipeline adds its own estimator), ``"raw"`` the supervisor's raw :class:`Estimate`
+    (see :func:`raw_estimate`) for behaviours that own their estimator. A ``theta_ref``
+    action goes through the section 7.1 cascade, a ``torque`` action to the motor; both
+    get ``torque_ff``.
     """
     dt = LOOP_DT
     out = Rollout()
@@ -403,6 +406,7 @@ def run_behaviour(
     cascade = CascadeController()
     tau = 0.0
     started = False
+    encoder: list[tuple[float, float]] = []
     for _k in range(round(duration / dt)):
         t = plant.t
         st = plant.state
@@ -415,6 +419,11 @@ def run_behaviour(
             est = predictor.update(t, st.theta, st.theta_dot, frame, tau)
             if estimator == "camera":
                 est = camera_estimate(est, frame, t)
+            elif estimator == "raw":
+                encoder.append((t, st.theta))
+                if len(encoder) > 100:  # 0.5 s of encoder history for capture-time angles
+                    del encoder[0]
+                est = raw_estimate(t, st.theta, st.theta_dot, frame, encoder)
         if not started:
             behaviour.start(est)
             started = True
@@ -458,3 +467,25 @@ def camera_estimate(est: Estimate, frame, t: float) -> Estimate:
     if frame is None or not frame.found:
         return replace(est, x=math.nan, y=math.nan, ball_found=False)
     return replace(est, x=frame.x, y=frame.y, ball_found=True, ball_age=t - frame.t_capture)
+
+
+def raw_estimate(
+    t: float, theta: float, theta_dot: float, frame, encoder: list[tuple[float, float]]
+) -> Estimate:
+    """What the supervisor hands a mode: the newest frame in thesis coordinates.
+
+    ``d_measured`` and ``alpha_measured`` use the beam angle at the frame's capture time,
+    interpolated in ``encoder`` (a list of ``(t, theta)``, oldest first).
+    """
+    if frame is None:
+        return Estimate(t, theta, theta_dot)
+    if not frame.found:
+        return Estimate(t, theta, theta_dot, frame_seq=frame.seq, t_capture=frame.t_capture)
+    times = [e[0] for e in encoder]
+    theta_c = float(np.interp(frame.t_capture, times, [e[1] for e in encoder]))
+    return Estimate(
+        t, theta, theta_dot, x=frame.x, y=frame.y, ball_found=True,
+        ball_age=t - frame.t_capture, d_measured=signed_distance(frame.x, frame.y, theta_c),
+        alpha_measured=end_angle(frame.x, frame.y, theta_c), frame_seq=frame.seq,
+        t_capture=frame.t_capture,
+    )  # fmt: skip

@@ -1,0 +1,132 @@
+"""Balancing the ball on the tip of the right rounded end (thesis section 7.3).
+
+The beam stands at theta = pi/2 and the ball sits on the end's tip, alpha = 0: an
+unstable equilibrium. Both controllers take the supervisor's raw :class:`Estimate`
+(``alpha_measured``: the newest frame through (5.29)-(5.30) at the capture-time angle)
+and own their estimator:
+
+- ``controller="pid"``, the thesis's scheme: the linear estimator (7.2)-(7.3) between
+  frames, a PID on alpha giving the beam-angle reference ``pi/2 + u`` for the section
+  7.1 cascade. No delay compensation.
+- ``controller="lqr"``: :func:`server.control.lqr.revolving_lqr` (integral action) on
+  ``sim.linearize("revolving")``, torque output, fed by
+  :class:`server.control.kalman.BallKalman` on the alpha row of the same model (the
+  camera's alpha applied at its capture time, predicted to now with the encoder and
+  the torques applied).
+
+Physics that shapes the design (``docs/manoeuvres.md`` has the numbers): the ball
+leaves the 27 mm end as soon as the beam moves fast (a few rad/s), so the LQR weights
+keep the torque tiny (about 0.5 N m/rad) and the torque is limited to 0.1 N m. With
+the default parameters the tuned ball friction ``b2`` puts a right-half-plane zero
+(8.2 rad/s) next to the unstable pole (9.7 rad/s) of the ball's world angle, and no
+controller we tried holds the ball; with the identified ``b2`` it balances.
+
+The ball gets onto the tip by starting there in simulation (contact "rounded"), or as
+the middle of a revolve (:mod:`server.control.revolve` passes theta = pi/2 with the
+ball on the tip).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from server.control.behaviour import Action, Estimate
+from server.control.kalman import BallKalman
+from server.control.lqr import revolving_lqr
+from server.control.pid import PID
+from server.control.thesis_blocks import LinearEstimator
+from server.control.trajectory import LOOP_DT
+from sim import Params, linearize
+
+#: Beyond this |alpha| the ball is falling off the end: the manoeuvre has failed, rad.
+ALPHA_LIMIT = math.pi / 3
+#: Bryson maxima of the tip LQR: theta - pi/2, theta_dot, alpha, alpha_dot, integral of
+#: alpha, torque. The small torque keeps the beam slow enough for the ball to stay on.
+ROUND_MAXIMA = (0.1, 0.2, 0.1, 0.1, 0.1, 0.003)
+#: Standard deviation of the camera's alpha (0.25 mm noise on the 27.3 mm radius), rad.
+ALPHA_NOISE = 0.01
+#: Frames without the ball after which the manoeuvre has failed, s.
+LOST_AFTER = 0.2
+
+CONTROLLERS = ("lqr", "pid")
+
+
+class RoundBalanceBehaviour:
+    """Hold the ball on the right end's tip; ``controller`` is ``"lqr"`` or ``"pid"``."""
+
+    def __init__(
+        self,
+        params: Params | None = None,
+        controller: str = "lqr",
+        camera_period: float = 0.03,
+        torque_limit: float = 0.1,
+        pid_gains: tuple[float, float, float] = (1.0, 0.0, 0.05),
+        accel_noise: float = 5.0,
+    ) -> None:
+        if controller not in CONTROLLERS:
+            raise ValueError(
+                f"controller: must be one of {', '.join(CONTROLLERS)}, got {controller!r}"
+            )
+        if not 0 < torque_limit <= 10:
+            raise ValueError(f"torque_limit: must be within (0, 10] N m, got {torque_limit!r}")
+        self.params = params or Params.thesis()
+        self.controller = controller
+        A, B = linearize("revolving", self.params)
+        self.lqr, self.design = revolving_lqr(A, B, maxima=ROUND_MAXIMA, u_limit=torque_limit)
+        self.kalman = BallKalman(A, B, camera_noise=ALPHA_NOISE, accel_noise=accel_noise)
+        kp, ki, kd = pid_gains
+        self.pid = PID(kp, ki, kd, output_min=-0.6, output_max=0.6, integral_limit=0.1)
+        self.linear = LinearEstimator(camera_period=camera_period, loop_period=LOOP_DT)
+        self.seq = -1
+        self.tau = 0.0
+        self.beam = (0.5 * math.pi, 0.0)
+        self.last_seen = math.nan
+
+    def start(self, est: Estimate) -> None:
+        a0 = est.alpha_measured if math.isfinite(est.alpha_measured) else 0.0
+        self.kalman.reset(a0, 0.0, est.t, P0=np.diag([ALPHA_NOISE**2, 0.1**2]))
+        self.lqr.reset()
+        self.pid.reset()
+        self.linear.reset()
+        self.seq, self.tau = -1, 0.0
+        self.beam = (est.theta, est.theta_dot)
+        self.last_seen = est.t
+
+    def update(self, est: Estimate, dt: float) -> Action:
+        new = est.frame_seq != self.seq
+        self.seq = est.frame_seq
+        if est.ball_found and math.isfinite(est.alpha_measured):
+            self.last_seen = est.t
+        if est.t - self.last_seen > LOST_AFTER:
+            return Action(torque=0.0, phase="balance_round", failed="ball lost")
+        if self.controller == "pid":
+            return self._pid(est, new, dt)
+        return self._lqr(est, new, dt)
+
+    def _lqr(self, est: Estimate, new: bool, dt: float) -> Action:
+        kf = self.kalman
+        if est.t > kf.filter.t + 1e-9:  # the torque held since the last tick
+            kf.predict(self.beam[0] - 0.5 * math.pi, self.beam[1], self.tau, est.t - kf.filter.t)
+        self.beam = (est.theta, est.theta_dot)
+        if new and est.ball_found and math.isfinite(est.alpha_measured):
+            kf.correct(est.alpha_measured, est.t_capture, est.frame_seq)
+        if abs(kf.d) > ALPHA_LIMIT:
+            return Action(torque=0.0, phase="balance_round", failed="ball fell off")
+        x = np.array([est.theta, est.theta_dot, kf.d, kf.d_dot])
+        self.tau = self.lqr.update(x, 0.0, dt)
+        return Action(torque=self.tau, phase="balance_round")
+
+    def _pid(self, est: Estimate, new: bool, dt: float) -> Action:
+        if not math.isfinite(est.alpha_measured):
+            return Action(theta_ref=0.5 * math.pi, phase="balance_round")
+        alpha = self.linear.update(est.alpha_measured, new)
+        if abs(alpha) > ALPHA_LIMIT:
+            return Action(theta_ref=0.5 * math.pi, phase="balance_round", failed="ball fell off")
+        # theta follows theta_ref through the cascade, so the beam is a cart under the
+        # ball's world angle psi = theta + alpha - pi/2 (psi'' = 257 psi - 2.05 theta''):
+        # theta = -k alpha = -k/(1-k) psi stabilizes only for k in (0.33, 1), i.e. the
+        # beam turns *against* alpha and overshoots under the ball
+        u = self.pid.update(0.0, alpha, dt)
+        return Action(theta_ref=0.5 * math.pi + u, phase="balance_round")

@@ -1,0 +1,84 @@
+"""Rounded-end balancing: a small version of benchmarks/delay_margin.py and its physics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from server.control.round_balance import RoundBalanceBehaviour
+from server.control.trajectory import run_behaviour
+from sim import Params, Plant, linearize
+from sim.params import IDENTIFIED_B2
+from sim.sensors import SensorSettings
+
+IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
+
+
+def _run(params: Params, controller: str, latency: float, seed: int, duration: float):
+    plant = Plant(
+        params,
+        x0={"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
+            "alpha_dot": 0.0},
+    )  # fmt: skip
+    run = run_behaviour(
+        RoundBalanceBehaviour(params, controller),
+        plant,
+        duration,
+        sensors=SensorSettings(latency=latency),
+        seed=seed,
+        estimator="raw",
+    )
+    return run
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_lqr_with_kalman_holds_the_ball_with_the_default_camera(seed):
+    run = _run(IDENTIFIED, "lqr", 0.03, seed, 4.0)
+    assert not run.failed
+    assert run.final.contact == "rounded" and run.final.end == "right"
+    late = np.array(run.alpha[len(run.alpha) // 2 :])
+    # the ball wanders along the family of balanced states (alpha = -(theta - pi/2))
+    # driven by the camera noise: a few mm around the tip, rms below 0.2 rad
+    assert np.sqrt(np.mean(late**2)) < 0.2 and np.abs(late).max() < 0.6
+    assert min(run.normal_force) > 0.15  # of m2 g = 0.32 N: never near lift-off
+    assert max(abs(t) for t in run.tau) <= 0.1 + 1e-12
+
+
+def test_lqr_fails_beyond_its_delay_margin():
+    run = _run(IDENTIFIED, "lqr", 0.09, 0, 4.0)
+    assert run.failed == "ball fell off"
+
+
+def test_pid_fails_with_the_thesis_90_ms_loop():
+    run = _run(IDENTIFIED, "pid", 0.09, 0, 2.0)
+    assert run.failed and run.t[-1] < 1.0
+
+
+@pytest.mark.filterwarnings("ignore:Badly conditioned")
+def test_tuned_ball_friction_puts_a_zero_next_to_the_unstable_pole():
+    """Why the default model cannot be balanced: tau -> psi = theta + alpha."""
+    for params, zero_range, pole_range in (
+        (Params.thesis(), (8.0, 8.5), (9.5, 9.9)),
+        (IDENTIFIED, (0.2, 0.35), (16.5, 17.1)),
+    ):
+        A, B = linearize("revolving", params)
+        C = np.array([[1.0, 0.0, 1.0, 0.0]])
+        zeros, poles, _ = scipy.signal.ss2zpk(A, B, C, np.zeros((1, 1)))
+        rhp_zero = max(z.real for z in zeros if abs(z) < 1e3)
+        assert zero_range[0] < rhp_zero < zero_range[1]
+        assert pole_range[0] < max(poles.real) < pole_range[1]
+
+
+def test_default_model_loses_the_ball():
+    run = _run(Params.thesis(), "lqr", 0.0, 0, 2.0)
+    assert run.failed == "ball fell off"
+
+
+def test_bad_arguments_name_the_field():
+    with pytest.raises(ValueError, match="controller"):
+        RoundBalanceBehaviour(IDENTIFIED, "mpc")
+    with pytest.raises(ValueError, match="torque_limit"):
+        RoundBalanceBehaviour(IDENTIFIED, torque_limit=0.0)
