@@ -87,7 +87,15 @@ class LabCore:
 
     # -- configuration ----------------------------------------------------------------------
     def configure(self, preset: Preset) -> None:
-        """(Re)build the supervisor for ``preset`` and restart its program."""
+        """(Re)build the supervisor for ``preset`` and restart its program.
+
+        On the simulated rig the preset's sensor settings apply and the ball is put
+        back where the exercise starts it (so activating an exercise starts it afresh).
+        """
+        if hasattr(self, "preset") and isinstance(self.rig, SimRig):
+            self.rig.set_sensor(**preset.sensor)
+            self.rig.reset_ball(preset.ball_initial)
+            self.safety = {"ok": True, "reason": ""}
         self.preset = preset
         self.program = list(preset.program)
         self._program_start = self.t

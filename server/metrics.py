@@ -53,6 +53,11 @@ def summarize(samples: dict[str, np.ndarray], events: list[dict[str, Any]]) -> d
     contact = samples["contact"]
     lost = bool(np.any(contact == "lost"))
     kinds = [e.get("message", "") for e in events]
+    finished = [e["t"] for e in events if "throw finished" in e.get("message", "")]
+    throw_error = math.nan
+    if finished:  # the ball's distance from the throw's target when the throw finished
+        k = min(int(np.searchsorted(t, finished[-1])), len(t) - 1)
+        throw_error = float(abs(d[k] - ref[k]))
     summary: dict[str, Any] = {
         "duration": float(t[-1] + (t[1] - t[0])) if len(t) > 1 else 0.0,
         "settling_time": max((s["settling_time"] for s in steps), default=math.nan),
@@ -63,12 +68,24 @@ def summarize(samples: dict[str, np.ndarray], events: list[dict[str, Any]]) -> d
         else math.nan,
         "peak_torque": float(np.nanmax(np.abs(samples["tau"]))),
         "ball_lost": lost,
-        "throw_caught": any("throw finished" in k for k in kinds),
+        "throw_caught": bool(finished),
+        "throw_error": throw_error,
+        "round_held_time": _held_time(t, samples["mode"], contact),
         "revolve_completed": any("revolve finished" in k for k in kinds),
         "steps": steps,
         "events": events,
     }
     return summary
+
+
+def _held_time(t: np.ndarray, mode: np.ndarray, contact: np.ndarray) -> float:
+    """Longest time the ball stayed on the rounded end in balance_round mode, s."""
+    held = (mode == "balance_round") & (contact == "rounded")
+    best = run = 0
+    for h in held:
+        run = run + 1 if h else 0
+        best = max(best, run)
+    return float(best * (t[1] - t[0])) if len(t) > 1 else 0.0
 
 
 def check_criteria(summary: dict[str, Any], criteria: dict[str, Any]) -> list[dict[str, Any]]:

@@ -39,6 +39,7 @@ class LqrBalance:
         self.ref_rate = gains["ref_rate"]
         self.d_ref = 0.0
         self.d_set = 0.0  # the reference moved towards d_ref at ref_rate
+        self._started = False
         self.tau = 0.0
         self._seq = -1
         self._prev: tuple[float, float] | None = None
@@ -47,11 +48,15 @@ class LqrBalance:
 
     def start(self, est: Estimate) -> None:
         self.lqr.reset()
-        d0 = est.d_measured if math.isfinite(est.d_measured) else 0.0
-        self.d_set = d0
-        if self.kalman is not None:
-            self.kalman.reset(d0, 0.0, est.t)
+        self._started = False
         self._prev, self._raw, self._raw_rate, self.tau = None, None, 0.0, 0.0
+
+    def _first_frame(self, est: Estimate) -> None:
+        """Start the filter and the set point where the first frame saw the ball."""
+        self._started = True
+        self.d_set = est.d_measured
+        if self.kalman is not None:
+            self.kalman.reset(est.d_measured, 0.0, est.t_capture)
 
     def _ball(self, est: Estimate) -> tuple[float, float]:
         new = est.frame_seq != self._seq and est.ball_found
@@ -72,6 +77,10 @@ class LqrBalance:
         return (self._raw[1] if self._raw else 0.0), self._raw_rate
 
     def update(self, est: Estimate, dt: float) -> Action:
+        if not self._started:
+            if not (est.ball_found and math.isfinite(est.d_measured)):
+                return Action(theta_ref=0.0, d_ref=self.d_ref, phase="waiting for the ball")
+            self._first_frame(est)
         d, d_dot = self._ball(est)
         step = self.ref_rate * dt
         self.d_set += min(max(self.d_ref - self.d_set, -step), step)
