@@ -56,7 +56,7 @@ class LqrBalance:
         self._started = True
         self.d_set = est.d_measured
         if self.kalman is not None:
-            self.kalman.reset(est.d_measured, 0.0, est.t_capture)
+            self.kalman.reset(est.d_measured, 0.0, est.t)  # the filter runs on tick times
 
     def _ball(self, est: Estimate) -> tuple[float, float]:
         new = est.frame_seq != self._seq and est.ball_found
