@@ -171,9 +171,14 @@ class LoopRuntime:
         self.running = False
         self.failure = ""
 
-    def start(self, timeout: float = 20.0) -> dict[str, Any]:
-        """Spawn the loop process and wait until its core is built; returns its status."""
+    def launch(self) -> None:
+        """Spawn the loop process (it imports and builds its core meanwhile)."""
         self._proc.start()
+
+    def start(self, timeout: float = 20.0) -> dict[str, Any]:
+        """Spawn the loop process if not yet and wait until its core is built; its status."""
+        if self._proc.pid is None:
+            self._proc.start()
         try:
             msg = self._out.get(timeout=timeout)
         except queue.Empty:

@@ -60,6 +60,7 @@ def test_page_drives_the_lab(lab_server, browser):
     )
     state = lab_server.wait_for(lambda s: s["reference"]["d"] == 0.03 and s["mode"] == "balance")
     assert state["reference"]["d"] == 0.03 and state["mode"] == "balance"
+    page.evaluate("window.scrollTo(0, 0)")  # clicks scrolled down to the controls
     page.wait_for_timeout(1500)
     page.screenshot(path=str(ARTIFACTS / "lab-page.png"), full_page=False)
     page.eval_on_selector("#viser", "el => el.remove()")  # software WebGL is slow here

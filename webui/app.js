@@ -354,8 +354,9 @@ function drawPlots() {
   for (const [id, , traces] of PLOTS) {
     const layout = {};
     const el = $(id);
+    // new arrays each time: Plotly.react skips data arrays it has already seen
     Plotly.react(el, traces.map(([key, name], i) => ({
-      ...el.data[i], x: src.t, y: src[key], name,
+      ...el.data[i], x: src.t.slice(), y: src[key].slice(), name,
     })), el.layout);
     if (app.replay) {
       const t = app.replay.cursor;

@@ -105,10 +105,6 @@ class Lab:
     def start(self) -> None:
         """Start the 3D view and the loop process (blocking; call from a thread)."""
         cfg = self.config
-        if cfg.viser_port is not None:
-            from server.viz import Scene
-
-            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
         preset = self.preset.to_dict()
         factory = (
             cfg.core_factory(preset)
@@ -116,6 +112,11 @@ class Lab:
             else functools.partial(make_lab_core, preset, cfg.rig, cfg.seed, cfg.rate_hz)
         )
         self.runtime = LoopRuntime(factory, self._on_batch)
+        self.runtime.launch()  # the loop process boots while the 3D view starts
+        if cfg.viser_port is not None:
+            from server.viz import Scene
+
+            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
         self.runtime.start()
 
     def stop(self) -> None:
