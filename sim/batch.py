@@ -1,9 +1,11 @@
 """Many rollouts at once, for Monte Carlo and planning.
 
 :class:`BatchPlant` holds ``N`` plants, each with its own initial state and parameter
-set, and steps them together. Elements in contact are advanced by one vectorized RK4
-step per call, with the same equations as the scalar plant
-(:func:`sim.model.flat_accel`, :func:`sim.model.end_accel` on numpy arrays). An element
+set, and steps them together. Elements in contact are advanced by one RK4 step per
+call with the same equations as the scalar plant (:func:`sim.model.flat_accel`,
+:func:`sim.model.end_accel`): by default in a loop compiled with numba from those
+formulas (:mod:`sim.batch_kernel`, compiled on the first step), with ``kernel="numpy"``
+on numpy arrays (no compilation; about half the speed at N = 1000). An element
 whose step holds an event (the ball passes an edge, the normal force reaches zero), or
 that is off the beam (flight, lost), is stepped by its own scalar :class:`sim.Plant`, so
 the hybrid logic exists once. :func:`rollout` records a :class:`BatchTrajectory`.
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,7 +24,12 @@ from sim.params import Params
 from sim.plant import Plant
 from sim.state import State
 
+if TYPE_CHECKING:  # numba is imported on the first compiled step, not with sim
+    from sim.batch_kernel import ContactKernel
+
 _FLAT = (0, 2)
+#: how the contact step runs: compiled with numba (sim.batch_kernel) or on numpy arrays
+KERNELS = ("numba", "numpy")
 
 
 class BatchPlant:
@@ -34,7 +41,10 @@ class BatchPlant:
         params: Params | Sequence[Params] | None = None,
         model: str = "exact",
         max_step: float = 1e-3,
+        kernel: str = "numba",
     ) -> None:
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel: must be one of {', '.join(KERNELS)}, got {kernel!r}")
         n = len(x0s)
         if n == 0:
             raise ValueError("x0s: need at least one initial state")
@@ -48,6 +58,8 @@ class BatchPlant:
                 )
         self.n = n
         self.max_step = max_step
+        self.kernel = kernel
+        self._compiled: ContactKernel | None = None
         self.plants = [Plant(p, model, x0, max_step) for p, x0 in zip(plist, x0s, strict=True)]
         self.t = 0.0
         # per element and segment: the constants of the equations of motion, (4, 14, N)
@@ -123,24 +135,41 @@ class BatchPlant:
         """Advance every element by exactly ``dt`` with its torque (clipped to its limit)."""
         if not 0.0 < dt < np.inf:
             raise ValueError(f"dt: must be a positive number of seconds, got {dt!r}")
-        tau = np.broadcast_to(np.asarray(tau, dtype=float), (self.n,))
-        if not np.all(np.isfinite(tau)):
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (self.n,):
+            tau = np.broadcast_to(tau, (self.n,))
+        if not np.isfinite(tau).all():
             raise ValueError("tau: torques must be finite numbers in N m")
-        self.tau = tau = np.clip(tau, -self._limit, self._limit)
-        scalar = ~self.in_contact
-        if dt <= self.max_step:
-            on_face = self.in_contact & ((self.seg == 0) | (self.seg == 2))
-            on_end = self.in_contact & ~on_face
-            for mask, flat in ((on_face, True), (on_end, False)):
-                if mask.any():
-                    scalar |= self._vector_step(np.flatnonzero(mask), flat, tau, dt)
+        if dt <= self.max_step and self.kernel == "numba":
+            self.tau, scalar = self._contact_kernel().step(
+                self.th, self.thd, self.s, self.sd, tau, dt, self.seg, self.in_contact
+            )
         else:
-            scalar[:] = True
+            self.tau = np.clip(tau, -self._limit, self._limit)
+            scalar = ~self.in_contact
+            if dt > self.max_step:
+                scalar[:] = True
+            else:
+                on_face = self.in_contact & ((self.seg == 0) | (self.seg == 2))
+                on_end = self.in_contact & ~on_face
+                for mask, flat in ((on_face, True), (on_end, False)):
+                    if mask.any():
+                        scalar |= self._vector_step(np.flatnonzero(mask), flat, self.tau, dt)
         for i in np.flatnonzero(scalar):
             self._push(i)
-            self.plants[i].step(float(tau[i]), dt)
+            self.plants[i].step(float(self.tau[i]), dt)
             self._pull(i)
         self.t += dt
+
+    def _contact_kernel(self) -> ContactKernel:
+        """The compiled contact step, built (and numba imported) on the first call."""
+        if self._compiled is None:
+            from sim.batch_kernel import ContactKernel
+
+            self._compiled = ContactKernel(
+                self._table, self._lo, self._hi, self._unilateral, self._limit
+            )
+        return self._compiled
 
     def _vector_step(self, idx: np.ndarray, flat: bool, tau: np.ndarray, h: float) -> np.ndarray:
         """RK4 for ``idx``; returns the mask of elements whose step holds an event."""
@@ -190,6 +219,7 @@ def rollout(
     params: Params | Sequence[Params] | None = None,
     dt: float = 1e-3,
     model: str = "exact",
+    kernel: str = "numba",
 ) -> BatchTrajectory:
     """Simulate ``N`` initial states for ``duration`` s with the torque held over each ``dt``.
 
@@ -199,7 +229,7 @@ def rollout(
     """
     if not (duration >= 0 and np.isfinite(duration)):
         raise ValueError(f"duration: must be a non-negative number of seconds, got {duration!r}")
-    batch = BatchPlant(x0s, params, model, max_step=dt)
+    batch = BatchPlant(x0s, params, model, max_step=dt, kernel=kernel)
     steps, n = round(duration / dt), batch.n
     grid = np.ndim(torque) == 2
     if grid and np.shape(torque) != (steps, n):

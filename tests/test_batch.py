@@ -1,12 +1,15 @@
-"""sim.batch: vectorized rollouts agree with the scalar Plant, events included."""
+"""sim.batch: compiled and numpy rollouts agree with the scalar Plant, events included."""
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from sim import Params, Plant
 from sim.batch import BatchPlant, rollout
+from sim.model import rk4
 
 X0S = [
     {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.03, "d_dot": 0.0},  # tips, lifts
@@ -77,3 +80,98 @@ def test_rollout_rejects_bad_input() -> None:
         rollout([x0, x0], np.zeros((5, 3)), 0.01)
     with pytest.raises(ValueError, match="tau"):
         BatchPlant([x0]).step(np.array([math.nan]), 1e-3)
+
+
+def _random_states(rng: np.random.Generator, n: int, d1: float) -> list[dict]:
+    """Random states on all four segments, fast enough that some lift off or cross edges."""
+    states = []
+    for i in range(n):
+        base = {"theta": rng.uniform(-math.pi, math.pi), "theta_dot": rng.uniform(-8.0, 8.0)}
+        if i % 2:
+            base |= {
+                "contact": "rounded",
+                "end": ("left", "right")[i % 4 // 2],
+                "alpha": rng.uniform(-1.5, 1.5),
+                "alpha_dot": rng.uniform(-20.0, 20.0),
+            }
+        else:
+            base |= {
+                "contact": "flat",
+                "face": ("top", "bottom")[i % 4 // 2],
+                "d": rng.uniform(-0.5, 0.5) * d1,
+                "d_dot": rng.uniform(-2.0, 2.0),
+            }
+        states.append(base)  # fmt: skip
+    return states
+
+
+@pytest.mark.parametrize("model", ["exact", "thesis"])
+def test_compiled_step_matches_scalar_formulas_on_every_segment(model: str) -> None:
+    rng = np.random.default_rng(3)
+    n = 400
+    base = Params.thesis()
+    params = [
+        base.replace(m2=rng.uniform(0.02, 0.2), I1=rng.uniform(5e-4, 2e-3), b1=rng.uniform(0, 1e-3),
+                     b2=rng.uniform(0, 1e-3), bilateral=bool(rng.random() < 0.2))
+        for _ in range(n)
+    ]  # fmt: skip
+    batch = BatchPlant(_random_states(rng, n, base.d1), params, model=model)
+    torque = rng.uniform(-1.0, 1.0, n)  # beyond the limit for some: clipped
+    y0 = [a.copy() for a in (batch.th, batch.thd, batch.s, batch.sd)]
+    h = 1e-3
+    tau, flagged = batch._contact_kernel().step(*y0, torque, h, batch.seg, batch.in_contact)
+    for i, pl in enumerate(batch.plants):
+        assert tau[i] == min(max(torque[i], -pl.params.torque_limit), pl.params.torque_limit)
+        seg, u = pl.seg, float(tau[i])
+        y1 = rk4(pl.dyn.seg_accel[seg], pl.th, pl.thd, pl.s, pl.sd, u, h)
+        lo, hi = pl.path.bounds[seg], pl.path.bounds[seg + 1]
+        event = not lo <= y1[2] <= hi or (
+            not pl.params.bilateral and pl.dyn.seg_normal[seg](*y1, u) < 0.0
+        )
+        assert flagged[i] == event, i
+        if not event:  # the kernel advanced element i in place
+            got = [float(a[i]) for a in y0]
+            assert got == pytest.approx(y1, rel=1e-12, abs=1e-15), (i, seg)
+    segs_kept = set(batch.seg[~flagged])
+    assert segs_kept == {0, 1, 2, 3} and 0.1 < flagged.mean() < 0.9  # both branches, all segments
+
+
+@pytest.mark.parametrize("model", ["exact", "thesis"])
+def test_compiled_and_numpy_batches_agree_through_events(model: str) -> None:
+    rng = np.random.default_rng(4)
+    x0s = X0S + _random_states(rng, 60, Params.thesis().d1)
+    params = PARAMS + [Params.thesis()] * 60
+    runs = {}
+    for kernel in ("numba", "numpy"):
+        batch = BatchPlant(x0s, params, model=model, kernel=kernel)
+        for k in range(400):
+            batch.step(np.array([_torque(k * 1e-3, i) for i in range(len(x0s))]), 1e-3)
+        runs[kernel] = batch
+    ours, ref = runs["numba"], runs["numpy"]
+    for key in ("th", "thd", "s", "sd"):
+        np.testing.assert_allclose(getattr(ours, key), getattr(ref, key), rtol=1e-12, atol=1e-14)
+    assert ours.contact == ref.contact
+    n_events = 0
+    for a, b in zip(ours.plants, ref.plants, strict=True):
+        assert [e.kind for e in a.events] == [e.kind for e in b.events]
+        assert [e.t for e in a.events] == pytest.approx([e.t for e in b.events], abs=1e-12)
+        n_events += len(a.events)
+    assert n_events > 50
+    assert sum(c == "flat" for c in ours.contact) > 3  # some stay on the beam all along
+
+
+def test_import_sim_does_not_import_numba() -> None:
+    code = (
+        "import sys, sim\n"
+        "b = sim.batch.BatchPlant([{'contact': 'flat', 'theta': 0.0, 'theta_dot': 0.0,"
+        " 'd': 0.0, 'd_dot': 0.0}])\n"
+        "assert 'numba' not in sys.modules, 'imported with sim'\n"
+        "b.step(0.0, 1e-3)\n"
+        "assert 'numba' in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_unknown_kernel_is_refused() -> None:
+    with pytest.raises(ValueError, match="kernel: must be one of numba, numpy"):
+        BatchPlant(X0S[:1], kernel="cuda")
