@@ -61,6 +61,170 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(args)
 
 
+def _confirm(question: str, assume_yes: bool) -> bool:
+    """Ask on a terminal (``--yes`` skips it); without a terminal, only ``--yes`` agrees."""
+    if assume_yes:
+        return True
+    if not sys.stdin.isatty():
+        return False
+    return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    import contextlib
+    import uuid
+    from pathlib import Path
+
+    from server.rig.base import RigFault
+    from server.rig.config import RigConfig
+    from server.rig.identify import DEFAULT_LEVELS, MoteusIO, PlantIO, run_identification
+    from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+    from server.rig.motor import MotorConfig, SyncMoteusMotor
+    from sim import Params
+
+    dt = 0.005  # s, the thesis's sample period
+    params = Params.from_toml(args.params) if args.params else Params.thesis()
+    free_spin = dict(angle_min=-1e4, angle_max=1e4)  # the beam turns many revolutions
+    seconds = len(DEFAULT_LEVELS) * args.hold
+    with contextlib.ExitStack() as stack:
+        if args.rig == "sim":
+            motor_io = PlantIO(lost_beam_plant(params), dt)
+        elif args.rig == "emulated":
+            emu = stack.enter_context(
+                EmulatedMoteus(f"flyingball-identify-{uuid.uuid4().hex}", lost_beam_plant(params))
+            )
+            config = MotorConfig(velocity_limit=500.0, reply_timeout=0.5, **free_spin)
+            motor = stack.enter_context(SyncMoteusMotor(config, emu.make_transport))
+            motor_io = MoteusIO(motor, dt, emu.advance)
+        else:
+            rig = RigConfig.load(args.rig)
+            question = (
+                f"The beam will spin freely for {seconds:.0f} s (torques within +-0.05 N m). "
+                "Is the ball off and the beam free?"
+            )
+            if not _confirm(question, args.yes):
+                print("flyingball identify: not confirmed (pass --yes without a terminal)")
+                return 1
+            config = rig.motor.replace(**free_spin)
+            motor = stack.enter_context(SyncMoteusMotor(config, rig.transport.factory()))
+            motor_io = MoteusIO(motor, dt)
+        print(f"identify on the {args.rig} rig: {len(DEFAULT_LEVELS)} torque levels x "
+              f"{args.hold:g} s = {seconds:g} s at {1e3 * dt:g} ms")  # fmt: skip
+        try:
+            result = run_identification(motor_io, hold=args.hold, dt=dt)
+        except RigFault as exc:
+            print(f"flyingball identify: the motor stopped: {exc}", file=sys.stderr)
+            return 1
+    print(result.summary())
+    if args.rig in ("sim", "emulated"):
+        print(
+            f"  the simulation's own: I1 = {params.I1:.4e} kg m^2 "
+            f"({100 * (result.I1 / params.I1 - 1):+.2f} %), b1 = {params.b1:.4e} N m s/rad "
+            f"({100 * (result.b1 / params.b1 - 1):+.2f} %)"
+        )
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"wrote {result.plot(out / 'identification.png')}")
+    if args.save:
+        if _confirm(f"Store I1 and b1 as [identification] in {args.save}?", args.yes):
+            source = "hardware" if args.rig not in ("sim", "emulated") else args.rig
+            result.save(args.save, source=source)
+            print(f"saved [identification] to {args.save}")
+        else:
+            print(f"not saved (confirm on a terminal or pass --yes): {args.save}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import dataclasses
+    import math
+    import re
+    from pathlib import Path
+
+    from server.rig.calibration import marker_steps, run_terminal_calibration, save_calibration
+    from server.rig.camera import RenderedCameraSource
+    from server.rig.config import CameraSourceConfig, RigConfig
+    from server.rig.detect import BallDetector, DetectorConfig
+    from sim import Params
+
+    path = Path(args.config)
+    rig = RigConfig.load(path) if path.exists() else None
+    if rig is None:
+        print(f"{path} does not exist yet: it will be created with the [camera] table")
+    elif rig.calibration is not None:
+        c = rig.calibration
+        print(f"{path} holds a calibration of {c.date} (RMS {c.rms_mm:.3f} mm); it is replaced")
+    # Smaller markers than the ball: a finer coarse pass and a lower area gate.
+    detector = BallDetector(
+        dataclasses.replace(rig.detector if rig else DetectorConfig(), downsample=4, min_area=10)
+    )
+    spec = args.camera or (rig.camera_source.describe() if rig else "picamera2")
+    step = {"k": 0}
+
+    def ask(prompt: str) -> str:
+        match = re.search(r"Step (\d+)/", prompt)
+        step["k"] = int(match.group(1)) - 1 if match else step["k"]
+        return input(prompt)
+
+    if args.camera == "sim":
+        steps, t = marker_steps(), [0.0]
+
+        def scene() -> tuple[float, float, tuple[float, float]]:
+            """The simulated beam at the asked angle showing the asked marker (8 mm)."""
+            t[0] += 0.03
+            angle, d = steps[step["k"]]
+            return t[0], angle, (d * math.cos(angle), d * math.sin(angle))
+
+        marker = Params.thesis().replace(r2=0.004)
+        source = RenderedCameraSource(scene, params=marker, noise_std=3.0, seed=1)
+    else:
+        chosen = CameraSourceConfig.from_spec(args.camera) if args.camera else None
+        try:
+            source = (chosen or (rig.camera_source if rig else CameraSourceConfig())).open()
+        except Exception as exc:  # no camera, no picamera2 module, unreadable file
+            print(f"flyingball calibrate: cannot open the camera {spec}: {exc}", file=sys.stderr)
+            return 1
+    print(f"camera: {spec}")
+    try:
+        result = run_terminal_calibration(source, detector, ask, print, samples=args.samples)
+    except (RuntimeError, EOFError) as exc:
+        print(f"flyingball calibrate: {exc or 'no input'}; nothing saved", file=sys.stderr)
+        return 1
+    finally:
+        source.close()
+    save_calibration(path, result)
+    print(f"saved [camera] (homography of {result.date}) to {path}")
+    return 0
+
+
+def _cmd_check_rig(args: argparse.Namespace) -> int:
+    from server.rig.check import emulated_probe, hardware_probe, report, run_checks
+    from server.rig.config import RigConfig
+
+    config = RigConfig.load(args.config) if args.config else None
+    if args.rig == "emulated":
+        probe = emulated_probe(config)
+    else:
+        if args.config:
+            raise ValueError("--config: only with --rig emulated (CONFIG is the rig itself)")
+        probe = hardware_probe(RigConfig.load(args.rig))
+    try:
+        results = run_checks(probe, args.frames)
+    finally:
+        probe.close()
+    print(report(probe.label, results))
+    return 0 if all(r.passed for r in results) else 1
+
+
+def _positive(text: str) -> float:
+    """argparse type: a positive finite number of seconds."""
+    value = float(text)
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flyingball", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -93,6 +257,27 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--data-dir", default="data", help="recordings, teacher presets, password")
     srv.add_argument("--preset", help="exercise to start with (default: thesis-pid)")
     srv.set_defaults(func=_cmd_serve)
+    ident = sub.add_parser("identify", help="fit the beam's I1 and b1 (thesis chapter 4)")
+    ident.add_argument("--rig", default="sim", metavar="sim|emulated|CONFIG",
+                       help="sim, emulated, or the rig config TOML of the real rig")  # fmt: skip
+    ident.add_argument("--out", metavar="DIR", help="directory for identification.png (Fig. 4.2)")
+    ident.add_argument("--save", metavar="CONFIG", help="store the result in this rig config")
+    ident.add_argument("--params", help="TOML file of physical parameters (sim and emulated)")
+    ident.add_argument("--hold", type=_positive, default=1.0, help="seconds per torque level")
+    ident.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+    ident.set_defaults(func=_cmd_identify)
+    cal = sub.add_parser("calibrate", help="guided camera homography calibration (terminal)")
+    cal.add_argument("--config", required=True, help="rig config TOML to store [camera] in")
+    cal.add_argument("--camera", metavar="picamera2|opencv:INDEX|video:FILE|sim",
+                     help="camera to use (default: the config's [camera_source])")  # fmt: skip
+    cal.add_argument("--samples", type=int, default=15, help="detections per marker step")
+    cal.set_defaults(func=_cmd_calibrate)
+    chk = sub.add_parser("check-rig", help="self-test: motor, encoder, camera, detection, H")
+    chk.add_argument("--rig", default="emulated", metavar="emulated|CONFIG",
+                     help="emulated, or the rig config TOML of the real rig")  # fmt: skip
+    chk.add_argument("--config", help="with --rig emulated: use this config's tables")
+    chk.add_argument("--frames", type=int, default=60, help="camera frames to measure")
+    chk.set_defaults(func=_cmd_check_rig)
     return parser
 
 

@@ -1,0 +1,193 @@
+"""The rig commands: identify, calibrate, check-rig, and the rig config they share."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import server.rig.check as check_module
+from server.cli import main
+from server.rig.config import RigConfig, build_hardware_rig
+from server.tomlio import read_table
+from sim import Params
+from sim.camera import CameraModel
+
+REPO = Path(__file__).resolve().parents[1]
+MOTOR = "[motor]\ncontroller_id = 1\nzero_offset = 0.25\n"
+
+
+def _figure(pattern: str, text: str) -> float:
+    match = re.search(pattern, text)
+    assert match, f"{pattern!r} not in:\n{text}"
+    return float(match.group(1))
+
+
+# -- identify ----------------------------------------------------------------------------
+def test_identify_emulated_recovers_i1_b1_writes_plot_and_saves(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR)
+    argv = ["identify", "--rig", "emulated", "--hold", "0.3", "--out", str(tmp_path / "out")]
+    assert main([*argv, "--save", str(config), "--yes"]) == 0
+    out = capsys.readouterr().out
+    truth = Params.thesis()
+    assert _figure(r"I1 = ([\d.e+-]+) kg m\^2, b1", out) == pytest.approx(truth.I1, rel=0.02)
+    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad \(RMS", out) == pytest.approx(truth.b1, rel=0.02)
+    assert _figure(r"R\^2 = ([\d.]+)", out) > 0.999
+    png = tmp_path / "out" / "identification.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    stored = RigConfig.load(config)
+    assert stored.identification["I1"] == pytest.approx(truth.I1, rel=0.02)
+    assert stored.identification["source"] == "emulated"
+    assert stored.motor.zero_offset == 0.25  # the other tables are kept
+    assert stored.params().b1 == pytest.approx(truth.b1, rel=0.02)
+
+
+def test_identify_sim_uses_the_params_file_and_asks_before_saving(tmp_path, capsys):
+    params = Params.identified()
+    params.to_toml(tmp_path / "p.toml")
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR)
+    argv = ["identify", "--params", str(tmp_path / "p.toml"), "--hold", "0.5"]
+    assert main([*argv, "--save", str(config)]) == 0  # no terminal and no --yes
+    out = capsys.readouterr().out
+    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad \(RMS", out) == pytest.approx(params.b1, rel=0.02)
+    assert "not saved" in out
+    assert read_table(config, "identification") == {}
+
+
+def test_identify_on_the_real_rig_needs_confirmation(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR)
+    assert main(["identify", "--rig", str(config)]) == 1  # the motor is never opened
+    assert "not confirmed" in capsys.readouterr().out
+
+
+# -- calibrate ---------------------------------------------------------------------------
+def test_calibrate_on_the_simulated_camera_stores_the_homography(tmp_path, capsys, monkeypatch):
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR + "\n[limits]\ntorque = 0.5\n")
+    prompts = []
+    monkeypatch.setattr("builtins.input", lambda p: prompts.append(p) or "")
+    argv = ["calibrate", "--config", str(config), "--camera", "sim", "--samples", "5"]
+    assert main(argv) == 0
+    assert len(prompts) == 12 and "Step 12/12" in prompts[-1]
+    rig = RigConfig.load(config)
+    cal = rig.calibration
+    assert cal.rms_mm < 0.05 and len(cal.points) == 12
+    # The recovered H maps pixels back onto the simulated camera's world points.
+    cam, truth = cal.camera(), CameraModel.default()
+    u, v = truth.world_to_pixel(np.array([0.1, -0.08, 0.0]), np.array([0.02, -0.05, 0.1]))
+    x, y = cam.pixel_to_world(u, v)
+    assert np.max(np.hypot(x - [0.1, -0.08, 0.0], y - [0.02, -0.05, 0.1])) < 3e-4
+    assert rig.motor.zero_offset == 0.25 and rig.motor.torque_limit == 0.5
+    assert f"saved [camera] (homography of {cal.date})" in capsys.readouterr().out
+
+
+def test_calibrate_abort_saves_nothing(tmp_path, capsys, monkeypatch):
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR)
+    monkeypatch.setattr("builtins.input", lambda p: "q")
+    assert main(["calibrate", "--config", str(config), "--camera", "sim"]) == 1
+    assert "aborted" in capsys.readouterr().err
+    assert "camera" not in tomllib.loads(config.read_text())
+
+
+# -- check-rig ---------------------------------------------------------------------------
+def _lines(text: str) -> dict[str, str]:
+    """Check name -> its report line."""
+    return {m.group(2).strip(): m.group(0) for m in re.finditer(r"\[(PASS|FAIL)\] (.{18}).*", text)}
+
+
+def test_check_rig_passes_on_the_emulated_rig(capsys):
+    assert main(["check-rig", "--rig", "emulated", "--frames", "20"]) == 0
+    out = capsys.readouterr().out
+    lines = _lines(out)
+    assert len(lines) == 6 and all("[PASS]" in line for line in lines.values())
+    assert _figure(r"frame rate\s+([\d.]+) Hz", out) == pytest.approx(1 / 0.03, abs=0.05)
+    assert _figure(r"latency\s+mean ([\d.]+) ms", out) == pytest.approx(30.0, abs=0.1)
+    assert "found in 20 of 20 frames" in out
+    assert _figure(r"followed (\d+) % of a \+2.9 deg step", out) >= 90
+    assert out.rstrip().endswith("all checks passed")
+
+
+def test_check_rig_reports_a_silent_motor(capsys, monkeypatch):
+    build = check_module.build_emulated_rig
+
+    def silent_rig(**kwargs):
+        rig = build(**kwargs)
+        rig.emulator.silent = True
+        return rig
+
+    monkeypatch.setattr(check_module, "build_emulated_rig", silent_rig)
+    assert main(["check-rig", "--rig", "emulated", "--frames", "5"]) == 1
+    out = capsys.readouterr().out
+    lines = _lines(out)
+    assert "[FAIL]" in lines["motor reachable"] and "CAN timeout" in lines["motor reachable"]
+    assert "[FAIL]" in lines["encoder moves"] and "unreachable" in lines["encoder moves"]
+    assert "[PASS]" in lines["detection rate"]  # the camera does not need the motor
+    assert "FAILED: motor reachable, encoder moves" in out
+
+
+def test_check_rig_reports_a_missing_homography(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR.replace("zero_offset = 0.25", "zero_offset = 0.0"))
+    argv = ["check-rig", "--rig", "emulated", "--config", str(config), "--frames", "5"]
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    lines = _lines(out)
+    assert "[FAIL]" in lines["homography"] and "missing: no [camera] table" in lines["homography"]
+    assert sum("[PASS]" in line for line in lines.values()) == 5
+    assert out.rstrip().endswith("FAILED: homography")
+
+
+# -- the rig config ----------------------------------------------------------------------
+def test_the_shipped_example_config_is_valid():
+    rig = RigConfig.load(REPO / "deploy" / "rig.example.toml")
+    assert rig.transport.kind == "fdcanusb" and rig.transport.path == "/dev/fdcanusb"
+    assert (rig.motor.torque_limit, rig.motor.velocity_limit) == (1.0, 50.0)
+    assert rig.camera_source.kind == "picamera2" and rig.calibration is None
+    with pytest.raises(ValueError, match=r"camera: .* no \[camera\] calibration"):
+        build_hardware_rig(rig)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[limits]\ntorque = 7.0\n", r"limits\.torque: must be > 0 and <= 5 N m, got 7\.0"),
+        ("[limits]\nangle_min = 1.0\nangle_max = 0.5\n", r"limits\.angle_min: must be below"),
+        ("[limits]\nspeed = 1.0\n", r"limits: unknown key\(s\) \['speed'\]"),
+        ("[motor]\ntorque_limit = 1.0\n[limits]\ntorque = 2.0\n", r"limits\.torque: 2\.0 differs"),
+        ("[motor]\ncontroller_id = 0\n", r"motor\.controller_id: must be >= 1 and <= 126"),
+        ("[motor]\nzero = 0.1\n", r"motor: unknown field\(s\) \['zero'\]"),
+        ("[detector]\nthreshold = -1.0\n", r"detector\.threshold: must be > 0 and <= 2550"),
+        ("[detector]\ngain = 1.0\n", r"detector: unknown key\(s\) \['gain'\]"),
+        ("[transport]\nkind = 'usb'\n", r"transport\.kind: must be 'fdcanusb' or 'pythoncan'"),
+        ("[camera_source]\nkind = 'usb'\n", r"camera_source\.kind: must be one of picamera2"),
+        ("[camera_source]\nfps = 500.0\n", r"camera_source\.fps: must be a number in 1\.\.200"),
+        ("[camera_source]\nkind = 'video'\n", r"camera_source\.path: a video source needs"),
+        ("[camera]\ndate = '2026-01-01'\n", r"camera\.H: missing"),
+        ("[identification]\nI1 = -1.0\nb1 = 0.001\n", r"identification\.I1: must be > 0"),
+        ("[identification]\nb1 = 0.001\n", r"identification\.I1: missing"),
+        ("[motr]\nx = 1\n", r"unknown table\(s\) \['motr'\]"),
+        ("limits = 3\n", r"limits: must be a table"),
+        ("[motor\n", r"not valid TOML"),
+    ],
+)
+def test_bad_config_values_name_the_table_field_and_range(tmp_path, text, message):
+    config = tmp_path / "rig.toml"
+    config.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        RigConfig.load(config)
+
+
+def test_cli_reports_a_bad_or_missing_config(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text("[limits]\nvelocity = 0.0\n")
+    assert main(["check-rig", "--rig", str(config)]) == 2
+    assert "limits.velocity: must be > 0" in capsys.readouterr().err
+    assert main(["check-rig", "--rig", str(tmp_path / "none.toml")]) == 2
+    assert "no such file" in capsys.readouterr().err
