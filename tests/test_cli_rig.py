@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time as time_module
 import tomllib
 from pathlib import Path
 
@@ -30,7 +31,7 @@ def _figure(pattern: str, text: str) -> float:
 def test_identify_emulated_recovers_i1_b1_writes_plot_and_saves(tmp_path, capsys):
     config = tmp_path / "rig.toml"
     config.write_text(MOTOR)
-    argv = ["identify", "--rig", "emulated", "--hold", "0.3", "--out", str(tmp_path / "out")]
+    argv = ["identify", "--rig", "emulated", "--hold", "0.2", "--out", str(tmp_path / "out")]
     assert main([*argv, "--save", str(config), "--yes"]) == 0
     out = capsys.readouterr().out
     truth = Params.thesis()
@@ -191,3 +192,50 @@ def test_cli_reports_a_bad_or_missing_config(tmp_path, capsys):
     assert "limits.velocity: must be > 0" in capsys.readouterr().err
     assert main(["check-rig", "--rig", str(tmp_path / "none.toml")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_build_hardware_rig_wires_motor_camera_detector_and_homography(tmp_path, monkeypatch):
+    """The configured rig against the emulated controller and a replayed video of the ball."""
+    import math
+    import uuid
+
+    import cv2
+
+    from server.rig import config as config_module
+    from server.rig.calibration import calibrate, marker_world_points, save_calibration
+    from server.rig.moteus_emu import EmulatedMoteus
+    from sim.plant import Plant
+    from sim.render import camera_frame
+
+    ball = (0.031, 0.0)
+    video = tmp_path / "ball.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (480, 480))
+    for _ in range(10):
+        writer.write(cv2.cvtColor(camera_frame(0.0, ball), cv2.COLOR_RGB2BGR))
+    writer.release()
+    config = tmp_path / "rig.toml"
+    config.write_text(
+        f"[motor]\nzero_offset = 0.5\nreply_timeout = 0.5\n\n"
+        f"[camera_source]\nkind = 'video'\npath = '{video}'\nspeed = 1.0\n"
+    )
+    u, v = CameraModel.default().world_to_pixel(*marker_world_points().T)
+    save_calibration(config, calibrate(np.column_stack((u, v))))
+    plant = Plant(x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.031, "d_dot": 0.0})
+    emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", plant, zero_offset=0.5)
+    monkeypatch.setattr(config_module, "make_transport", lambda kind, **kw: emu.make_transport())
+    rig = build_hardware_rig(config)
+    try:
+        reading = rig.read(0.0)
+        for _ in range(200):  # until the camera thread has delivered a frame
+            if reading.camera is not None:
+                break
+            time_module.sleep(0.01)
+            reading = rig.read(0.0)
+    finally:
+        rig.close()
+        emu.close()
+    assert reading.motor_ok and abs(reading.theta) < 1e-6  # zero_offset applied
+    cam = reading.camera
+    assert cam.found
+    assert math.hypot(cam.x - ball[0], cam.y - ball[1]) < 5e-4  # through JPEG and H
+    assert rig.motor.fault == "closed"  # close() released the driver too
