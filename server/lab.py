@@ -123,7 +123,7 @@ class LabCore:
         if not r.motor_ok and self.safety["ok"]:
             self._trip(f"motor: {r.fault or 'not responding'}")
             cmd = MotorCommand(stop=True)
-        elif tk.mode in (Mode.HOLD, Mode.BALANCE) and abs(r.theta) > ANGLE_LIMIT:
+        elif tk.mode == Mode.BALANCE and abs(r.theta) > ANGLE_LIMIT:
             self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
@@ -179,6 +179,11 @@ class LabCore:
     def apply(self, command: dict[str, Any]) -> dict[str, Any]:
         """Apply one command between ticks; raises :class:`CommandError` if refused."""
         kind = command.get("type")
+        if kind in ("reference", "mode", "gains") and self.program and not command.get("program"):
+            self.program = []  # a person took over: the exercise's program stops here
+            self._events.append(
+                {"kind": "program", "t": self.t, "message": f"program stopped by a {kind} command"}
+            )
         try:
             handler = getattr(self, f"_cmd_{kind}", None) if isinstance(kind, str) else None
             if handler is None:

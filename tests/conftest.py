@@ -29,13 +29,19 @@ min = -0.06
 max = 0.06
 
 [gains.kp]
-value = 0.0031
+value = 0.006
 min = 0.0
 max = 0.01
 
 [gains.ki]
-value = 0.0021
+value = 0.0
 locked = true
+
+[gains.kd]
+value = 0.0
+
+[gains.angle_kp]
+value = 24.0
 """
 
 

@@ -8,8 +8,6 @@ import itertools
 import math
 import time
 
-import pytest
-
 from server.api.recordings import COLUMNS
 from tests.conftest import TEACHER_PASSWORD
 
@@ -69,11 +67,6 @@ def test_roles_lease_and_validation(lab_server):
         assert http.put("/api/reference", json={"d": 0.0}, headers=auth).status_code == 403
 
 
-@pytest.mark.xfail(
-    reason="the balance controller does not settle yet at this commit: "
-    "'flyingball run --preset thesis-pid' fails its own criteria too (lead's side)",
-    strict=False,
-)
 def test_reference_moves_the_ball_there(lab_server):
     with lab_server.client() as http:
         auth = _drive(http)

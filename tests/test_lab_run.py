@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -149,3 +150,21 @@ def test_unplannable_throw_is_refused_and_the_mode_stays():
         lab.apply({"type": "mode", "mode": "throw", "release": -0.05, "target": -0.06})
     assert "target" in str(err.value)
     assert lab.supervisor.mode.value == "balance"
+
+
+def test_a_user_command_stops_the_program():
+    lab = LabCore(Preset.from_dict({"name": "x", "program": {"steps": [0.0, 0.03]}}))
+    run_virtual(lab, 0.1)
+    lab.apply({"type": "reference", "d": -0.02})
+    run_virtual(lab, 7.0)  # past the program's 6 s step
+    assert lab.supervisor.d_ref == -0.02
+    assert any(e["kind"] == "program" for e in lab.drain_events())
+
+
+def test_hold_levels_the_beam_at_the_nearest_level_angle():
+    from server.control.balance import Hold
+    from server.control.behaviour import Estimate
+
+    hold = Hold()
+    hold.start(Estimate(0.0, theta=23.2, theta_dot=0.0))  # 3.7 turns after a free spin
+    assert hold.update(Estimate(0.0, 23.2, 0.0), 0.005).theta_ref == pytest.approx(7 * math.pi)

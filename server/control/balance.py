@@ -11,13 +11,17 @@ from server.control.thesis_blocks import DeadZone, LinearEstimator, MovingMean, 
 
 
 class Hold:
-    """Beam level, ball ignored."""
+    """Beam level, ball ignored: the level angle nearest to the beam (either face up),
+    so a beam that turned while the motor was off is not unwound through whole turns."""
+
+    def __init__(self) -> None:
+        self.level = 0.0
 
     def start(self, est: Estimate) -> None:
-        """Nothing to prepare."""
+        self.level = math.pi * round(est.theta / math.pi)
 
     def update(self, est: Estimate, dt: float) -> Action:
-        return Action(theta_ref=0.0, phase="level")
+        return Action(theta_ref=self.level, phase="level")
 
 
 class ThesisBalance:
