@@ -225,6 +225,24 @@ def _positive(text: str) -> float:
     return value
 
 
+def _cmd_set_password(args: argparse.Namespace) -> int:
+    import getpass
+    from pathlib import Path
+
+    from server.api.auth import write_password_file
+
+    if args.stdin:
+        password = sys.stdin.readline().rstrip("\n")
+    else:
+        password = getpass.getpass("teacher password: ")
+        if password != getpass.getpass("again: "):
+            print("flyingball set-password: error: the passwords differ", file=sys.stderr)
+            return 1
+    path = write_password_file(Path(args.data_dir), password)
+    print(f"stored the hashed teacher password in {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flyingball", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -278,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument("--config", help="with --rig emulated: use this config's tables")
     chk.add_argument("--frames", type=int, default=60, help="camera frames to measure")
     chk.set_defaults(func=_cmd_check_rig)
+    pw = sub.add_parser("set-password", help="store the teacher password (hashed) in the data dir")
+    pw.add_argument("--data-dir", default="data", help="the data dir `serve` uses")
+    pw.add_argument("--stdin", action="store_true", help="read the password from standard input")
+    pw.set_defaults(func=_cmd_set_password)
     return parser
 
 

@@ -168,3 +168,20 @@ def test_hold_levels_the_beam_at_the_nearest_level_angle():
     hold = Hold()
     hold.start(Estimate(0.0, theta=23.2, theta_dot=0.0))  # 3.7 turns after a free spin
     assert hold.update(Estimate(0.0, 23.2, 0.0), 0.005).theta_ref == pytest.approx(7 * math.pi)
+
+
+def test_set_password_stores_a_hash_never_the_password(tmp_path, monkeypatch, capsys):
+    import io
+
+    from server.api.auth import load_password_hash, verify_password
+
+    monkeypatch.delenv("FLYINGBALL_TEACHER_PASSWORD", raising=False)
+    monkeypatch.setattr("sys.stdin", io.StringIO("a long teacher secret\n"))
+    assert main(["set-password", "--data-dir", str(tmp_path), "--stdin"]) == 0
+    stored = (tmp_path / "teacher.scrypt").read_text()
+    assert "a long teacher secret" not in stored
+    assert verify_password("a long teacher secret", load_password_hash(tmp_path))
+    assert not verify_password("wrong", load_password_hash(tmp_path))
+    monkeypatch.setattr("sys.stdin", io.StringIO("short\n"))
+    assert main(["set-password", "--data-dir", str(tmp_path), "--stdin"]) == 2
+    assert "at least" in capsys.readouterr().err

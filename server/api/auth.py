@@ -6,17 +6,15 @@ The teacher logs in with a password that is only ever held hashed (scrypt with a
 salt): from ``FLYINGBALL_TEACHER_PASSWORD`` or from ``teacher.scrypt`` in the data dir.
 There is no default password; without one, teacher features are disabled.
 
-Run ``python -m server.api.auth DATA_DIR`` to store a password file.
+Run ``flyingball set-password --data-dir DATA_DIR`` to store a password file.
 """
 
 from __future__ import annotations
 
-import getpass
 import hashlib
 import hmac
 import os
 import secrets
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -115,7 +113,7 @@ class Auth:
             raise AuthError(
                 503,
                 f"teacher features are disabled: set {PASSWORD_ENV} or run "
-                f"'python -m server.api.auth DATA_DIR' to store a password",
+                f"'flyingball set-password --data-dir DATA_DIR' to store a password",
             )
         recent = self.failures.setdefault(client, deque())
         while recent and recent[0] < now - self.login_window:
@@ -200,19 +198,3 @@ class Auth:
 
     def driver_info(self) -> dict | None:
         return None if self.lease is None else {"owner": self.lease.owner}
-
-
-def _main(argv: list[str]) -> int:
-    if len(argv) != 1:
-        print("usage: python -m server.api.auth DATA_DIR", file=sys.stderr)
-        return 2
-    password = getpass.getpass("teacher password: ")
-    if password != getpass.getpass("again: "):
-        print("the passwords differ", file=sys.stderr)
-        return 1
-    print(f"stored {write_password_file(Path(argv[0]), password)}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_main(sys.argv[1:]))
