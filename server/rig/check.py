@@ -1,13 +1,15 @@
 """``flyingball check-rig``: a self-test of the rig before a class, one line per check.
 
-Checks, in this order (the beam is free in stop mode while the camera is measured):
+Checks, in this order:
 
 1. motor reachable: one stop command with query, answered within the reply timeout;
 2. camera frame rate and latency over N frames (latency = detection done minus
-   exposure time, on the camera's clock);
-3. detection rate over the same frames (put the ball where the camera sees it);
-4. encoder moves: a position step of 0.05 rad and back, gains at half the controller's
-   configured kp/kd and torque within min(0.05 N m, the torque limit);
+   exposure time, on the camera's clock); meanwhile the motor holds the beam level,
+   one command per frame, so a ball put on the beam stays in view;
+3. detection rate over the same frames;
+4. encoder moves: a position step of 0.05 rad from level and back. Position mode
+   throughout, gains at half the controller's configured kp/kd, torque within
+   min(0.05 N m, the torque limit);
 5. homography present, with its date and reprojection error.
 
 A check that cannot run (no motor, no camera) fails with the reason. The checks drive a
@@ -31,7 +33,7 @@ from server.rig.config import RigConfig
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig
 from server.rig.hardware import HardwareRig
-from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
+from server.rig.motor import MotorConfig, MotorFault, MotorState, SyncMoteusMotor
 from sim.camera import CameraModel
 
 MIN_FRAME_RATE = 25.0  # Hz; the thesis's camera ran at 33 Hz (30 ms)
@@ -93,8 +95,13 @@ def check_motor(probe: RigProbe) -> tuple[CheckResult, MotorState | None]:
     return CheckResult(name, True, figure), s
 
 
-def check_camera(probe: RigProbe, frames: int) -> list[CheckResult]:
-    """Frame rate, latency and detection rate over ``frames`` measurements."""
+def check_camera(
+    probe: RigProbe, frames: int, between: Callable[[], None] = lambda: None
+) -> list[CheckResult]:
+    """Frame rate, latency and detection rate over ``frames`` measurements.
+
+    ``between()`` runs after each frame (the motor's level hold).
+    """
     names = ("camera frame rate", "camera latency", "detection rate")
     if probe.measure is None:
         return [CheckResult(n, False, probe.camera_error) for n in names]
@@ -102,6 +109,7 @@ def check_camera(probe: RigProbe, frames: int) -> list[CheckResult]:
     try:
         for _ in range(frames):
             got.append(probe.measure())
+            between()
     except Exception as exc:  # the camera failed: report it, keep checking the rest
         why = f"camera failed after {len(got)} frames: {type(exc).__name__}: {exc}"
         return [CheckResult(n, False, why) for n in names]
@@ -141,15 +149,13 @@ def check_encoder(probe: RigProbe, start: MotorState | None) -> CheckResult:
     cfg = motor.config
     theta0 = start.theta
     step = ENCODER_STEP if theta0 + ENCODER_STEP <= cfg.angle_max else -ENCODER_STEP
-    gains = dict(kp=0.5 * cfg.kp_max, kd=0.5 * cfg.kd_max)
     limit = min(ENCODER_TORQUE, cfg.torque_limit)
     ticks = round(ENCODER_HOLD / TICK)
     toward, peak_torque = 0.0, 0.0
     try:
         for target in (theta0 + step, theta0):
             for _ in range(ticks):
-                cmd = MotorCommand(position=target, max_torque=limit, **gains)
-                s = motor.cycle(cmd)
+                s = motor.cycle(_hold_command(cfg, target))
                 probe.wait(TICK)
                 peak_torque = max(peak_torque, abs(s.torque))
                 if target != theta0:
@@ -193,8 +199,37 @@ def run_checks(probe: RigProbe, frames: int = 60) -> list[CheckResult]:
     if not 2 <= frames <= 10_000:
         raise ValueError(f"frames: must be an integer in 2..10000, got {frames!r}")
     motor, state = check_motor(probe)
-    camera = check_camera(probe, frames)
+    hold = (lambda: None) if state is None else _level_hold(probe.motor)
+    camera = check_camera(probe, frames, hold)
+    if state is not None:
+        try:
+            state = probe.motor.cycle(_hold_command(probe.motor.config))
+        except MotorFault as exc:
+            state = None
+            motor = CheckResult(motor.name, False, f"the level hold tripped the motor: {exc}")
     return [motor, *camera, check_encoder(probe, state), check_homography(probe)]
+
+
+def _hold_command(cfg: MotorConfig, target: float | None = None) -> MotorCommand:
+    """Position mode at ``target`` (default: level) with the checks' gentle gains."""
+    if target is None:
+        target = 0.0 if cfg.angle_min <= 0.0 <= cfg.angle_max else cfg.angle_min
+    return MotorCommand(
+        position=target, kp=0.5 * cfg.kp_max, kd=0.5 * cfg.kd_max,
+        max_torque=min(ENCODER_TORQUE, cfg.torque_limit),
+    )  # fmt: skip
+
+
+def _level_hold(motor: SyncMoteusMotor) -> Callable[[], None]:
+    """One level-hold command per camera frame (keeps the ball on a level beam); a trip
+    is latched by the driver and shows in the next motor check."""
+    command = _hold_command(motor.config)
+
+    def hold() -> None:
+        with contextlib.suppress(MotorFault):
+            motor.cycle(command)
+
+    return hold
 
 
 def report(label: str, results: list[CheckResult]) -> str:
