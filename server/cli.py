@@ -106,7 +106,12 @@ def _cmd_identify(args: argparse.Namespace) -> int:
                 print("flyingball identify: not confirmed (pass --yes without a terminal)")
                 return 1
             config = rig.motor.replace(**free_spin)
-            motor = stack.enter_context(SyncMoteusMotor(config, rig.transport.factory()))
+            try:
+                motor = stack.enter_context(SyncMoteusMotor(config, rig.transport.factory()))
+            except Exception as exc:  # no adapter, no permission: say which
+                kind = rig.transport.kind
+                print(f"flyingball identify: cannot open the {kind} transport: {exc!r}")
+                return 1
             motor_io = MoteusIO(motor, dt)
         print(f"identify on the {args.rig} rig: {len(DEFAULT_LEVELS)} torque levels x "
               f"{args.hold:g} s = {seconds:g} s at {1e3 * dt:g} ms")  # fmt: skip

@@ -239,3 +239,20 @@ def test_build_hardware_rig_wires_motor_camera_detector_and_homography(tmp_path,
     assert cam.found
     assert math.hypot(cam.x - ball[0], cam.y - ball[1]) < 5e-4  # through JPEG and H
     assert rig.motor.fault == "closed"  # close() released the driver too
+
+
+def test_check_rig_on_a_config_without_hardware_names_every_missing_part(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text(
+        f"[transport]\npath = '{tmp_path / 'no-fdcanusb'}'\n\n"
+        f"[camera_source]\nkind = 'video'\npath = '{tmp_path / 'none.avi'}'\n"
+    )
+    assert main(["check-rig", "--rig", str(config), "--frames", "5"]) == 1
+    lines = _lines(capsys.readouterr().out)
+    assert len(lines) == 6 and all("[FAIL]" in line for line in lines.values())
+    assert "cannot open the fdcanusb transport" in lines["motor reachable"]
+    assert "no-fdcanusb" in lines["motor reachable"]
+    assert "VideoFileSource path: no such file" in lines["detection rate"]
+    assert "not run: the motor is unreachable" in lines["encoder moves"]
+    assert main(["identify", "--rig", str(config), "--yes"]) == 1
+    assert "cannot open the fdcanusb transport" in capsys.readouterr().out
