@@ -35,6 +35,10 @@ WIND_ANGLE, WIND_TIME, LAUNCH_AT = 0.04, 0.08, 0.12
 LAUNCH_TIME, RETURN_TIME = 0.03, 0.08
 #: Beam speed at the catch as a fraction of the ball's speed, and the catch ramp, s.
 CATCH_FRACTION, CATCH_TIME = 0.6, 0.03
+#: Ticks fall on the waveform's breakpoints; it is read this much after a tick, s, so the
+#: planner and the loop take the same segment whatever the rounding of their clocks (a
+#: tick read on the earlier segment delays the launch by one tick and throws 25 mm long).
+TICK_EPS = 1e-6
 
 
 @dataclass(frozen=True)
@@ -90,8 +94,8 @@ class ThrowPlanner:
             self.params,
             x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": release_d, "d_dot": 0.0},
         )
-        for _ in range(round(wave.times[-1] / LOOP_DT)):
-            ref, rate = wave(plant.t)
+        for k in range(round(wave.times[-1] / LOOP_DT)):
+            ref, rate = wave(k * LOOP_DT + TICK_EPS)
             st = plant.state
             plant.step(self.tracking.torque(ref, rate, st.theta, st.theta_dot), LOOP_DT)
             for ev in plant.events:
@@ -211,7 +215,7 @@ class ThrowBehaviour:
         return Action(torque=tau, d_ref=p.release_d, phase="approach")
 
     def _launch(self, est: Estimate) -> Action:
-        tw = est.t - self.t_phase
+        tw = est.t - self.t_phase + TICK_EPS
         if math.isnan(est.d) and math.isnan(est.alpha) and est.ball_found:
             self.t_launch = self.t_phase
             self._enter("flight", est.t)
@@ -244,7 +248,7 @@ class ThrowBehaviour:
         if t_to <= CATCH_TIME:
             self.phase = "catch"
         elif est.t - self.t_launch < self.plan.waveform.times[-1]:  # finish the launch ramp
-            ref = min(ref, self.plan.waveform(est.t - self.t_launch)[0], key=abs)
+            ref = min(ref, self.plan.waveform(est.t - self.t_launch + TICK_EPS)[0], key=abs)
         tau = self.tracking.torque(ref, rate, est.theta, est.theta_dot)
         return Action(torque=tau, theta_ref=ref, theta_dot_ref=rate, phase=self.phase)
 
