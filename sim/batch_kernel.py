@@ -66,26 +66,22 @@ def contact_step(th, thd, s, sd, torque, h, seg, active, unilateral, lo, hi, lim
             out[i] = True
             continue
         g = seg[i]
-        if g == 0 or g == 2:
-            j = g // 2
-            q = ({flat_q})
-            th1, thd1, s1, sd1 = flat_rk4(q, th[i], thd[i], s[i], sd[i], tau[i], h)
-            event = not lo[g, i] <= s1 <= hi[g, i]
-            if not event and unilateral[i]:
-                qn = ({flat_qn})
-                event = not flat_normal(qn, q, th1, thd1, s1, sd1, tau[i]) >= 0.0
-        else:
-            j = (g - 1) // 2
-            q = ({end_q})
-            th1, thd1, s1, sd1 = end_rk4(q, th[i], thd[i], s[i], sd[i], tau[i], h)
-            event = not lo[g, i] <= s1 <= hi[g, i]
-            if not event and unilateral[i]:
-                qn = ({end_qn})
-                event = not end_normal(qn, q, th1, thd1, s1, sd1, tau[i]) >= 0.0
+        j = g // 2  # which face or which end
+        if g == 0 or g == 2:{flat}
+        else:{end}
         out[i] = event
         if not event:
             th[i], thd[i], s[i], sd[i] = th1, thd1, s1, sd1
 '''
+
+#: one kind's branch of ``contact_step``: RK4, the edge test, the normal force
+_BRANCH = """
+            q = ({q})
+            th1, thd1, s1, sd1 = {kind}_rk4(q, th[i], thd[i], s[i], sd[i], tau[i], h)
+            event = not lo[g, i] <= s1 <= hi[g, i]
+            if not event and unilateral[i]:
+                qn = ({qn})
+                event = not {kind}_normal(qn, q, th1, thd1, s1, sd1, tau[i]) >= 0.0"""
 
 
 def _sample_closures(kind: str) -> tuple[FunctionType, FunctionType]:
@@ -165,17 +161,18 @@ def _function(fn: FunctionType, name: str, accel: str, accel_code: CodeType) -> 
 def kernel_source() -> str:
     """The text of the generated module: per kind ``*_accel``, ``*_normal``, ``*_rk4`` and
     the loop ``contact_step`` over all elements."""
-    parts, fill = [_HEADER], {}
+    parts, branches = [_HEADER], {}
     for kind in KINDS:
         acc, normal = _sample_closures(kind)
         accel = f"{kind}_accel"
         for fn, name in ((acc, accel), (normal, f"{kind}_normal"), (model.rk4, f"{kind}_rk4")):
             parts.append(_function(fn, name, accel, acc.__code__))
+        tuples = {}
         for key, fn in (("q", acc), ("qn", normal)):
             array = f"k{kind[0]}{'n' if key == 'qn' else ''}"  # kf, kfn, ke, ken
-            n = len(constant_names(fn))
-            fill[f"{kind}_{key}"] = "".join(f"{array}[j, i, {c}], " for c in range(n))
-    return "\n\n\n".join(parts) + _KERNEL.format(**fill)
+            tuples[key] = "".join(f"{array}[j, i, {c}], " for c in range(len(constant_names(fn))))
+        branches[kind] = _BRANCH.format(kind=kind, **tuples)
+    return "\n\n\n".join(parts) + _KERNEL.format(**branches)
 
 
 def _cache_dir() -> Path:
