@@ -34,7 +34,8 @@ RIGS = ("sim", "emulated")
 
 
 def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
-    """The simulated rig, or the emulated one (real driver code on a virtual CAN bus)."""
+    """The simulated rig, the emulated one (real driver code on a virtual CAN bus), or
+    the hardware described by a rig config file."""
     x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": preset.ball_initial, "d_dot": 0.0}
     if kind == "sim":
         settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
@@ -46,7 +47,11 @@ def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
         return build_emulated_rig(
             params, seed, x0, frame_period=s["frame_period"], latency=s["latency"]
         )
-    raise ValueError(f"rig: must be one of {', '.join(RIGS)}, got {kind!r}")
+    if kind.endswith(".toml"):  # a rig config: the real motor and camera
+        from server.rig.config import build_hardware_rig
+
+        return build_hardware_rig(kind)
+    raise ValueError(f"rig: must be one of {', '.join(RIGS)} or a rig config .toml, got {kind!r}")
 
 
 class CommandError(ValueError):

@@ -46,7 +46,12 @@ def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -
     from server.lab import LabCore
     from server.presets import Preset
 
-    return LabCore(Preset.from_dict(preset), rig=rig, seed=seed, rate_hz=rate_hz)
+    params = None
+    if rig.endswith(".toml"):  # the real rig: the controllers use its identified I1, b1
+        from server.rig.config import RigConfig
+
+        params = RigConfig.load(rig).params()
+    return LabCore(Preset.from_dict(preset), rig=rig, seed=seed, rate_hz=rate_hz, params=params)
 
 
 def _realtime_priority() -> None:

@@ -52,6 +52,10 @@ def serve(args: argparse.Namespace) -> int:
         ready_message=f"Flying Ball and Beam lab ready: open http://{shown}:{args.port}/",
     )
     try:
+        if args.rig:  # a broken rig config fails here, before anything starts
+            from server.rig.config import RigConfig
+
+            RigConfig.load(args.rig)
         app = create_app(config)
     except ValueError as exc:
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
