@@ -1,29 +1,43 @@
-"""Throw success rate: -50 mm to +50 mm over perturbed plants with the camera model.
+"""Throw success rate through the lab: the ``throw`` preset on SimRig over perturbed plants.
 
-Each seed draws every physical parameter the throw depends on (m2, r2, I1, b1, b2, d1,
-r1) within +-5 % of the nominal set for the *plant*; the planner and the controller keep
-the nominal set. The camera is ``sim.sensors``' default (30 ms frames, 30 ms latency,
-0.5 mm noise). Success: the ball landed (an impact), was never lost, and ends balanced
-on the top face within +-3 mm of the target, with the behaviour reporting done.
+Each seed runs the shipped preset ``lab_exercises/throw.toml`` the way ``flyingball run``
+does (:class:`server.lab.LabCore`: the supervisor, its LQR + Kalman balancing at -50 mm,
+the reference program that requests the throw at 3 s, the model-planned throw fed by
+the raw camera frames) on a :class:`server.rig.simrig.SimRig` with the preset's sensor
+model (30 ms frames, 30 ms latency, 0.25 mm noise, 0.1 px quantization, 0.5 ms command
+latency, encoder quantization; the noise drawn from the seed). The *plant* draws every
+physical parameter the throw depends on (m2, r2, I1, b1, b2, d1, r1) within +-5 % of
+the nominal set; the planner and the controllers keep the nominal set.
 
-    .venv/bin/python benchmarks/throw_success.py [--seeds 100]
+Success: the ball landed (an impact), the throw reported finished (caught), the ball
+was never lost, and over the last ``SETTLED`` s of the run it lies on the beam within
++-3 mm of the target.
+
+    .venv/bin/python benchmarks/throw_success.py [--seeds 100] [--jobs 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+from multiprocessing import Pool
+from typing import Any
 
 import numpy as np
 
-from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
-from server.control.trajectory import run_behaviour
-from sim import Params, Plant
-from sim.sensors import SensorSettings
+from server.headless import find_preset
+from server.lab import LabCore, make_rig
+from server.loop import run_virtual
+from sim import Params
 
 PERTURBED = ("m2", "r2", "I1", "b1", "b2", "d1", "r1")
-RELEASE, TARGET, TOL, TARGET_RATE = -0.05, 0.05, 0.003, 0.90
+TOL, TARGET_RATE = 0.003, 0.90
+#: Run length (the preset requests the throw at 3 s; the catch is done by about 4.5 s), s.
+DURATION = 6.0
+#: The ball must stay within TOL of the target over this last part of the run, s.
+SETTLED = 0.5
 
 
 def perturbed(seed: int, spread: float = 0.05) -> Params:
@@ -35,41 +49,64 @@ def perturbed(seed: int, spread: float = 0.05) -> Params:
     )
 
 
-def trial(plan: ThrowPlan, seed: int, duration: float = 4.0) -> dict:
-    """One throw on a perturbed plant; the outcome flags and the final error."""
-    plant = Plant(
-        perturbed(seed),
-        x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": RELEASE, "d_dot": 0.0},
-    )
-    run = run_behaviour(ThrowBehaviour(plan), plant, duration, sensors=SensorSettings(), seed=seed)
-    final = run.final
-    landed = any(e.kind == "impact" for e in run.events)
-    caught = landed and final.contact == "flat" and final.face == "top"
-    error = abs(final.d - TARGET) if caught else float("inf")
-    ok = caught and error <= TOL and run.done and not run.failed
-    return {"landed": landed, "caught": caught, "error": error, "ok": ok, "failed": run.failed}
+def trial(seed: int, duration: float = DURATION) -> dict[str, Any]:
+    """One run of the throw preset on a perturbed plant; the outcome flags and the error."""
+    preset = find_preset("throw")
+    target = next(ev.target for ev in preset.program if ev.target is not None)
+    rig = make_rig("sim", preset, perturbed(seed), seed)
+    core = LabCore(preset, rig=rig, seed=seed, params=Params.thesis())
+    rows: list[tuple[float, str, float]] = []
+    messages: list[str] = []
+    phases: dict[str, None] = {}  # the throw's phases in order
+
+    def collect(sample: dict[str, Any]) -> None:
+        rows.append((sample["t"], sample["contact"], sample["d"]))
+        if sample["mode"] == "throw":
+            phases.setdefault(sample["phase"])
+        messages.extend(e["message"] for e in core.drain_events())
+
+    try:
+        run_virtual(core, duration, collect)
+    finally:
+        core.close()
+    messages.extend(e["message"] for e in core.drain_events())
+    t = np.array([r[0] for r in rows])
+    contact = np.array([r[1] for r in rows])
+    d = np.array([r[2] for r in rows])
+    tail = t >= t[-1] - SETTLED
+    landed = any(m.startswith("impact:") for m in messages)
+    caught = any("throw finished" in m for m in messages)
+    lost = bool(np.any(contact == "lost"))
+    on_face = bool(np.all(contact[tail] == "flat"))
+    error = float(np.max(np.abs(d[tail] - target))) if on_face else float("inf")
+    failed = [m for m in messages if "throw failed" in m]
+    ok = landed and caught and not lost and error <= TOL
+    return {
+        "landed": landed, "caught": caught, "lost": lost, "error": error, "ok": ok,
+        "failed": failed[0] if failed else "", "phases": list(phases),
+    }  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
+    if args.seeds < 1 or args.jobs < 1:
+        parser.error("--seeds and --jobs must be at least 1")
     t0 = time.perf_counter()
-    plan = ThrowPlanner().plan(RELEASE, TARGET)
-    print(
-        f"plan: launch to {plan.launch_amplitude:+.3f} rad, lift-off at {plan.liftoff_time:.3f} s, "
-        f"landing at x = {plan.landing_x * 1e3:+.1f} mm, t = {plan.landing_time:.3f} s"
-    )
-    results = [trial(plan, seed) for seed in range(args.seeds)]
+    with Pool(args.jobs) as pool:
+        results = pool.map(trial, range(args.seeds))
     n = len(results)
     rate = sum(r["ok"] for r in results) / n
-    landed = sum(r["landed"] for r in results) / n
-    caught = sum(r["caught"] for r in results) / n
-    errors = [r["error"] for r in results if r["caught"]]
-    print(f"landed {landed:.0%}, caught {caught:.0%}, success {rate:.0%} of {n} seeds")
+    for key in ("landed", "caught"):
+        print(f"{key}: {sum(r[key] for r in results) / n:.0%}", end=", ")
+    print(f"lost: {sum(r['lost'] for r in results) / n:.0%}")
+    errors = [r["error"] for r in results if np.isfinite(r["error"])]
     if errors:
         print(
-            f"final error: median {np.median(errors) * 1e3:.2f} mm, max {max(errors) * 1e3:.2f} mm"
+            f"error over the last {SETTLED:g} s: median {np.median(errors) * 1e3:.2f} mm, "
+            f"max {max(errors) * 1e3:.2f} mm (tolerance {TOL * 1e3:g} mm)"
         )
     for seed, r in enumerate(results):
         if not r["ok"]:
@@ -77,7 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     ok = rate >= TARGET_RATE
     elapsed = time.perf_counter() - t0
     verdict = "PASS" if ok else "FAIL"
-    print(f"throw success {rate:.0%} (target >= {TARGET_RATE:.0%}) in {elapsed:.1f} s: {verdict}")
+    print(
+        f"throw success through the lab {rate:.0%} of {n} seeds "
+        f"(target >= {TARGET_RATE:.0%}) in {elapsed:.1f} s: {verdict}"
+    )
     return 0 if ok else 1
 
 

@@ -1,16 +1,18 @@
-"""Throw: the planner's prediction and a small version of benchmarks/throw_success.py."""
+"""Throw: the planner's prediction, the predictor's history, and a 5-seed version of
+benchmarks/throw_success.py (the throw preset through LabCore on SimRig)."""
 
 from __future__ import annotations
 
+import importlib.util
 import math
+from pathlib import Path
 
-import numpy as np
 import pytest
 
-from server.control.throw import ThrowBehaviour, ThrowPlanner, predict_landing
-from server.control.trajectory import run_behaviour
+from server.control.throw import ThrowPlanner, predict_landing
+from server.control.trajectory import LOOP_DT, ModelPredictor
 from sim import Params, Plant
-from sim.sensors import SensorSettings
+from sim.sensors import Frame
 
 
 @pytest.fixture(scope="module")
@@ -54,24 +56,41 @@ def test_predict_landing_matches_free_fall():
     assert predict_landing(0.0, 0.0, 0.0, -1.0, 0.1, 9.807) is None
 
 
-def _perturbed(seed: int) -> Params:
-    rng = np.random.default_rng(seed)
-    base = Params.thesis()
-    keys = ("m2", "r2", "I1", "b1", "b2", "d1", "r1")
-    return base.replace(**{k: getattr(base, k) * (1 + rng.uniform(-0.05, 0.05)) for k in keys})
+def _benchmark():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "throw_success.py"
+    spec = importlib.util.spec_from_file_location("throw_success", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_throw_is_caught_and_balanced_on_a_perturbed_plant_with_the_camera(plan, seed):
-    plant = Plant(
-        _perturbed(seed),
-        x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": -0.05, "d_dot": 0.0},
+def test_throw_preset_is_caught_and_balanced_through_the_lab_on_a_perturbed_plant(seed):
+    """The preset on SimRig with the full sensor model, as benchmarks/throw_success.py."""
+    result = _benchmark().trial(seed)
+    assert result["landed"] and result["caught"] and not result["lost"]
+    assert not result["failed"]
+    assert result["error"] <= 0.003  # over the last 0.5 s of the run
+    assert result["phases"] == ["approach", "wind-up", "launch", "flight", "catch", "balance"]
+
+
+def test_model_predictor_keeps_half_a_second_and_still_tracks():
+    """History is bounded (one tick per update otherwise, for the whole session)."""
+    params = Params.thesis()
+    rest = Plant(
+        params, x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
     )
-    run = run_behaviour(ThrowBehaviour(plan), plant, 3.0, sensors=SensorSettings(), seed=seed)
-    kinds = [e.kind for e in run.events]
-    assert kinds[0] == "liftoff" and "impact" in kinds and "lost" not in kinds
-    assert not run.failed and run.done
-    assert run.final.contact == "flat" and run.final.face == "top"
-    assert abs(run.final.d - 0.05) < 0.003
-    phases = list(dict.fromkeys(run.phase))
-    assert phases == ["approach", "wind-up", "launch", "flight", "catch", "balance"]
+    x, y = rest.state.x, rest.state.y
+    pred = ModelPredictor(params)
+    pred.start(rest.state, 0.0)
+    frames = []
+    for k in range(600):  # 3 s at 200 Hz, a frame every 30 ms arriving 30 ms late
+        t = k * LOOP_DT
+        if k % 6 == 0:
+            frames.append(Frame(k // 6, t, t + 0.03, True, x + 0.001, y))
+        frame = next((f for f in reversed(frames) if f.t_available <= t + 1e-9), None)
+        est = pred.update(t, 0.0, 0.0, frame, 0.0)
+        pred.applied(0.0)
+    assert len(pred.history) == round(ModelPredictor.HISTORY / LOOP_DT)
+    assert pred.history[-1][0] == pytest.approx(599 * LOOP_DT)
+    assert est.d == pytest.approx(0.001, abs=1e-4)  # follows the frames' 1 mm offset

@@ -18,6 +18,7 @@ simulated with.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -238,10 +239,17 @@ class ModelPredictor:
     Between frames the present estimate is stepped one tick with the applied torque.
     """
 
+    #: Ticks of beam angle and torque kept for the replay from the last frame's capture, s
+    #: (frames are 30 ms apart and 30 ms late; an anchor older than this, after a long
+    #: time without the ball, is replayed from the oldest tick kept).
+    HISTORY = 0.5
+
     def __init__(self, params: Params | None = None, gain: float = 0.5, rate_gain: float = 0.15):
+        self._keep = round(self.HISTORY / LOOP_DT)
         self.plant = Plant(params or Params.thesis(), max_step=LOOP_DT)
         self.gain, self.rate_gain = gain, rate_gain
-        self.history: list[tuple[float, float, float, float]] = []  # t, theta, theta_dot, tau
+        #: the newest ticks, oldest first: t, theta, theta_dot, tau (at most HISTORY s)
+        self.history: list[tuple[float, float, float, float]] = []
         self.anchor: State | None = None
         self.anchor_t = math.nan
         self.seq = -1
@@ -257,6 +265,8 @@ class ModelPredictor:
         if self.history:
             self._step_present(tau_prev)
         self.history.append((t, theta, theta_dot, 0.0))
+        if len(self.history) > self._keep:
+            del self.history[0]
         if frame is not None and frame.seq != self.seq:
             self.seq, self.frame = frame.seq, frame
             if frame.found:
@@ -284,8 +294,8 @@ class ModelPredictor:
         self._reset(replace(st, theta=theta, theta_dot=theta_dot), self.plant.t)
 
     def _index(self, t: float) -> int:
-        times = [h[0] for h in self.history]
-        return max(int(np.searchsorted(times, t + 1e-9)) - 1, 0)
+        """Index of the newest kept tick at or before ``t`` (0 if ``t`` is older)."""
+        return max(bisect.bisect_right(self.history, t + 1e-9, key=lambda h: h[0]) - 1, 0)
 
     def _correct(self, frame) -> None:
         plant = self.plant
