@@ -32,3 +32,18 @@ def test_lqr_settles_faster_and_overshoots_less_than_thesis_pid(runs):
     ratio = lqr["settling_time"] / pid["settling_time"]
     print(f"settling time lqr/thesis-pid = {ratio:.2f}")
     assert ratio < 0.9
+
+
+def test_thesis_pid_settles_on_the_emulated_rig():
+    """Issue 5's acceptance, shortened: the real moteus library over the virtual CAN bus,
+    rendered camera frames and the real detector; steps of -50, 0, +50 mm."""
+    from server.presets import Preset
+
+    base = find_preset("thesis-pid").to_dict()
+    base["program"] = {"steps": [0.0, 0.05, 0.0, -0.05], "step_duration": 2.5}
+    s = run_preset(Preset.from_dict(base), seed=2, rig="emulated")
+    assert not s["ball_lost"]
+    assert [st["reference"] for st in s["steps"]] == [0.0, 0.05, 0.0, -0.05]
+    for st in s["steps"]:
+        assert st["settling_time"] < 2.0, st  # within +-2 mm (the issue asks +-3 mm)
+        assert st["steady_state_error"] < 0.002, st
