@@ -167,12 +167,16 @@ class FaceBalancer:
 
     #: Fastest motion of the internal set point towards a new reference, m/s.
     REF_SPEED = 0.08
+    #: Its acceleration, m/s^2: a trapezoidal profile, so the rate reference has no step
+    #: (a step of 0.08 m/s is a 0.6 N m kick through the d_dot gain).
+    REF_ACCEL = 0.5
 
     def set_reference(self, d_ref: float, ramp_from: float | None = None) -> None:
         """Move the set point (m on the face, |d_ref| < d1/2) and recompute the gains.
 
         With ``ramp_from`` the internal set point starts there and moves towards
-        ``d_ref`` at :attr:`REF_SPEED`, so a large step does not saturate the motor.
+        ``d_ref`` at :attr:`REF_SPEED` (accelerating at :attr:`REF_ACCEL`), so a large step
+        does not saturate the motor.
         """
         half = 0.5 * self.params.d1
         if not (math.isfinite(d_ref) and abs(d_ref) < half):
@@ -181,6 +185,7 @@ class FaceBalancer:
             return
         self.d_ref = d_ref
         self.d_set = d_ref if ramp_from is None else min(max(ramp_from, -half), half)
+        self.v_set = 0.0
         s_ref, self.ds_dd = self.dyn.path.from_thesis(self.seg, d_ref, 1.0)
         tau_eq = equilibrium_torque(self.dyn, self.seg, self.theta0, s_ref)
         A, B = linearize_at(self.dyn, self.seg, (self.theta0, 0.0, s_ref, 0.0), tau_eq)
@@ -198,7 +203,15 @@ class FaceBalancer:
         theta_err = math.remainder(est.theta - self.theta0, 2 * math.pi)
         if not math.isfinite(d):
             return -3.0 * theta_err - 0.08 * est.theta_dot
-        step = min(max(self.d_ref - self.d_set, -self.REF_SPEED * dt), self.REF_SPEED * dt)
+        remaining = self.d_ref - self.d_set
+        v_goal = math.copysign(
+            min(self.REF_SPEED, math.sqrt(2 * self.REF_ACCEL * abs(remaining))), remaining
+        )
+        dv = self.REF_ACCEL * dt
+        self.v_set = min(max(v_goal, self.v_set - dv), self.v_set + dv)
+        step = self.v_set * dt
+        if abs(step) >= abs(remaining):
+            step, self.v_set = remaining, 0.0
         self.d_set += step
         s_set = self.dyn.path.from_thesis(self.seg, self.d_set, 0.0)[0]
         tau_eq = equilibrium_torque(self.dyn, self.seg, self.theta0, s_set)
