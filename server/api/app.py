@@ -605,7 +605,7 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         return
     try:
         raw = json.loads(message.get("text") or "")
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: nested past the parser's limit
         _ws_error(lab, client, None, 400, "message", "not valid JSON")
         return
     msg_id = raw.get("id") if isinstance(raw, dict) else None
