@@ -214,8 +214,9 @@ class RevolveBehaviour:
             raise ValueError(f"final_d: must be within (-{half:g}, {half:g}) m, got {final_d!r}")
         self.plan = plan or RevolvePlan(p)
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
-        self.top = FaceBalancer(p, "top")
-        self.bottom = FaceBalancer(p, "bottom")
+        # the set point's rate ramps: a step in it would kick the ball over the corner
+        self.top = FaceBalancer(p, "top", ref_accel=0.5)
+        self.bottom = FaceBalancer(p, "bottom", ref_accel=0.5)
         self.predictor = ModelPredictor(p)
         self.tau = 0.0
         self.phase = "approach"

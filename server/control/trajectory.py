@@ -154,9 +154,14 @@ class FaceBalancer:
     Q = np.diag([1 / 0.05**2, 1 / 2.0**2, 1 / 0.006**2, 1 / 0.05**2, 1 / 0.005**2])
     R = np.array([[1 / 0.25**2]])
 
-    def __init__(self, params: Params | None = None, face: str = "top") -> None:
+    def __init__(
+        self, params: Params | None = None, face: str = "top", ref_accel: float = math.inf
+    ) -> None:
         if face not in ("top", "bottom"):
             raise ValueError(f"face: must be 'top' or 'bottom', got {face!r}")
+        if not ref_accel > 0:
+            raise ValueError(f"ref_accel: must be > 0 m/s^2 (inf: no limit), got {ref_accel!r}")
+        self.ref_accel = ref_accel
         self.params = params or Params.thesis()
         self.dyn = Dynamics(self.params)
         self.face = face
@@ -167,16 +172,14 @@ class FaceBalancer:
 
     #: Fastest motion of the internal set point towards a new reference, m/s.
     REF_SPEED = 0.08
-    #: Its acceleration, m/s^2: a trapezoidal profile, so the rate reference has no step
-    #: (a step of 0.08 m/s is a 0.6 N m kick through the d_dot gain).
-    REF_ACCEL = 0.5
 
     def set_reference(self, d_ref: float, ramp_from: float | None = None) -> None:
         """Move the set point (m on the face, |d_ref| < d1/2) and recompute the gains.
 
         With ``ramp_from`` the internal set point starts there and moves towards
-        ``d_ref`` at :attr:`REF_SPEED` (accelerating at :attr:`REF_ACCEL`), so a large step
-        does not saturate the motor.
+        ``d_ref`` at :attr:`REF_SPEED`, so a large step does not saturate the motor (with a
+        finite ``ref_accel`` the set point's rate ramps up too: no step in the rate
+        reference, which would be a kick of 0.6 N m through the ``d_dot`` gain).
         """
         half = 0.5 * self.params.d1
         if not (math.isfinite(d_ref) and abs(d_ref) < half):
@@ -204,11 +207,14 @@ class FaceBalancer:
         if not math.isfinite(d):
             return -3.0 * theta_err - 0.08 * est.theta_dot
         remaining = self.d_ref - self.d_set
-        v_goal = math.copysign(
-            min(self.REF_SPEED, math.sqrt(2 * self.REF_ACCEL * abs(remaining))), remaining
-        )
-        dv = self.REF_ACCEL * dt
-        self.v_set = min(max(v_goal, self.v_set - dv), self.v_set + dv)
+        v_goal = math.copysign(self.REF_SPEED, remaining)
+        if math.isfinite(self.ref_accel):  # trapezoid: brake in time, ramp the rate
+            v_goal = math.copysign(
+                min(self.REF_SPEED, math.sqrt(2 * self.ref_accel * abs(remaining))), remaining
+            )
+            dv = self.ref_accel * dt
+            v_goal = min(max(v_goal, self.v_set - dv), self.v_set + dv)
+        self.v_set = v_goal
         step = self.v_set * dt
         if abs(step) >= abs(remaining):
             step, self.v_set = remaining, 0.0
