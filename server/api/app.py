@@ -14,6 +14,7 @@ import functools
 import json
 import math
 import time
+import tomllib
 from collections import deque
 from collections.abc import Callable
 from contextlib import asynccontextmanager
@@ -24,7 +25,7 @@ from urllib.parse import urlparse
 
 from fastapi import Depends, FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 
@@ -33,7 +34,7 @@ from server.api.auth import Auth, AuthError, load_password_hash
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
-from server.presets import SENSOR_LIMITS, Preset, PresetError
+from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
@@ -42,6 +43,7 @@ _WS_ADAPTER: TypeAdapter = TypeAdapter(models.WsMessage)
 _WS_RATE = 20.0  # messages/s a client may send on average
 _WS_BURST = 40.0
 _WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
+_IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
 
 
 @dataclass
@@ -164,6 +166,7 @@ class Lab:
             self.hub.broadcast(
                 json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
             )
+        self.recorder.note_events(batch["events"])
         for event in batch["events"]:
             self.publish_event(event)
 
@@ -447,7 +450,41 @@ def create_app(config: ServerConfig) -> FastAPI:
             "active": lab.preset.name,
             "presets": {n: p.to_dict() for n, p in sorted(lab.store.presets.items())},
             "errors": lab.store.errors,
+            "criteria_kinds": {k: {"unit": u, "compare": how} for k, (u, how) in CRITERIA.items()},
         }
+
+    @app.get("/api/presets/{name}.toml")
+    async def export_preset(name: str):
+        """The preset as a TOML file (what ``POST /api/presets/import`` reads back)."""
+        if name not in lab.store.presets:
+            return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
+        disposition = {"Content-Disposition": f'attachment; filename="{name}.toml"'}
+        text = lab.store.get(name).to_toml()
+        return Response(text, media_type="application/toml", headers=disposition)
+
+    @app.post("/api/presets/import")
+    async def import_preset(
+        request: Request, name: str | None = None, token: str | None = token_dep
+    ):
+        """Store a preset from a TOML file's text (the body); ``name`` overrides its own."""
+        lab.auth.require_teacher(token)
+        raw = await request.body()
+        if len(raw) > _IMPORT_MAX_BYTES:
+            raise PresetError("toml", f"the file is larger than {_IMPORT_MAX_BYTES} bytes")
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise PresetError("toml", "the file is not UTF-8 text") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise PresetError("toml", f"not valid TOML: {exc}") from None
+        if name is not None:
+            data["name"] = name
+        if not isinstance(data.get("name"), str):
+            raise PresetError("name", 'give the preset a name: name = "..." in the file or ?name=')
+        preset = lab.store.save(data["name"], data)
+        if preset.name == lab.preset.name:
+            await lab.activate(preset)
+        return {"ok": True, "preset": preset.to_dict()}
 
     @app.get("/api/presets/{name}")
     async def get_preset(name: str) -> dict[str, Any]:

@@ -3,8 +3,10 @@
 A recording lives in ``DATA_DIR/recordings/<id>.csv`` and ``<id>.json``. The CSV is
 flushed at least once per second, so a crash loses at most a second; the sidecar holds
 the physical parameters, gains, preset and software version, and is rewritten
-atomically when the recording stops. Ids are ``[A-Za-z0-9_-]`` only, so no name can
-escape the recordings folder.
+atomically when the recording stops. A recording is a run: when it stops, its figures
+(:func:`server.metrics.summarize`) and the success criteria of the preset it was made
+with (:func:`server.metrics.check_criteria`) go into the sidecar. Ids are
+``[A-Za-z0-9_-]`` only, so no name can escape the recordings folder.
 """
 
 from __future__ import annotations
@@ -19,6 +21,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
+
+from server.metrics import check_criteria, summarize
+
 #: The loop sample fields, in the CSV's column order.
 COLUMNS = (
     "t", "mode", "phase", "contact", "theta", "theta_ref", "theta_dot", "ball_x", "ball_y",
@@ -26,6 +32,8 @@ COLUMNS = (
 )  # fmt: skip
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
 FLUSH_PERIOD = 1.0  # s
+#: The columns the run summary needs, kept in memory at full precision while recording.
+_SUMMARY_COLUMNS = ("t", "mode", "contact", "d", "d_ref", "tau")
 
 
 def version() -> str:
@@ -51,6 +59,46 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with NaN and infinities as ``None`` (strict JSON), numpy scalars as floats."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def run_summary(
+    columns: dict[str, list[Any]], events: list[dict[str, Any]], criteria: dict[str, Any]
+) -> dict[str, Any]:
+    """The figures of a recorded run and its criteria results, JSON-safe.
+
+    Times are taken from the recording's first sample, so ``duration`` is the run's.
+    """
+    t = np.asarray(columns["t"], dtype=float)
+    if len(t) == 0:
+        summary: dict[str, Any] = {"duration": 0.0, "steps": []}
+    else:
+        cols = {k: np.asarray(v, dtype=float if k in ("t", "d", "d_ref", "tau") else object)
+                for k, v in columns.items()}  # fmt: skip
+        cols["t"] = t - t[0]
+        shifted = [{**e, "t": float(e.get("t", t[0])) - t[0]} for e in events]
+        summary = summarize(cols, shifted)
+        summary.pop("events")
+    results = check_criteria(summary, criteria)
+    return json_safe(
+        {
+            **summary,
+            "criteria": results,
+            "passed": all(r["pass"] for r in results) if results else None,
+        }
+    )
+
+
 def _cell(value: Any) -> Any:
     if isinstance(value, bool):
         return int(value)
@@ -70,6 +118,8 @@ class Recorder:
         self._writer: Any = None
         self._meta: dict[str, Any] = {}
         self._last_flush = 0.0
+        self._columns: dict[str, list[Any]] = {}
+        self._events: list[dict[str, Any]] = []
 
     def start(self, name: str | None, meta: dict[str, Any]) -> str:
         """Open a new recording; ``name`` (optional) becomes part of its id."""
@@ -97,6 +147,8 @@ class Recorder:
         _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
         self.active = rec_id
         self._last_flush = time.monotonic()
+        self._columns = {c: [] for c in _SUMMARY_COLUMNS}
+        self._events = []
         return rec_id
 
     def write(self, samples: list[dict[str, Any]]) -> None:
@@ -105,14 +157,22 @@ class Recorder:
             return
         for s in samples:
             self._writer.writerow([_cell(s.get(c, math.nan)) for c in COLUMNS])
+            for c, values in self._columns.items():
+                values.append(s.get(c, math.nan))
         self._meta["samples"] += len(samples)
         now = time.monotonic()
         if now - self._last_flush >= FLUSH_PERIOD:
             self._file.flush()
             self._last_flush = now
 
+    def note_events(self, events: list[dict[str, Any]]) -> None:
+        """Keep the loop's events (mode changes, throw results) for the run summary."""
+        if self.active is not None:
+            self._events.extend({k: v for k, v in e.items() if k != "points"} for e in events)
+
     def stop(self) -> str | None:
-        """Close the active recording and finish its sidecar; returns its id."""
+        """Close the active recording and finish its sidecar (with the run's summary and
+        criteria results); returns its id."""
         rec_id = self.active
         if rec_id is None or self._file is None:
             return None
@@ -120,6 +180,9 @@ class Recorder:
         self._file = self._writer = None
         self.active = None
         self._meta["stopped"] = datetime.now(UTC).isoformat()
+        criteria = (self._meta.get("preset") or {}).get("criteria", {})
+        self._meta["summary"] = run_summary(self._columns, self._events, criteria)
+        self._columns, self._events = {}, []
         _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
         return rec_id
 
@@ -130,11 +193,18 @@ class Recorder:
             csv_path = meta_path.with_suffix(".csv")
             if not csv_path.exists():
                 continue
-            try:
-                meta = json.loads(meta_path.read_text())
+            try:  # the active one's sample count is in memory until it stops
+                meta = (
+                    self._meta
+                    if meta_path.stem == self.active
+                    else json.loads(meta_path.read_text())
+                )
             except (OSError, ValueError):
                 meta = {"id": meta_path.stem, "error": "sidecar unreadable"}
             entry = {k: meta.get(k) for k in ("id", "started", "stopped", "samples", "preset_name")}
+            summary = meta.get("summary") or {}
+            entry["criteria"] = summary.get("criteria")
+            entry["passed"] = summary.get("passed")
             entry["bytes"] = csv_path.stat().st_size
             entry["active"] = meta_path.stem == self.active
             out.append(entry)

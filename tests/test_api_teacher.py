@@ -1,0 +1,142 @@
+"""Teacher API against a real server: preset export/import and a recording's criteria."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+import tomllib
+
+from server.api.recordings import COLUMNS
+from server.presets import Preset
+from tests.conftest import TEACHER_PASSWORD
+
+CRITERIA_TOML = """
+[criteria]
+peak_torque = 0.0
+ball_lost = false
+rms_error = 0.05
+"""
+
+
+def _teacher(http) -> dict:
+    token = http.post("/api/login", json={"password": TEACHER_PASSWORD}).json()["token"]
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _toml(headers: dict) -> dict:
+    return {**headers, "content-type": "application/toml"}
+
+
+def test_export_gives_the_preset_as_a_toml_file(lab_server):
+    with lab_server.client() as http:
+        r = http.get("/api/presets/test-balance.toml")
+        shown = http.get("/api/presets/test-balance").json()
+        missing = http.get("/api/presets/no-such.toml")
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("application/toml")
+    assert 'filename="test-balance.toml"' in r.headers["content-disposition"]
+    exported = Preset.from_dict(tomllib.loads(r.text))
+    assert exported.to_dict() == shown
+    assert exported.d_max == 0.06 and exported.gains["ki"].locked is True
+    assert missing.status_code == 404
+
+
+def test_import_validates_and_stores_the_file(lab_server):
+    with lab_server.client() as http:
+        teacher = _teacher(http)
+        text = http.get("/api/presets/test-balance.toml").text
+        text = text.replace('name = "test-balance"', 'name = "imported"') + CRITERIA_TOML
+        assert http.post("/api/presets/import", content=text).status_code == 401
+        driver = {"Authorization": f"Bearer {http.post('/api/driver').json()['token']}"}
+        r = http.post("/api/presets/import", content=text, headers=_toml(driver))
+        assert r.status_code == 403
+        http.delete("/api/driver", headers=driver)
+
+        r = http.post("/api/presets/import", content=text, headers=_toml(teacher))
+        assert r.status_code == 200, r.text
+        assert r.json()["preset"]["criteria"] == {
+            "peak_torque": 0.0,
+            "ball_lost": False,
+            "rms_error": 0.05,
+        }
+        listed = http.get("/api/presets").json()
+        assert "imported" in listed["presets"]
+        assert listed["criteria_kinds"]["settling_time"] == {"unit": "s", "compare": "max"}
+        stored = Preset.load(lab_server.data_dir / "presets" / "imported.toml")
+        assert stored.criteria["rms_error"] == 0.05 and stored.d_max == 0.06
+
+        r = http.post("/api/presets/import?name=renamed", content=text, headers=_toml(teacher))
+        assert r.status_code == 200 and r.json()["preset"]["name"] == "renamed"
+
+        bad = {
+            "name = [": "toml",  # not TOML at all
+            text.replace("max = 0.06", "max = 0.2", 1): "reference.max",
+            text.replace("[criteria]", "[criteria]\nwobble = 1.0"): "criteria.wobble",
+            text.replace('name = "imported"', ""): "name",
+            text.replace('name = "imported"', 'name = "../evil"'): "name",
+        }
+        for body, field in bad.items():
+            r = http.post("/api/presets/import", content=body, headers=_toml(teacher))
+            assert r.status_code == 422, (field, r.text)
+            assert r.json()["field"] == field
+        r = http.post(
+            "/api/presets/import",
+            content=text.replace("max = 0.06", "max = 0.2", 1),
+            headers=_toml(teacher),
+        )
+        assert "[0, 0.08]" in r.json()["message"]  # the allowed range is named
+        r = http.post("/api/presets/import", content=b"x" * 70000, headers=_toml(teacher))
+        assert r.status_code == 422 and r.json()["field"] == "toml"
+    assert not (lab_server.data_dir / "presets" / "evil.toml").exists()
+
+
+def test_a_recording_stores_and_lists_its_criteria_results(lab_server):
+    with lab_server.client() as http:
+        teacher = _teacher(http)
+        preset = http.get("/api/presets/test-balance").json()
+        preset.update(name="graded", criteria={"peak_torque": 0.0, "ball_lost": False,
+                                               "rms_error": 0.05})  # fmt: skip
+        assert http.put("/api/presets/graded", json=preset, headers=teacher).status_code == 200
+        r = http.post("/api/presets/graded/activate", headers=teacher)
+        assert r.status_code == 200
+        rec_id = http.post("/api/recordings", json={"name": "graded"}, headers=teacher).json()["id"]
+        r = http.put("/api/reference", json={"d": 0.03}, headers=teacher)  # a step to follow
+        assert r.status_code == 200
+        end = time.monotonic() + 20
+        while time.monotonic() < end:  # until at least 1 s of samples is recorded
+            listed = {r["id"]: r for r in http.get("/api/recordings").json()}
+            if (listed[rec_id]["samples"] or 0) >= 200:
+                break
+            time.sleep(0.2)
+        assert http.post("/api/recordings/stop", headers=teacher).json()["id"] == rec_id
+        listed = {r["id"]: r for r in http.get("/api/recordings").json()}
+        meta = http.get(f"/api/recordings/{rec_id}.json").json()
+        text = http.get(f"/api/recordings/{rec_id}.csv").text
+        http.post("/api/presets/test-balance/activate", headers=teacher)
+
+    entry = listed[rec_id]
+    results = {c["name"]: c for c in entry["criteria"]}
+    assert set(results) == {"peak_torque", "ball_lost", "rms_error"}
+    assert results["peak_torque"]["pass"] is False  # the step needs torque
+    assert results["peak_torque"]["value"] > 0.0 and results["peak_torque"]["unit"] == "N m"
+    assert results["ball_lost"] == {
+        "name": "ball_lost", "limit": False, "value": False, "unit": "bool", "pass": True
+    }  # fmt: skip
+    assert entry["passed"] is False
+
+    rows = list(csv.DictReader(io.StringIO(text)))
+    assert list(rows[0]) == list(COLUMNS)  # the CSV keeps exactly the run.csv columns
+    summary = meta["summary"]
+    assert summary["criteria"] == entry["criteria"]
+    assert meta["samples"] == len(rows) >= 200
+    assert math.isclose(summary["duration"], len(rows) * 0.005, rel_tol=0.02)
+    balancing = [r for r in rows if r["mode"] == "balance" and r["d"] != ""]
+    rms = math.sqrt(
+        sum((float(r["d"]) - float(r["d_ref"])) ** 2 for r in balancing) / len(balancing)
+    )
+    assert math.isclose(summary["rms_error"], rms, rel_tol=1e-3, abs_tol=1e-6)
+    peak = max(abs(float(r["tau"])) for r in rows)
+    assert math.isclose(results["peak_torque"]["value"], peak, rel_tol=1e-4)
+    assert results["rms_error"]["pass"] is (rms <= 0.05)
