@@ -160,7 +160,8 @@ class Lab:
             try:
                 self.recorder.write(samples)
             except OSError as exc:  # disk full or gone: stop recording, tell everyone
-                self.recorder.stop()
+                with contextlib.suppress(OSError):  # closing it may fail the same way
+                    self.recorder.stop()
                 self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
             clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
             self.hub.broadcast(
@@ -533,14 +534,23 @@ def create_app(config: ServerConfig) -> FastAPI:
             "rig": config.rig,
             "rate_hz": config.rate_hz,
         }
-        rec_id = lab.recorder.start(body.name if body else None, meta)
+        try:
+            rec_id = lab.recorder.start(body.name if body else None, meta)
+        except OSError as exc:  # the data dir's disk is full or gone
+            return JSONResponse({"detail": f"cannot start a recording: {exc}"}, 507)
         lab.publish_event({"kind": "recording", "message": f"recording {rec_id} started"})
         return {"id": rec_id}
 
     @app.post("/api/recordings/stop")
     async def stop_recording(token: str | None = token_dep):
         lab.auth.require_command(token)
-        rec_id = lab.recorder.stop()
+        rec_id = lab.recorder.active
+        try:
+            lab.recorder.stop()
+        except OSError as exc:  # the disk filled up: what reached it is kept
+            lab.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            return JSONResponse({"detail": f"recording {rec_id} stopped, not all saved: {exc}"},
+                                507)  # fmt: skip
         if rec_id:
             lab.publish_event({"kind": "recording", "message": f"recording {rec_id} stopped"})
         return {"id": rec_id}

@@ -11,6 +11,7 @@ with (:func:`server.metrics.check_criteria`) go into the sidecar. Ids are
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -131,10 +132,6 @@ class Recorder:
         while (self.folder / f"{rec_id}.csv").exists():
             n += 1
             rec_id = check_id(f"{stamp}-{name or 'rec'}-{n}")
-        self._file = (self.folder / f"{rec_id}.csv").open("w", newline="")
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(COLUMNS)
-        self._file.flush()
         self._meta = {
             "id": rec_id,
             "version": version(),
@@ -144,7 +141,16 @@ class Recorder:
             "samples": 0,
             **meta,
         }
-        _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
+        file = (self.folder / f"{rec_id}.csv").open("w", newline="")
+        try:  # a full disk fails here: no half-open recording is left behind
+            csv.writer(file).writerow(COLUMNS)
+            file.flush()
+            _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
+        except OSError:
+            with contextlib.suppress(OSError):
+                file.close()
+            raise
+        self._file, self._writer = file, csv.writer(file)
         self.active = rec_id
         self._last_flush = time.monotonic()
         self._columns = {c: [] for c in _SUMMARY_COLUMNS}
@@ -176,9 +182,11 @@ class Recorder:
         rec_id = self.active
         if rec_id is None or self._file is None:
             return None
-        self._file.close()
-        self._file = self._writer = None
-        self.active = None
+        try:
+            self._file.close()  # may raise (disk full): the recording ends all the same
+        finally:
+            self._file = self._writer = None
+            self.active = None
         self._meta["stopped"] = datetime.now(UTC).isoformat()
         criteria = (self._meta.get("preset") or {}).get("criteria", {})
         self._meta["summary"] = run_summary(self._columns, self._events, criteria)

@@ -1,0 +1,418 @@
+"""Faults on a running server (sim and emulated rig): the safe reaction, what users see,
+and that nothing recorded is lost.
+
+Faults are injected inside the loop process: the server's core is a :class:`FaultyLab`
+(a LabCore with one extra ``inject`` command, sent with ``runtime.call``), which stalls
+the camera or hides the ball at the Rig interface, or drives the emulated moteus's own
+fault API (a motor fault, a silent CAN bus). The process tests run ``flyingball serve``
+as a child and kill it (SIGTERM, SIGKILL) while it records; the disk-full test puts the
+data directory on a 24 KiB tmpfs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import functools
+import io
+import itertools
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+import websockets
+
+from server.api.app import ServerConfig, create_app
+from server.api.recordings import COLUMNS
+from server.api.serve import uvicorn_config
+from server.lab import LabCore
+from server.presets import Preset
+from tests.conftest import LabServer, _presets
+
+ROOT = Path(__file__).resolve().parents[1]
+P = 0.005  # s, the loop period at 200 Hz
+
+
+class FaultyLab(LabCore):
+    """A LabCore that accepts ``{"type": "inject", "fault": ...}`` (tests only)."""
+
+    def _cmd_inject(self, c: dict) -> dict:
+        fault, rig = c["fault"], self.rig
+        if fault == "motor":
+            rig.emulator.inject_fault(33)
+        elif fault == "can_silent":
+            rig.emulator.silent = bool(c.get("on", True))
+        elif fault == "clear":  # the rig's own read again
+            vars(rig).pop("read", None)
+        elif fault == "kick":  # far harder than the API's push allows: off the beam it goes
+            rig.push(1.0)
+            rig.push(1.0)
+        elif fault in ("camera_stall", "no_ball"):
+            read, frozen = rig.read, []
+
+            def faulty_read(t: float):
+                r = read(t)
+                if fault == "camera_stall":  # the newest frame stays the one before the stall
+                    frozen[:] = frozen or [r.camera]
+                    return dataclasses.replace(r, camera=frozen[0])
+                cam = r.camera and dataclasses.replace(r.camera, found=False, x=math.nan,
+                                                       y=math.nan)  # fmt: skip
+                return dataclasses.replace(r, camera=cam)
+
+            rig.read = faulty_read
+        else:
+            raise ValueError(f"fault: unknown {fault!r}")
+        return {"fault": fault}
+
+
+def _faulty_core(preset: dict, rig: str, rate_hz: float) -> FaultyLab:
+    return FaultyLab(Preset.from_dict(preset), rig=rig, rate_hz=rate_hz)
+
+
+@contextlib.contextmanager
+def _server(root: Path, rig: str = "sim", rate_hz: float = 200.0, **kw) -> Iterator[LabServer]:
+    """A lab server in this process (uvicorn thread) whose core is a :class:`FaultyLab`."""
+    config = ServerConfig(
+        data_dir=kw.pop("data_dir", root / "data"),
+        presets_dir=_presets(root / "presets"),
+        preset="test-balance",
+        viser_port=None,
+        rig=rig,
+        rate_hz=rate_hz,
+        core_factory=lambda preset: functools.partial(_faulty_core, preset, rig, rate_hz),
+        **kw,
+    )
+    app = create_app(config)
+    server = uvicorn.Server(uvicorn_config(app, "127.0.0.1", 0))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    end = time.monotonic() + 30
+    while not server.started and thread.is_alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    assert server.started, "the lab server did not start"
+    port = server.servers[0].sockets[0].getsockname()[1]
+    try:
+        yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, 0, app)
+    finally:
+        server.should_exit = True
+        thread.join(15)
+
+
+def _inject(lab: LabServer, **cmd) -> dict:
+    return lab.app.state.lab.runtime.call({"type": "inject", **cmd}, timeout=5.0)
+
+
+def _drive(http: httpx.Client) -> dict[str, str]:
+    return {"Authorization": f"Bearer {http.post('/api/driver').json()['token']}"}
+
+
+def _events(lab: LabServer, kind: str) -> list[str]:
+    return [e["message"] for e in httpx.get(f"{lab.url}/api/events").json() if e["kind"] == kind]
+
+
+def _rows(text: str) -> list[list[str]]:
+    """The complete CSV rows after the header (a torn last line is dropped)."""
+    rows = list(csv.reader(io.StringIO(text)))
+    assert tuple(rows[0]) == COLUMNS
+    return [r for r in rows[1:] if len(r) == len(COLUMNS)]
+
+
+def _assert_contiguous(rows: list[list[str]]) -> None:
+    t = [float(r[0]) for r in rows]
+    assert len(t) > 10 and {round(b - a, 6) for a, b in itertools.pairwise(t)} == {P}
+
+
+@pytest.fixture(scope="module")
+def sim_lab(tmp_path_factory) -> Iterator[LabServer]:
+    with _server(tmp_path_factory.mktemp("faults-sim")) as lab:
+        yield lab
+
+
+@pytest.fixture(scope="module")
+def emulated_lab(tmp_path_factory) -> Iterator[LabServer]:
+    # the emulated rig renders and detects frames in the loop: 100 Hz leaves it room
+    with _server(tmp_path_factory.mktemp("faults-emu"), rig="emulated", rate_hz=100.0) as lab:
+        yield lab
+
+
+def _restart(lab: LabServer, http: httpx.Client, auth: dict) -> None:
+    """Back to a fresh balancing run (the previous test may have stopped the rig)."""
+    _inject(lab, fault="clear")
+    lab.app.state.lab.runtime.call({"type": "preset", "preset": lab.app.state.lab.preset.to_dict()})
+    assert http.post("/api/mode", json={"mode": "hold"}, headers=auth).status_code == 200
+    assert http.post("/api/mode", json={"mode": "balance"}, headers=auth).status_code == 200
+    assert lab.wait_for(lambda s: s["mode"] == "balance")["mode"] == "balance"
+
+
+@pytest.mark.parametrize("fault", ["camera_stall", "no_ball"])
+def test_a_camera_stall_or_a_lost_ball_levels_the_beam_and_the_recording_goes_on(sim_lab, fault):
+    with sim_lab.client() as http:
+        auth = _drive(http)
+        _restart(sim_lab, http, auth)
+        rec = http.post("/api/recordings", json={"name": fault}, headers=auth).json()["id"]
+        time.sleep(0.5)
+        _inject(sim_lab, fault=fault)
+        state = sim_lab.wait_for(lambda s: s["mode"] == "hold", timeout=5.0)
+        time.sleep(1.0)
+        state = sim_lab.state()
+        http.post("/api/recordings/stop", headers=auth)
+        text = http.get(f"/api/recordings/{rec}.csv").text
+        meta = http.get(f"/api/recordings/{rec}.json").json()
+        http.delete("/api/driver", headers=auth)
+    assert state["mode"] == "hold"  # the safe reaction: hold the beam level
+    assert abs(state["sample"]["theta"]) < 0.02
+    assert "ball not found: beam level" in _events(sim_lab, "safety")  # what users see
+    rows = _rows(text)
+    assert len(rows) == meta["samples"], meta  # nothing recorded is lost
+    _assert_contiguous(rows)
+    modes = [r[1] for r in rows]
+    assert modes[0] == "balance" and modes[-1] == "hold"
+
+
+def test_the_ball_falling_off_stops_the_rig(sim_lab):
+    with sim_lab.client() as http:
+        auth = _drive(http)
+        _restart(sim_lab, http, auth)
+        rec = http.post("/api/recordings", json={"name": "falls"}, headers=auth).json()["id"]
+        assert http.post("/api/mode", json={"mode": "hold"}, headers=auth).status_code == 200
+        _inject(sim_lab, fault="kick")
+        state = sim_lab.wait_for(lambda s: s["mode"] == "stop", timeout=5.0)
+        time.sleep(0.5)
+        http.post("/api/recordings/stop", headers=auth)
+        rows = _rows(http.get(f"/api/recordings/{rec}.csv").text)
+        refused = http.post("/api/mode", json={"mode": "balance"}, headers=auth)
+        http.post("/api/sim/reset", json={"d": 0.0}, headers=auth)
+        http.delete("/api/driver", headers=auth)
+    assert state["mode"] == "stop"
+    assert state["safety"] == {"ok": False, "reason": "the ball fell off the beam"}
+    assert "the ball fell off the beam" in _events(sim_lab, "safety")
+    assert refused.status_code == 422 and "hold" in refused.json()["message"]  # re-arm first
+    _assert_contiguous(rows)
+    assert rows[-1][1] == "stop" and float(rows[-1][13]) == 0.0  # tau: no torque
+    assert "lost" in {r[3] for r in rows}  # the fall itself is in the recording
+
+
+def test_the_driver_disconnecting_mid_throw_stops_the_throw(sim_lab):
+    with sim_lab.client() as http:
+        auth = _drive(http)
+        _restart(sim_lab, http, auth)
+        token = auth["Authorization"][7:]
+        time.sleep(1.0)
+
+        async def throw_and_vanish():
+            async with websockets.connect(sim_lab.url.replace("http", "ws") + "/ws") as ws:
+                await ws.send(json.dumps({"type": "auth", "id": 1, "token": token}))
+                cmd = {"type": "mode", "mode": "throw", "release": -0.04, "target": 0.04}
+                await ws.send(json.dumps({"type": "command", "id": 2, "command": cmd}))
+                for _ in range(200):
+                    msg = json.loads(await ws.recv())
+                    if msg["type"] in ("ack", "error") and msg["id"] == 2:
+                        break
+                ws.transport.abort()  # the browser tab is gone, no close frame
+                return msg
+
+        reply = asyncio_run(throw_and_vanish())
+        state = sim_lab.wait_for(lambda s: s["mode"] == "stop", timeout=5.0)
+        after = http.put("/api/reference", json={"d": 0.0}, headers=auth)
+    assert reply["type"] == "ack" and reply["result"]["mode"] == "throw", reply
+    assert state["mode"] == "stop" and state["driver"] is None
+    assert "the driver disconnected" in _events(sim_lab, "driver")
+    assert any("the driver disconnected during throw" in m for m in _events(sim_lab, "mode"))
+    assert after.status_code == 403  # the lease went with the socket
+
+
+def test_an_expired_lease_stops_a_throw_and_frees_the_rig(sim_lab, monkeypatch):
+    with sim_lab.client() as http:
+        auth = _drive(http)
+        _restart(sim_lab, http, auth)
+        time.sleep(1.0)
+        throw = {"mode": "throw", "release": -0.04, "target": 0.04}
+        r = http.post("/api/mode", json=throw, headers=auth)
+        assert r.status_code == 200, r.text
+        monkeypatch.setattr(sim_lab.app.state.lab.auth, "lease_timeout", 0.5)  # s, not 60
+        state = sim_lab.wait_for(lambda s: s["driver"] is None, timeout=5.0)  # 1 s lease
+        state = sim_lab.wait_for(lambda s: s["mode"] == "stop", timeout=5.0)
+        after = http.put("/api/reference", json={"d": 0.0}, headers=auth)
+        again = http.post("/api/driver")
+        http.delete("/api/driver", headers=_bearer(again.json()["token"]))
+    assert state["mode"] == "stop" and after.status_code == 403
+    assert "the driver lease expired (inactivity)" in _events(sim_lab, "driver")
+    assert again.status_code == 200  # someone else may drive now
+
+
+def _bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def asyncio_run(coro):
+    import asyncio
+
+    return asyncio.run(coro)
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        ("motor", "motor: fault 33: motor driver fault"),
+        ("can_silent", "motor: CAN timeout: no reply from moteus id 1 within 500 ms"),
+    ],
+)
+def test_motor_and_can_faults_on_the_emulated_rig_stop_it(emulated_lab, fault, reason):
+    lab = emulated_lab.app.state.lab
+    with emulated_lab.client() as http:
+        auth = _drive(http)
+        _restart(emulated_lab, http, auth)
+        rec = http.post("/api/recordings", json={"name": fault}, headers=auth).json()["id"]
+        time.sleep(0.5)
+        _inject(emulated_lab, fault=fault)
+        state = emulated_lab.wait_for(lambda s: s["mode"] == "stop", timeout=10.0)
+        if fault == "can_silent":
+            _inject(emulated_lab, fault=fault, on=False)
+        time.sleep(0.5)
+        http.post("/api/recordings/stop", headers=auth)
+        rows = _rows(http.get(f"/api/recordings/{rec}.csv").text)
+        rearm = http.post("/api/mode", json={"mode": "hold"}, headers=auth)
+        rearmed = emulated_lab.wait_for(lambda s: s["safety"]["ok"], timeout=5.0)
+        http.delete("/api/driver", headers=auth)
+    assert state["mode"] == "stop" and state["safety"] == {"ok": False, "reason": reason}
+    assert reason in _events(emulated_lab, "safety")
+    assert rows[-1][1] == "stop" and float(rows[-1][13]) == 0.0  # no torque once stopped
+    t = [float(r[0]) for r in rows]
+    assert len(t) > 10 and {round(b - a, 6) for a, b in itertools.pairwise(t)} == {0.01}
+    assert rearm.status_code == 200 and rearmed["safety"]["ok"] is True
+    assert lab.runtime.running
+
+
+# -- the server process killed while recording ----------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _serve(data: Path, port: int) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port",
+           str(port), "--viser-port", "0", "--data-dir", str(data)]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    end = time.monotonic() + 60  # a busy machine (pytest -n auto) starts it slowly
+    while time.monotonic() < end and proc.poll() is None:
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).json()["ok"]:
+                return proc
+        time.sleep(0.1)
+    proc.kill()
+    raise AssertionError("flyingball serve did not start")
+
+
+def _record_then_kill(base: str, proc: subprocess.Popen, sig: int) -> tuple[str, float]:
+    """Record 3 s, send ``sig``; the recording's id and the loop time just before."""
+    with httpx.Client(base_url=base, timeout=10) as http:
+        auth = _drive(http)
+        rec = http.post("/api/recordings", json={"name": sig.name}, headers=auth).json()["id"]
+        time.sleep(3.0)
+        t_last = http.get("/api/state").json()["sample"]["t"]
+        loop_pid = http.get("/api/loop").json()["pid"]
+    proc.send_signal(sig)
+    proc.wait(15)
+    for _ in range(100):  # SIGKILL: the orphaned loop sees its parent gone and stops
+        if not Path(f"/proc/{loop_pid}").exists():
+            break
+        time.sleep(0.05)
+    assert not Path(f"/proc/{loop_pid}").exists()
+    return rec, t_last
+
+
+def _check_recording(folder: Path, rec: str, t_last: float) -> tuple[list, dict]:
+    """The killed recording is readable, gap-free and misses at most 1 s; rows, sidecar."""
+    rows = _rows((folder / f"{rec}.csv").read_text())
+    _assert_contiguous(rows)
+    assert t_last - float(rows[-1][0]) <= 1.0  # the file is flushed at least once a second
+    meta = json.loads((folder / f"{rec}.json").read_text())
+    assert meta["id"] == rec and meta["columns"] == list(COLUMNS)  # the sidecar is whole
+    return rows, meta
+
+
+def test_a_killed_server_leaves_a_readable_recording_missing_at_most_1_s(tmp_path):
+    """SIGKILL, then (on the restarted server, which serves the killed one) SIGTERM."""
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    folder = tmp_path / "recordings"
+    proc = _serve(tmp_path, port)
+    try:
+        killed, t_killed = _record_then_kill(base, proc, signal.SIGKILL)
+        rows, meta = _check_recording(folder, killed, t_killed)
+        assert "stopped" not in meta  # no time to close it: the CSV itself is the record
+        proc = _serve(tmp_path, port)
+        listed = {r["id"]: r for r in httpx.get(f"{base}/api/recordings").json()}
+        served = httpx.get(f"{base}/api/recordings/{killed}.csv").text
+        assert killed in listed and listed[killed]["active"] is False
+        assert len(_rows(served)) == len(rows)
+        termed, t_termed = _record_then_kill(base, proc, signal.SIGTERM)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    rows, meta = _check_recording(folder, termed, t_termed)
+    assert meta["stopped"] and meta["samples"] == len(rows)  # a graceful stop closes it
+
+
+# -- the data directory's disk is full ----------------------------------------------------
+@pytest.fixture
+def tiny_disk(tmp_path) -> Iterator[Path]:
+    """A 24 KiB tmpfs (needs root; skipped elsewhere)."""
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24k", "tmpfs", str(mount)],
+                          capture_output=True)  # fmt: skip
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def _fill(folder: Path) -> Path:
+    """Fill the disk under ``folder`` to the last byte; the filler file."""
+    filler = folder / "filler"
+    with contextlib.suppress(OSError), filler.open("wb", buffering=0) as f:
+        while True:
+            f.write(b"\0" * 512)
+    return filler
+
+
+def test_a_full_disk_stops_the_recording_with_a_message_and_the_loop_goes_on(tmp_path, tiny_disk):
+    with _server(tmp_path, data_dir=tiny_disk) as lab, lab.client() as http:
+        auth = _drive(http)
+        rec = http.post("/api/recordings", json={"name": "full"}, headers=auth).json()["id"]
+        state = lab.wait_for(lambda s: s["recording"] is None, timeout=30.0)
+        events = _events(lab, "error")
+        csv_path = tiny_disk / "recordings" / f"{rec}.csv"
+        on_disk = _rows(csv_path.read_text())
+        filler = _fill(tiny_disk)
+        refused = http.post("/api/recordings", json={"name": "no-room"}, headers=auth)
+        filler.unlink()
+        csv_path.unlink()  # the teacher frees space: recording works again
+        again = http.post("/api/recordings", json={"name": "after"}, headers=auth)
+        time.sleep(0.3)
+        stopped = http.post("/api/recordings/stop", headers=auth).json()
+        after = _rows(http.get(f"/api/recordings/{again.json()['id']}.csv").text)
+        http.delete("/api/driver", headers=auth)
+        health = http.get("/healthz").json()
+    assert state["recording"] is None and state["loop_running"] is True
+    assert any(m.startswith("recording stopped: [Errno 28] No space left") for m in events)
+    _assert_contiguous(on_disk)  # what reached the disk is whole, from the start
+    assert refused.status_code == 507 and "No space left" in refused.json()["detail"]
+    assert again.status_code == 200 and stopped["id"] == again.json()["id"]
+    _assert_contiguous(after)
+    assert health["ok"] is True
