@@ -17,6 +17,9 @@ const app = {
   replay: null,
   plotDirty: false,
   gainsBuilt: "",
+  presets: null, // GET /api/presets (teacher)
+  editing: null, // the preset being edited: { name, base, fresh }
+  shownResults: "",
 };
 
 // -- messages -------------------------------------------------------------------------
@@ -214,16 +217,171 @@ $("preset-activate").onclick = () =>
   api("POST", `/api/presets/${encodeURIComponent($("preset-select").value)}/activate`, undefined, app.teacher)
     .catch((e) => say(e.message));
 
-async function loadPresets() {
+async function loadPresets(select) {
   const res = await api("GET", "/api/presets");
+  app.presets = res;
   const sel = $("preset-select");
+  const want = select || sel.value || res.active;
   sel.innerHTML = "";
   for (const [name, p] of Object.entries(res.presets)) {
-    const opt = new Option(`${p.title} (${name})`, name, false, name === res.active);
-    sel.add(opt);
+    sel.add(new Option(`${p.title} (${name})`, name, false, name === want));
   }
-  for (const e of res.errors) say(`preset skipped: ${e}`);
+  updateExportLink();
+  if (app.teacher) for (const e of res.errors) say(`preset skipped: ${e}`);
 }
+
+// -- teacher: preset editor, export, import -------------------------------------------
+function updateExportLink() {
+  const name = $("preset-select").value;
+  $("preset-export").href = `/api/presets/${encodeURIComponent(name)}.toml`;
+  $("preset-export").download = `${name}.toml`;
+}
+$("preset-select").onchange = updateExportLink;
+
+// One editor input: `field` is the API's field name, so a 422 lands next to it.
+function field(parent, label, fieldName, value, kind = "number") {
+  const wrap = document.createElement("label");
+  wrap.className = "field";
+  wrap.append(`${label} `);
+  let input;
+  if (kind === "select") {
+    input = document.createElement("select");
+    for (const [v, text] of [["", "not checked"], ["true", "true"], ["false", "false"]]) {
+      input.add(new Option(text, v, false, String(value ?? "") === v));
+    }
+  } else {
+    input = document.createElement("input");
+    input.type = kind;
+    if (kind === "checkbox") input.checked = !!value;
+    else input.value = value ?? "";
+    if (kind === "number") input.step = "any";
+  }
+  input.dataset.field = fieldName;
+  const err = document.createElement("small");
+  err.className = "field-error";
+  err.dataset.errorFor = fieldName;
+  wrap.append(input, err);
+  parent.append(wrap);
+  return input;
+}
+
+function openEditor(name, fresh) {
+  const base = structuredClone(app.presets.presets[name]);
+  const target = fresh ? `${name}-copy` : name;
+  app.editing = { base, fresh };
+  $("editor-title").textContent = fresh ? `New preset from ${name}` : `Edit ${name}`;
+  const box = $("editor-fields");
+  box.innerHTML = "";
+  const head = document.createElement("fieldset");
+  head.innerHTML = "<legend>Preset</legend>";
+  field(head, "name", "name", target, "text").readOnly = !fresh;
+  field(head, "title", "title", fresh ? `${base.title} (copy)` : base.title, "text");
+  const ref = document.createElement("fieldset");
+  ref.innerHTML = "<legend>Reference, m</legend>";
+  for (const k of ["min", "max", "d"]) field(ref, k, `reference.${k}`, base.reference[k]);
+  const gains = document.createElement("fieldset");
+  gains.innerHTML = "<legend>Parameters (value, range, locked)</legend>";
+  for (const [g, spec] of Object.entries(base.gains)) {
+    const row = document.createElement("div");
+    row.className = "gain-row";
+    row.append(Object.assign(document.createElement("b"), { textContent: g }));
+    if (typeof spec.value === "boolean") {
+      field(row, "on", `gains.${g}.value`, spec.value, "checkbox");
+    } else {
+      for (const k of ["value", "min", "max"]) field(row, k, `gains.${g}.${k}`, spec[k]);
+      row.append(Object.assign(document.createElement("small"), { textContent: spec.unit || "" }));
+    }
+    field(row, "locked", `gains.${g}.locked`, spec.locked, "checkbox");
+    gains.append(row);
+  }
+  const crit = document.createElement("fieldset");
+  crit.innerHTML = "<legend>Success criteria (empty: not checked)</legend>";
+  for (const [c, kind] of Object.entries(app.presets.criteria_kinds)) {
+    const label = `${c.replaceAll("_", " ")} (${kind.compare === "equal" ? "must be" : kind.compare}${kind.unit === "bool" ? "" : ", " + kind.unit})`;
+    field(crit, label, `criteria.${c}`, base.criteria?.[c], kind.unit === "bool" ? "select" : "number");
+  }
+  box.append(head, ref, gains, crit);
+  clearErrors();
+  $("preset-editor").hidden = false;
+  $("preset-editor").scrollIntoView({ block: "nearest" });
+}
+
+function readEditor() {
+  const out = structuredClone(app.editing.base);
+  out.criteria = {};
+  for (const input of $("editor-fields").querySelectorAll("[data-field]")) {
+    const path = input.dataset.field.split(".");
+    let value;
+    if (input.type === "checkbox") value = input.checked;
+    else if (input.type === "text") value = input.value.trim();
+    else if (input.tagName === "SELECT") {
+      if (input.value === "") continue;
+      value = input.value === "true";
+    } else if (input.value.trim() === "") {
+      if (path[0] === "criteria") continue;
+      value = null; // the server names the field: "must be a number"
+    } else value = Number(input.value);
+    let node = out;
+    for (const key of path.slice(0, -1)) node = node[key] ??= {};
+    node[path[path.length - 1]] = value;
+  }
+  return out;
+}
+
+function clearErrors() {
+  for (const el of document.querySelectorAll("#preset-editor .field-error")) el.textContent = "";
+  for (const el of document.querySelectorAll("#preset-editor .invalid")) el.classList.remove("invalid");
+}
+
+// Show a 422 next to its field (the API's `field`, e.g. "gains.kp.max"); else below the form.
+function showFieldError(fieldName, message) {
+  let name = fieldName;
+  let target = null;
+  while (name && !(target = document.querySelector(`#preset-editor [data-error-for="${CSS.escape(name)}"]`))) {
+    name = name.includes(".") ? name.slice(0, name.lastIndexOf(".")) : "";
+  }
+  if (!target) { $("editor-error").textContent = message; return; }
+  target.textContent = message.startsWith(`${fieldName}: `) ? message.slice(fieldName.length + 2) : message;
+  const input = document.querySelector(`#preset-editor [data-field="${CSS.escape(name)}"]`);
+  if (input) { input.classList.add("invalid"); input.focus(); }
+}
+
+$("preset-edit").onclick = () => openEditor($("preset-select").value, false);
+$("preset-duplicate").onclick = () => openEditor($("preset-select").value, true);
+$("editor-cancel").onclick = () => { $("preset-editor").hidden = true; };
+$("preset-editor").onsubmit = async (ev) => {
+  ev.preventDefault();
+  clearErrors();
+  const body = readEditor();
+  const res = await fetch(`/api/presets/${encodeURIComponent(body.name)}`, {
+    method: "PUT",
+    headers: { "content-type": "application/json", authorization: `Bearer ${app.teacher}` },
+    body: JSON.stringify(body),
+  });
+  const data = await res.json().catch(() => null);
+  if (res.status === 422 && data && data.field) return showFieldError(data.field, data.message);
+  if (!res.ok) { $("editor-error").textContent = errorText(data, res.status); return; }
+  say(`preset ${body.name} saved`, "info");
+  app.editing = { base: data.preset, fresh: false };
+  await loadPresets(body.name);
+  $("editor-title").textContent = `Edit ${body.name} (saved)`;
+  $("editor-fields").querySelector('[data-field="name"]').readOnly = true;
+};
+
+$("import-btn").onclick = async () => {
+  $("import-error").textContent = "";
+  const file = $("import-file").files[0];
+  if (!file) { $("import-error").textContent = "choose a .toml file first"; return; }
+  const res = await fetch("/api/presets/import", {
+    method: "POST",
+    headers: { "content-type": "application/toml", authorization: `Bearer ${app.teacher}` },
+    body: await file.text(),
+  });
+  const data = await res.json().catch(() => null);
+  if (!res.ok) { $("import-error").textContent = `${file.name}: ${errorText(data, res.status)}`; return; }
+  say(`preset ${data.preset.name} imported`, "info");
+  await loadPresets(data.preset.name);
+};
 
 // -- controls -------------------------------------------------------------------------
 function buildModes(st) {
@@ -391,8 +549,52 @@ async function loadRecordings() {
     play.textContent = "replay";
     play.onclick = () => startReplay(r.id);
     li.append(a, " ", meta, ` ${r.samples ?? "?"} samples${r.active ? " (recording)" : ""} `, play);
+    if (r.criteria && r.criteria.length) {
+      const badge = document.createElement("button");
+      badge.type = "button";
+      badge.className = `verdict ${r.passed ? "pass" : "fail"}`;
+      badge.textContent = r.passed ? "PASS" : "FAIL";
+      badge.title = "show the criteria";
+      badge.onclick = () => showResults(r);
+      li.append(" ", badge);
+    }
     ul.append(li);
   }
+  const last = list.find((r) => !r.active);
+  if (last && last.criteria && last.id !== app.shownResults) showResults(last);
+}
+
+// A criterion's value in the page's units (mm, %, s); null: not measured (e.g. never settled).
+function criterionText(value, unit) {
+  if (value === null || value === undefined) return "—";
+  if (unit === "bool") return value ? "true" : "false";
+  if (unit === "m") return `${(value * 1000).toFixed(2)} mm`;
+  if (unit === "fraction") return `${(value * 100).toFixed(1)} %`;
+  if (unit === "s") return `${value.toFixed(2)} s`;
+  return `${Number(value.toPrecision(3))} ${unit}`;
+}
+
+function showResults(r) {
+  app.shownResults = r.id;
+  $("results-id").textContent = `${r.id} (${r.preset_name || "?"})`;
+  const kinds = app.presets ? app.presets.criteria_kinds : {};
+  const tbody = $("criteria-table").querySelector("tbody");
+  tbody.innerHTML = "";
+  for (const c of r.criteria) {
+    const compare = (kinds[c.name] || {}).compare;
+    const sign = compare === "max" ? "≤ " : compare === "min" ? "≥ " : "";
+    const tr = document.createElement("tr");
+    tr.dataset.criterion = c.name;
+    for (const text of [c.name.replaceAll("_", " "), sign + criterionText(c.limit, c.unit),
+      criterionText(c.value, c.unit), c.pass ? "PASS" : "FAIL"]) {
+      tr.append(Object.assign(document.createElement("td"), { textContent: text }));
+    }
+    tr.lastChild.className = c.pass ? "pass" : "fail";
+    tbody.append(tr);
+  }
+  $("results-verdict").textContent = r.criteria.length
+    ? (r.passed ? "All criteria passed." : "Some criteria failed.")
+    : "This exercise has no success criteria.";
 }
 
 async function startReplay(id) {
@@ -438,6 +640,5 @@ async function loadHandout() {
 initPlots();
 connect();
 loadHandout().catch((e) => say(e.message));
-loadRecordings().catch((e) => say(e.message));
 setRole(app.token ? "driver" : app.teacher ? "teacher" : "observer");
-if (app.teacher) loadPresets().catch(() => {});
+loadPresets().then(loadRecordings).catch((e) => say(e.message)); // the criteria's kinds first
