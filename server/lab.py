@@ -33,10 +33,20 @@ ANGLE_LIMIT = 1.2
 RIGS = ("sim", "emulated")
 
 
+def initial_state(preset: Preset) -> dict[str, Any]:
+    """Where a simulated exercise starts: the ball at rest at ``reference.ball`` on the
+    top face, or on the tip of the right end (beam vertical) for rounded-end balancing."""
+    if preset.initial_mode == "balance_round":
+        return {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0,
+                "alpha": 0.0, "alpha_dot": 0.0}  # fmt: skip
+    return {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": preset.ball_initial,
+            "d_dot": 0.0}  # fmt: skip
+
+
 def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
     """The simulated rig, the emulated one (real driver code on a virtual CAN bus), or
     the hardware described by a rig config file."""
-    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": preset.ball_initial, "d_dot": 0.0}
+    x0 = initial_state(preset)
     if kind == "sim":
         settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
         return SimRig(params, settings, seed=seed, x0=x0)
@@ -99,7 +109,7 @@ class LabCore:
         """
         if hasattr(self, "preset") and isinstance(self.rig, SimRig):
             self.rig.set_sensor(**preset.sensor)
-            self.rig.reset_ball(preset.ball_initial)
+            self.rig.reset(initial_state(preset))
             self.safety = {"ok": True, "reason": ""}
         self.preset = preset
         self.program = list(preset.program)
@@ -243,14 +253,17 @@ class LabCore:
         return self.rig
 
     def _cmd_sim_reset(self, c: dict[str, Any]) -> dict[str, Any]:
-        d = c.get("d", self.preset.ball_initial)
-        if isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
+        d = c.get("d")
+        if d is None:  # back to where the exercise starts
+            self._sim().reset(initial_state(self.preset))
+        elif isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
             raise CommandError("d", f"must be within [-0.085, 0.085] m, got {d!r}")
-        self._sim().reset_ball(float(d))
+        else:
+            self._sim().reset_ball(float(d))
         self.safety = {"ok": True, "reason": ""}
         if self.supervisor.mode == Mode.STOP:
             self.supervisor.request_mode("hold", self.t, "ball reset")
-        return {"d": float(d)}
+        return {"d": d}
 
     def _cmd_sim_push(self, c: dict[str, Any]) -> dict[str, Any]:
         v = c.get("velocity")

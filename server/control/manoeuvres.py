@@ -13,6 +13,8 @@ from collections.abc import Callable
 
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.modes import Mode
+from server.control.revolve import RevolveBehaviour
+from server.control.round_balance import RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlanner
 from server.control.trajectory import ModelPredictor
 from sim.params import Params
@@ -53,10 +55,18 @@ class PredictedThrow:
 def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..., Behaviour]]:
     """Factories for the manoeuvres (keyword arguments of a mode request pass through).
 
-    Rounded-end balancing and the revolve are not built yet (see issue 3's notes).
+    ``balance_round`` expects the ball on the tip of the right end (a preset whose
+    initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
+    balancing on the other face, where it stays until another mode is requested.
     """
 
     def throw(release: float = -0.05, target: float = 0.05, **_: float) -> Behaviour:
         return PredictedThrow(params, release, target)
 
-    return {Mode.THROW: throw}
+    def revolve(target: float = 0.05, **_: float) -> Behaviour:
+        return RevolveBehaviour(params, final_d=target)
+
+    def round_balance(**_: float) -> Behaviour:
+        return RoundBalanceBehaviour(params, "lqr")
+
+    return {Mode.THROW: throw, Mode.REVOLVE: revolve, Mode.BALANCE_ROUND: round_balance}

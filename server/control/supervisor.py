@@ -73,6 +73,7 @@ class Supervisor:
         self._frame_seq = -1
         self._frame_coords = (math.nan, math.nan)
         self._mode_since = 0.0
+        self._revolve_done = False
         self._build()
         self.behaviour: Behaviour = Hold()
         self.events: list[dict[str, Any]] = []
@@ -128,6 +129,7 @@ class Supervisor:
         behaviour = Hold() if target == Mode.STOP else self.factories[target](**kwargs)
         tr = self.machine.request(target, t, reason)
         self._mode_since = t
+        self._revolve_done = False
         self.behaviour = behaviour
         self._pending_start = True
         self.cascade.reset()
@@ -196,6 +198,13 @@ class Supervisor:
         if action.failed:
             self.request_mode("hold", r.t, f"{mode.value} failed: {action.failed}")
             self.events.append({"kind": "safety", "t": r.t, "message": action.failed})
+        elif action.done and mode == Mode.REVOLVE:
+            if not self._revolve_done:  # it goes on balancing on the other face
+                self._revolve_done = True
+                message = "revolve finished: balancing on the other face"
+                self.events.append(
+                    {"kind": "mode", "t": r.t, "mode": mode.value, "message": message}
+                )
         elif action.done:
             self.request_mode("balance", r.t, f"{mode.value} finished")
         if action.torque is not None:

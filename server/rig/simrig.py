@@ -98,10 +98,12 @@ class SimRig:
         half = 0.5 * self.params.d1
         if not (math.isfinite(d) and -half <= d <= half):
             raise ValueError(f"d: must be within [-{half:g}, {half:g}] m, got {d!r}")
+        self.reset({"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0})
+
+    def reset(self, x0: State | Mapping[str, Any]) -> None:
+        """Put the physics in state ``x0`` now (the sensors and the clock go on)."""
         self._collect_events()
-        self.plant.reset(
-            {"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0}, t=self.t
-        )
+        self.plant.reset(x0, t=self.t)
 
     def push(self, velocity: float) -> None:
         """A disturbance: add ``velocity`` (m/s, along the beam) to a ball on a face."""
