@@ -9,8 +9,9 @@ latency, encoder quantization; the noise drawn from the seed). The *plant* draws
 physical parameter the throw depends on (m2, r2, I1, b1, b2, d1, r1) within +-5 % of
 the nominal set; the planner and the controllers keep the nominal set.
 
-Success: the ball landed (an impact), the throw reported finished (caught), the ball
-was never lost, and over the last ``SETTLED`` s of the run it lies on the beam within
+Success, over the preset's full 10 s: the ball landed (an impact), the throw reported
+finished (caught: 0.5 s within 3 mm), the ball was never lost, and over the last
+``SETTLED`` s of the run (the LQR balancing that follows) it lies on the beam within
 +-3 mm of the target.
 
     .venv/bin/python benchmarks/throw_success.py [--seeds 100] [--jobs 2]
@@ -19,6 +20,7 @@ was never lost, and over the last ``SETTLED`` s of the run it lies on the beam w
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -34,8 +36,6 @@ from sim import Params
 
 PERTURBED = ("m2", "r2", "I1", "b1", "b2", "d1", "r1")
 TOL, TARGET_RATE = 0.003, 0.90
-#: Run length (the preset requests the throw at 3 s; the catch is done by about 4.5 s), s.
-DURATION = 6.0
 #: The ball must stay within TOL of the target over this last part of the run, s.
 SETTLED = 0.5
 
@@ -49,41 +49,53 @@ def perturbed(seed: int, spread: float = 0.05) -> Params:
     )
 
 
-def trial(seed: int, duration: float = DURATION) -> dict[str, Any]:
-    """One run of the throw preset on a perturbed plant; the outcome flags and the error."""
+def trial(seed: int, duration: float | None = None) -> dict[str, Any]:
+    """One run of the throw preset (its full length unless ``duration``, s) on a perturbed
+    plant; the outcome flags, the error, where the ball first touched down and when the
+    throw reported finished."""
     preset = find_preset("throw")
+    duration = preset.length if duration is None else duration
     target = next(ev.target for ev in preset.program if ev.target is not None)
     rig = make_rig("sim", preset, perturbed(seed), seed)
     core = LabCore(preset, rig=rig, seed=seed, params=Params.thesis())
     rows: list[tuple[float, str, float]] = []
-    messages: list[str] = []
+    events: list[tuple[float, str]] = []
     phases: dict[str, None] = {}  # the throw's phases in order
 
     def collect(sample: dict[str, Any]) -> None:
         rows.append((sample["t"], sample["contact"], sample["d"]))
         if sample["mode"] == "throw":
             phases.setdefault(sample["phase"])
-        messages.extend(e["message"] for e in core.drain_events())
+        events.extend((e["t"], e["message"]) for e in core.drain_events())
 
     try:
         run_virtual(core, duration, collect)
     finally:
         core.close()
-    messages.extend(e["message"] for e in core.drain_events())
+    events.extend((e["t"], e["message"]) for e in core.drain_events())
+    messages = [m for _, m in events]
     t = np.array([r[0] for r in rows])
     contact = np.array([r[1] for r in rows])
     d = np.array([r[2] for r in rows])
     tail = t >= t[-1] - SETTLED
     landed = any(m.startswith("impact:") for m in messages)
-    caught = any("throw finished" in m for m in messages)
+    finished = [t for t, m in events if "throw finished" in m]
+    caught = bool(finished)
     lost = bool(np.any(contact == "lost"))
     on_face = bool(np.all(contact[tail] == "flat"))
     error = float(np.max(np.abs(d[tail] - target))) if on_face else float("inf")
     failed = [m for m in messages if "throw failed" in m]
+    launch = next((e.t for e in rig.events if e.kind == "liftoff"), math.inf)
+    hits = [e for e in rig.events if e.kind in ("bounce", "impact") and e.t > launch]
+    landing = hits[0].detail["x"] - target if hits else float("nan")  # beam near level
+    after = (t > hits[0].t) & (contact == "flat") if hits else np.zeros(len(t), bool)
+    furthest = float(np.max(d[after])) if np.any(after) else float("nan")
     ok = landed and caught and not lost and error <= TOL
     return {
         "landed": landed, "caught": caught, "lost": lost, "error": error, "ok": ok,
-        "failed": failed[0] if failed else "", "phases": list(phases),
+        "failed": failed[0] if failed else "", "phases": list(phases), "landing": landing,
+        "furthest": furthest,
+        "finished": finished[0] if finished else math.nan,
     }  # fmt: skip
 
 
@@ -107,6 +119,27 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"error over the last {SETTLED:g} s: median {np.median(errors) * 1e3:.2f} mm, "
             f"max {max(errors) * 1e3:.2f} mm (tolerance {TOL * 1e3:g} mm)"
+        )
+    landing = np.array([r["landing"] for r in results])
+    landing = landing[np.isfinite(landing)]
+    if len(landing):
+        print(
+            f"first touch-down from the target: median {np.median(landing) * 1e3:+.1f} mm, "
+            f"range {landing.min() * 1e3:+.1f} to {landing.max() * 1e3:+.1f} mm"
+        )
+    furthest = np.array([r["furthest"] for r in results])
+    furthest = furthest[np.isfinite(furthest)]
+    if len(furthest):
+        print(
+            f"furthest roll on the face after touch-down: median {np.median(furthest) * 1e3:.1f} "
+            f"mm, max {furthest.max() * 1e3:.1f} mm (the rounded end starts near 85 mm)"
+        )
+    done = np.array([r["finished"] for r in results])
+    done = done[np.isfinite(done)]
+    if len(done):
+        print(
+            f"throw finished (0.5 s within 3 mm) at t = {np.median(done):.2f} s median, "
+            f"{done.max():.2f} s latest (requested at 3 s)"
         )
     for seed, r in enumerate(results):
         if not r["ok"]:

@@ -94,3 +94,16 @@ def test_model_predictor_keeps_half_a_second_and_still_tracks():
     assert len(pred.history) == round(ModelPredictor.HISTORY / LOOP_DT)
     assert pred.history[-1][0] == pytest.approx(599 * LOOP_DT)
     assert est.d == pytest.approx(0.001, abs=1e-4)  # follows the frames' 1 mm offset
+
+
+def test_model_predictor_does_not_step_twice_at_one_tick():
+    """A behaviour's start and first update both ask for the estimate at the same tick."""
+    rest = Plant(x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0})
+    pred = ModelPredictor()
+    pred.start(rest.state, 3.0)
+    first = pred.update(3.0, 0.0, 0.0, None, 0.0)
+    again = pred.update(3.0, 0.0, 0.0, None, 0.5)
+    assert len(pred.history) == 1 and pred.plant.t == pytest.approx(3.0)
+    assert again.theta_dot == first.theta_dot == 0.0
+    pred.update(3.005, 0.0, 0.0, None, 0.0)
+    assert len(pred.history) == 2 and pred.plant.t == pytest.approx(3.005)

@@ -33,8 +33,13 @@ MAX_POINT = 0.07
 WIND_ANGLE, WIND_TIME, LAUNCH_AT = 0.04, 0.08, 0.12
 #: Launch ramp duration and the ramp back to the catch pose, s.
 LAUNCH_TIME, RETURN_TIME = 0.03, 0.08
-#: Beam speed at the catch as a fraction of the ball's speed, and the catch ramp, s.
-CATCH_FRACTION, CATCH_TIME = 0.6, 0.03
+#: Beam speed at the catch as a fraction of the ball's speed, and the catch ramp, s. With
+#: 0.7 the ball rolled at most 59 mm after touching down at ~48 mm (20 seeds through the
+#: lab, benchmarks/throw_success.py); 0.6 let it roll to 74 mm, 0.4 to 83 mm, 0.9 to 62 mm
+#: (the rounded end starts at 85 mm).
+CATCH_FRACTION, CATCH_TIME = 0.7, 0.03
+#: Acceleration of the approach's set point, m/s^2 (see ThrowBehaviour).
+APPROACH_ACCEL = 0.5
 #: Ticks fall on the waveform's breakpoints; it is read this much after a tick, s, so the
 #: planner and the loop take the same segment whatever the rounding of their clocks (a
 #: tick read on the earlier segment delays the launch by one tick and throws 25 mm long).
@@ -178,6 +183,11 @@ class ThrowBehaviour:
         self.plan = plan
         self.params = params or Params.thesis()
         self.tracking = TrackingPD()
+        # The approach takes over a ball another controller holds near the release point:
+        # its set point's rate ramps up (a step to 80 mm/s would be a 0.16 N m kick that
+        # lifts the ball off for a few ms). After the catch the ball rolls at 0.3 m/s and
+        # the set point starts at full rate.
+        self.approach = FaceBalancer(self.params, "top", ref_accel=APPROACH_ACCEL)
         self.balancer = FaceBalancer(self.params, "top")
 
     def start(self, est: Estimate) -> None:
@@ -185,9 +195,9 @@ class ThrowBehaviour:
         self.t0 = est.t
         self.t_phase = est.t
         self.still = 0.0
-        self.balancer.reset()
+        self.approach.reset()
         d0 = est.d if math.isfinite(est.d) else 0.0
-        self.balancer.set_reference(self.plan.release_d, ramp_from=d0)
+        self.approach.set_reference(self.plan.release_d, ramp_from=d0)
         self.catch_rate = self.plan.catch_rate
 
     def _enter(self, phase: str, t: float) -> None:
@@ -205,7 +215,7 @@ class ThrowBehaviour:
 
     def _approach(self, est: Estimate, dt: float) -> Action:
         p = self.plan
-        tau = self.balancer.torque(est, dt)
+        tau = self.approach.torque(est, dt)
         near = abs(est.d - p.release_d) < self.SETTLE_TOL and abs(est.d_dot) < self.SETTLE_SPEED
         self.still = self.still + dt if near else 0.0
         if self.still >= self.SETTLE_TIME:

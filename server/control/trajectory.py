@@ -280,12 +280,19 @@ class ModelPredictor:
         self.plant.reset(st, t)
 
     def update(self, t: float, theta: float, theta_dot: float, frame, tau_prev: float) -> Estimate:
-        """The estimate at tick ``t``; ``tau_prev`` is the torque applied since the last tick."""
-        if self.history:
-            self._step_present(tau_prev)
-        self.history.append((t, theta, theta_dot, 0.0))
-        if len(self.history) > self._keep:
-            del self.history[0]
+        """The estimate at tick ``t``; ``tau_prev`` is the torque applied since the last tick.
+
+        A second call at the same tick (a behaviour's ``start`` and its first ``update``)
+        does not step the model again: it would run 5 ms ahead until the replay passes it.
+        """
+        if self.history and t <= self.history[-1][0] + 1e-9:
+            self.history[-1] = (t, theta, theta_dot, self.history[-1][3])
+        else:
+            if self.history:
+                self._step_present(tau_prev)
+            self.history.append((t, theta, theta_dot, 0.0))
+            if len(self.history) > self._keep:
+                del self.history[0]
         if frame is not None and frame.seq != self.seq:
             self.seq, self.frame = frame.seq, frame
             if frame.found:
