@@ -31,12 +31,20 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from server.headless import apply_overrides, find_preset, run_preset
+    from server.headless import (
+        apply_values,
+        find_preset,
+        load_solution,
+        parse_overrides,
+        run_preset,
+    )
     from sim import Params
 
     preset = find_preset(args.preset)
     params = Params.from_toml(args.params) if args.params else Params.thesis()
-    preset, params = apply_overrides(preset, params, args.set or [])
+    values = load_solution(preset.name) if args.solution else {}
+    values.update(parse_overrides(args.set or []))  # --set wins over the solution
+    preset, params = apply_values(preset, params, values)
     out = Path(args.out) if args.out else None
     summary = run_preset(
         preset, args.duration, args.seed, out, params, progress=not args.quiet, rig=args.rig
@@ -260,6 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--preset", required=True, help="preset name (lab_exercises/) or TOML path")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override a gain, sensor.<setting> or params.<field>")  # fmt: skip
+    run.add_argument(
+        "--solution",
+        action="store_true",
+        help="apply the preset's reference solution (lab_exercises/solutions.toml)",
+    )
     run.add_argument("--duration", type=float, help="seconds (default: the program's length)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", help="directory for run.csv, summary.json and plot.png")

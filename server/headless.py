@@ -14,7 +14,14 @@ import numpy as np
 from server.lab import COLUMNS, LabCore
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
-from server.presets import SENSOR_LIMITS, Preset, PresetError, load_presets, shipped_presets_dir
+from server.presets import (
+    SENSOR_LIMITS,
+    SOLUTIONS_FILE,
+    Preset,
+    PresetError,
+    load_presets,
+    shipped_presets_dir,
+)
 from sim.params import Params
 
 
@@ -31,21 +38,28 @@ def find_preset(name: str, folders: list[Path] | None = None) -> Preset:
     return presets[name]
 
 
-def apply_overrides(preset: Preset, params: Params, items: list[str]) -> tuple[Preset, Params]:
-    """``key=value`` overrides: a gain name, ``sensor.<setting>`` or ``params.<field>``."""
-    data = preset.to_dict()
-    param_changes: dict[str, Any] = {}
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``key=value`` strings (``--set``) as a mapping; each value is read as TOML."""
+    values: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         key = key.strip()
         if not sep or not key:
             raise PresetError("--set", f"expected key=value, got {item!r}")
         try:
-            value = tomllib.loads(f"v = {text.strip()}")["v"]
+            values[key] = tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
-            value = text.strip()
+            values[key] = text.strip()
+    return values
+
+
+def apply_values(preset: Preset, params: Params, values: dict[str, Any]) -> tuple[Preset, Params]:
+    """Overrides by key: a gain name, ``sensor.<setting>`` or ``params.<field>``."""
+    data = preset.to_dict()
+    param_changes: dict[str, Any] = {}
+    for key, value in values.items():
         if isinstance(value, float) and not math.isfinite(value):
-            raise PresetError(key, f"must be a finite number, got {text!r}")
+            raise PresetError(key, f"must be a finite number, got {value!r}")
         if key.startswith("params."):
             param_changes[key[7:]] = value
         elif key.startswith("sensor."):
@@ -60,6 +74,47 @@ def apply_overrides(preset: Preset, params: Params, items: list[str]) -> tuple[P
             valid = [*sorted(data["gains"]), "sensor.<setting>", "params.<field>"]
             raise PresetError(key, f"unknown key for --set; valid: {', '.join(valid)}")
     return Preset.from_dict(data, source=preset.source), params.replace(**param_changes)
+
+
+def apply_overrides(preset: Preset, params: Params, items: list[str]) -> tuple[Preset, Params]:
+    """``--set`` items ``key=value``: a gain, ``sensor.<setting>`` or ``params.<field>``."""
+    return apply_values(preset, params, parse_overrides(items))
+
+
+def solutions_path() -> Path:
+    """The shipped presets' reference solutions: one table of overrides per preset name."""
+    return shipped_presets_dir() / SOLUTIONS_FILE
+
+
+def load_solution(name: str, path: Path | None = None) -> dict[str, Any]:
+    """The reference solution of preset ``name`` as ``--set`` keys and values.
+
+    A nested table (``sensor.latency = 0.06`` in TOML) becomes the dotted key
+    ``"sensor.latency"``; an empty table means the preset's initial values are the
+    solution. A preset without a table has no reference solution (a PresetError).
+    """
+    path = path or solutions_path()
+    try:
+        tables = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise PresetError("--solution", f"cannot read {path}: {exc}") from exc
+    if name not in tables:
+        raise PresetError(
+            "--solution",
+            f"no reference solution for {name!r} in {path.name}; "
+            f"presets with one: {', '.join(sorted(tables))}",
+        )
+    return _flatten(tables[name])
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def run_preset(

@@ -45,6 +45,8 @@ SENSOR_LIMITS = {
 #: The thesis saw the ball's d fluctuate +-0.5 mm at rest (section 7.2): sigma 0.25 mm.
 SENSOR_DEFAULTS = {"frame_period": 0.03, "latency": 0.03, "noise": 0.00025, "drop_rate": 0.0}
 REFERENCE_LIMIT = 0.08  # |d| a reference may ever ask for, m (d1/2 = 85 mm)
+#: The shipped presets' reference solutions (server/headless.py), not a preset.
+SOLUTIONS_FILE = "solutions.toml"
 
 
 class PresetError(ValueError):
@@ -249,7 +251,10 @@ def load_presets(folder: str | Path) -> tuple[dict[str, Preset], list[str]]:
     """Every ``*.toml`` preset in ``folder``; broken files are reported, not fatal."""
     presets: dict[str, Preset] = {}
     errors: list[str] = []
+    shipped = Path(folder).resolve() == shipped_presets_dir()
     for path in sorted(Path(folder).glob("*.toml")):
+        if shipped and path.name == SOLUTIONS_FILE:
+            continue
         try:
             preset = Preset.load(path)
         except PresetError as exc:
