@@ -4,11 +4,12 @@ The solutions live in ``lab_exercises/solutions.toml``; ``flyingball run --solut
 applies them. A tuning exercise must also *need* its tuning: its start values fail.
 Each run is the preset's own program on the simulated rig, seed 0; the step programs
 longer than 24 s are cut to their first steps (up and down, the largest included) to
-keep the file short. Seeds 0-4 of the full programs are in lab_exercises/README.md.
+keep the file short; lab_exercises/README.md has seeds 0-4 of the full programs.
 """
 
 from __future__ import annotations
 
+import re
 import tomllib
 
 import pytest
@@ -93,3 +94,18 @@ def test_cli_solution_flag_turns_a_failing_run_into_a_passing_one(capsys) -> Non
     assert main([*argv, "--solution"]) == 0
     assert main([*argv, "--solution", "--set", "ki=0.0021"]) == 1  # --set wins
     assert "[PASS] settling_time" in capsys.readouterr().out
+
+
+HANDOUTS = sorted(n for n in SHIPPED if find_preset(n).handout)
+ROW = re.compile(r"^\| `(\w+)` \| (?:`(true|false)`|[≤≥] ([0-9.e+-]+)[^|]*) \|", re.MULTILINE)
+
+
+@pytest.mark.parametrize("name", HANDOUTS)
+def test_handout_criteria_table_matches_the_preset(name: str) -> None:
+    preset = find_preset(name)
+    text = (shipped_presets_dir() / preset.handout).read_text()
+    table = text.split("## Success criteria", 1)[1].split("\n\n", 2)[1]
+    rows = {
+        key: (flag == "true") if flag else float(number) for key, flag, number in ROW.findall(table)
+    }
+    assert rows == preset.criteria
