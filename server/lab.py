@@ -64,6 +64,46 @@ def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
     raise ValueError(f"rig: must be one of {', '.join(RIGS)} or a rig config .toml, got {kind!r}")
 
 
+def rig_params(rig: str) -> Params:
+    """The model parameters for a rig: the thesis's for the simulated and emulated rigs,
+    the rig config's identified I1, b1 and torque limit for real hardware."""
+    if rig.endswith(".toml"):
+        from server.rig.config import RigConfig
+
+        return RigConfig.load(rig).params()
+    return Params.thesis()
+
+
+def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any]:
+    """The throws of a preset's program, planned ahead (keyed by release and target)."""
+    from server.control.throw import ThrowPlanner
+
+    planner = ThrowPlanner(params)
+    keys = {(e.release or -0.05, e.target or 0.05) for e in preset.program if e.mode == "throw"}
+    return {key: planner.plan(*key) for key in keys}
+
+
+def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
+    """Do a command's heavy computing before it goes to the loop (the web side calls this
+    in a worker thread): a throw is planned, a preset's program throws are planned.
+
+    A throw that cannot be planned raises :class:`CommandError` naming the field.
+    """
+    from server.control.throw import ThrowPlanner
+
+    if command.get("type") == "mode" and command.get("mode") == "throw":
+        key = (command.get("release", -0.05), command.get("target", 0.05))
+        try:
+            return {**command, "plan": ThrowPlanner(params).plan(*key)}
+        except ValueError as exc:
+            field = str(exc).split(":", 1)[0].removesuffix("_d") or "mode"
+            raise CommandError(field, str(exc)) from exc
+    if command.get("type") == "preset":
+        preset = Preset.from_dict(command["preset"])
+        return {**command, "plans": throw_plans(preset, params)}
+    return command
+
+
 class CommandError(ValueError):
     """A command the lab refuses; ``field`` names what is wrong."""
 
@@ -101,7 +141,7 @@ class LabCore:
         self.configure(preset)
 
     # -- configuration ----------------------------------------------------------------------
-    def configure(self, preset: Preset) -> None:
+    def configure(self, preset: Preset, plans: dict | None = None) -> None:
         """(Re)build the supervisor for ``preset`` and restart its program.
 
         On the simulated rig the preset's sensor settings apply and the ball is put
@@ -112,6 +152,7 @@ class LabCore:
             self.rig.reset(initial_state(preset))
             self.safety = {"ok": True, "reason": ""}
         self.preset = preset
+        self.plans = throw_plans(preset, self.params) if plans is None else plans
         self.program = list(preset.program)
         self._program_start = self.t
         self.supervisor = Supervisor(
@@ -171,6 +212,9 @@ class LabCore:
                 if ev.mode is not None and ev.mode != self.supervisor.mode.value:
                     kwargs = {k: getattr(ev, k) for k in ("release", "target")}
                     kwargs = {k: v for k, v in kwargs.items() if v is not None}
+                    if ev.mode == "throw":
+                        key = (kwargs.get("release", -0.05), kwargs.get("target", 0.05))
+                        kwargs["plan"] = self.plans.get(key)
                     self.supervisor.request_mode(ev.mode, t, "reference program", **kwargs)
             except ModeError as exc:
                 self._events.append({"kind": "error", "t": t, "message": f"program: {exc}"})
@@ -232,6 +276,8 @@ class LabCore:
                 kwargs[key] = self.preset.check_reference(c[key])
         if mode == "stop":
             return self._cmd_stop({"reason": c.get("reason", "stop requested")})
+        if mode == "throw" and c.get("plan") is not None:
+            kwargs["plan"] = c["plan"]  # planned on the web side by prepare()
         if self.supervisor.mode == Mode.STOP and mode != "hold":
             raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
         if mode == "hold" and self.supervisor.mode == Mode.STOP:
@@ -301,7 +347,7 @@ class LabCore:
         preset = c.get("preset")
         if not isinstance(preset, Preset):
             preset = Preset.from_dict(preset or {})
-        self.configure(preset)
+        self.configure(preset, c.get("plans"))
         return {"preset": preset.name}
 
     # -- views ------------------------------------------------------------------------------

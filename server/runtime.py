@@ -43,14 +43,10 @@ class LoopUnavailable(RuntimeError):
 
 def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -> Any:
     """Build the lab's ``LabCore`` inside the loop process (a picklable factory)."""
-    from server.lab import LabCore
+    from server.lab import LabCore, rig_params
     from server.presets import Preset
 
-    params = None
-    if rig.endswith(".toml"):  # the real rig: the controllers use its identified I1, b1
-        from server.rig.config import RigConfig
-
-        params = RigConfig.load(rig).params()
+    params = rig_params(rig)  # on a real rig the controllers use its identified I1, b1
     return LabCore(Preset.from_dict(preset), rig=rig, seed=seed, rate_hz=rate_hz, params=params)
 
 

@@ -185,3 +185,23 @@ def test_set_password_stores_a_hash_never_the_password(tmp_path, monkeypatch, ca
     monkeypatch.setattr("sys.stdin", io.StringIO("short\n"))
     assert main(["set-password", "--data-dir", str(tmp_path), "--stdin"]) == 2
     assert "at least" in capsys.readouterr().err
+
+
+def test_a_prepared_throw_is_not_planned_again_in_the_loop(monkeypatch):
+    from server.control.throw import ThrowPlanner
+    from server.lab import prepare
+    from sim import Params
+
+    lab = core(modes=["balance", "throw"], reference={"d": -0.05, "ball": -0.05})
+    run_virtual(lab, 0.5)
+    cmd = prepare({"type": "mode", "mode": "throw", "release": -0.05, "target": 0.05}, lab.params)
+    assert cmd["plan"].target_d == 0.05
+
+    def no_planning(*_):
+        raise AssertionError("the loop must not plan")
+
+    monkeypatch.setattr(ThrowPlanner, "plan", no_planning)
+    assert lab.apply(cmd)["mode"] == "throw"
+    with pytest.raises(CommandError) as err:  # bad points are refused before the loop
+        prepare({"type": "mode", "mode": "throw", "release": -0.05, "target": -0.06}, Params())
+    assert err.value.field == "release"

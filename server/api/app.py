@@ -28,12 +28,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from server.api import models
 from server.api.auth import Auth, AuthError, load_password_hash
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
+from server.lab import CommandError, prepare, rig_params
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 
@@ -94,6 +96,7 @@ class Lab:
             names = ", ".join(sorted(self.store.presets))
             raise ValueError(f"preset: no preset named {name!r}; available: {names}")
         self.preset: Preset = self.store.presets[name]
+        self.params = rig_params(config.rig)  # the model the planners use, as the loop's
         self.latest: dict[str, Any] = {}
         self.events: deque[dict[str, Any]] = deque(maxlen=50)
         self.scene: Any = None
@@ -249,12 +252,19 @@ class Lab:
         loop_cmd = self.validate(cmd, role)
         if self.runtime is None:
             raise LoopUnavailable("the control loop is not running")
+        try:  # heavy work (planning a throw) here, in a worker thread, never in the loop
+            loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
+        except CommandError as exc:
+            raise PresetError(exc.field, exc.message) from None
         result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
         return _jsonable(result)
 
     async def activate(self, preset: Preset) -> None:
         assert self.runtime is not None
-        fut = self.runtime.submit({"type": "preset", "preset": preset.to_dict()})
+        cmd = await run_in_threadpool(
+            prepare, {"type": "preset", "preset": preset.to_dict()}, self.params
+        )
+        fut = self.runtime.submit(cmd)
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
         self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})

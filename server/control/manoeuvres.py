@@ -1,6 +1,7 @@
 """The modes beyond flat balancing, by name, for the supervisor.
 
-The throw is planned on the model when it is requested and runs with the
+The throw is planned on the model (about 50 ms of computing: :func:`server.lab.prepare`
+does it before a command reaches the loop, so the loop never waits for it) and runs with the
 delay-compensating :class:`~server.control.trajectory.ModelPredictor` as its estimator
 (it needs the ball's velocity through lift-off, flight and impact, which the raw camera
 measurement in the supervisor's :class:`Estimate` does not give).
@@ -15,7 +16,7 @@ from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.modes import Mode
 from server.control.revolve import RevolveBehaviour
 from server.control.round_balance import RoundBalanceBehaviour
-from server.control.throw import ThrowBehaviour, ThrowPlanner
+from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
 from server.control.trajectory import ModelPredictor
 from sim.params import Params
 from sim.sensors import Frame
@@ -25,8 +26,10 @@ from sim.state import State
 class PredictedThrow:
     """A :class:`ThrowBehaviour` fed by a model predictor started from the measured ball."""
 
-    def __init__(self, params: Params, release: float, target: float) -> None:
-        self.plan = ThrowPlanner(params).plan(release, target)
+    def __init__(
+        self, params: Params, release: float, target: float, plan: ThrowPlan | None = None
+    ) -> None:
+        self.plan = plan or ThrowPlanner(params).plan(release, target)
         self.throw = ThrowBehaviour(self.plan, params)
         self.predictor = ModelPredictor(params)
         self.tau = 0.0
@@ -60,8 +63,10 @@ def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..
     balancing on the other face, where it stays until another mode is requested.
     """
 
-    def throw(release: float = -0.05, target: float = 0.05, **_: float) -> Behaviour:
-        return PredictedThrow(params, release, target)
+    def throw(
+        release: float = -0.05, target: float = 0.05, plan: ThrowPlan | None = None, **_: float
+    ) -> Behaviour:
+        return PredictedThrow(params, release, target, plan)
 
     def revolve(target: float = 0.05, **_: float) -> Behaviour:
         return RevolveBehaviour(params, final_d=target)
