@@ -196,12 +196,12 @@ def test_a_prepared_throw_is_not_planned_again_in_the_loop(monkeypatch):
     run_virtual(lab, 0.5)
     cmd = prepare({"type": "mode", "mode": "throw", "release": -0.05, "target": 0.05}, lab.params)
     assert cmd["plan"].target_d == 0.05
+    with pytest.raises(CommandError) as err:  # bad points are refused before the loop
+        prepare({"type": "mode", "mode": "throw", "release": -0.05, "target": -0.06}, Params())
+    assert err.value.field == "release"
 
     def no_planning(*_):
         raise AssertionError("the loop must not plan")
 
     monkeypatch.setattr(ThrowPlanner, "plan", no_planning)
     assert lab.apply(cmd)["mode"] == "throw"
-    with pytest.raises(CommandError) as err:  # bad points are refused before the loop
-        prepare({"type": "mode", "mode": "throw", "release": -0.05, "target": -0.06}, Params())
-    assert err.value.field == "release"
