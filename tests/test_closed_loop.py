@@ -47,3 +47,16 @@ def test_thesis_pid_settles_on_the_emulated_rig():
     for st in s["steps"]:
         assert st["settling_time"] < 2.0, st  # within +-2 mm (the issue asks +-3 mm)
         assert st["steady_state_error"] < 0.002, st
+
+
+def test_moteus_position_mode_is_an_alternative_actuator_path():
+    """The beam-angle loop closed inside the motor controller (kp, kd from the cascade)."""
+    from server.presets import Preset
+
+    base = find_preset("thesis-pid").to_dict()
+    base["program"] = {"steps": [0.0, 0.05], "step_duration": 2.5}
+    base["gains"]["position_mode"] = {"value": True}
+    s = run_preset(Preset.from_dict(base), seed=4)
+    assert not s["ball_lost"]
+    assert s["steps"][1]["settling_time"] < 2.0
+    assert s["steps"][1]["steady_state_error"] < 0.002

@@ -34,6 +34,9 @@ CASCADE_GAINS = {
     "rate_kp": Gain(_CASCADE.kp_velocity, 0.0, 1.0, "N m s/rad", help="rate error -> torque"),
     "rate_kd": Gain(_CASCADE.kd_velocity, 0.0, 0.01, "N m s^2/rad", help="beam acceleration"),
     "tilt_limit": Gain(0.35, 0.02, 1.0, "rad", help="largest beam angle the ball loop may ask"),
+    "position_mode": Gain(
+        False, help="track the beam angle in the motor controller (moteus position mode)"
+    ),
 }
 
 #: The thesis pipeline defaults to the printed gains (7.1), read as error in mm and angle

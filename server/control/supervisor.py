@@ -19,7 +19,7 @@ from typing import Any
 
 from server.control.balance import Hold, ThesisBalance
 from server.control.behaviour import Action, Behaviour, Estimate
-from server.control.cascade import CascadeController, CascadeGains
+from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
 from server.control.modes import Mode, ModeMachine, Transition
 from server.control.transforms import end_angle, signed_distance
 from server.rig.base import MotorCommand, RigReading
@@ -210,6 +210,15 @@ class Supervisor:
         if action.torque is not None:
             tau = action.torque + action.torque_ff
             theta_ref = math.nan if action.theta_ref is None else action.theta_ref
+        elif self.gains.get("position_mode"):  # the motor controller closes the angle loop
+            theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
+            pm = position_mode_gains(self.cascade.gains)
+            cmd = MotorCommand(
+                torque=action.torque_ff, position=theta_ref,
+                velocity=pm.velocity_scale * action.theta_dot_ref, kp=pm.kp, kd=pm.kd,
+                max_torque=self.cascade.gains.torque_limit,
+            )  # fmt: skip
+            return Tick(cmd, action, est, theta_ref, mode)
         else:
             theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
             tau = self.cascade.update(
