@@ -70,6 +70,8 @@ def test_reference_solution_passes_its_criteria(name: str) -> None:
     assert preset.criteria
     summary = run_preset(preset, DURATION.get(name), seed=0, params=params)
     assert _failed(summary) == {}
+    if preset.criteria.get("ball_lost") is False:  # and the supervisor never stepped in
+        assert [e["message"] for e in summary["events"] if e["kind"] == "safety"] == []
 
 
 @pytest.mark.parametrize("name", sorted(TUNING))
