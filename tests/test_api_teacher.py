@@ -140,3 +140,49 @@ def test_a_recording_stores_and_lists_its_criteria_results(lab_server):
     peak = max(abs(float(r["tau"])) for r in rows)
     assert math.isclose(results["peak_torque"]["value"], peak, rel_tol=1e-4)
     assert results["rms_error"]["pass"] is (rms <= 0.05)
+
+
+def _wait_stopped(http, rec_id: str) -> dict:
+    end = time.monotonic() + 20
+    listed = {}
+    while time.monotonic() < end:
+        listed = {r["id"]: r for r in http.get("/api/recordings").json()}
+        if not listed[rec_id]["active"]:
+            break
+        time.sleep(0.2)
+    return listed[rec_id]
+
+
+def test_the_exercise_program_is_recorded_and_graded(lab_server):
+    with lab_server.client() as http:
+        teacher = _teacher(http)
+        preset = http.get("/api/presets/test-balance").json()
+        preset.update(
+            name="programmed",
+            program={"steps": [0.0, 0.02], "step_duration": 1.0},  # 2 s: 1 s at 0, 1 s at 20 mm
+            criteria={"ball_lost": False, "rms_error": 0.05},
+        )
+        assert http.put("/api/presets/programmed", json=preset, headers=teacher).status_code == 200
+        assert http.post("/api/presets/programmed/activate", headers=teacher).status_code == 200
+        rec_id = http.get("/api/state").json()["recording"]
+        assert rec_id and rec_id.endswith("-program")
+        entry = _wait_stopped(http, rec_id)
+        summary = http.get(f"/api/recordings/{rec_id}.json").json()["summary"]
+
+        assert http.post("/api/presets/programmed/activate", headers=teacher).status_code == 200
+        second = http.get("/api/state").json()["recording"]
+        assert second and second != rec_id
+        http.put("/api/reference", json={"d": 0.01}, headers=teacher)  # a person takes over
+        interrupted = _wait_stopped(http, second)
+        events = [e["message"] for e in http.get("/api/events").json()]
+        http.post("/api/presets/test-balance/activate", headers=teacher)
+        assert http.get("/api/state").json()["recording"] is None
+
+    assert entry["preset_name"] == "programmed" and entry["passed"] is not None
+    assert [c["name"] for c in entry["criteria"]] == ["ball_lost", "rms_error"]
+    # ends with the first batch past the program's 2 s (batches are about 33 ms apart)
+    assert 1.9 <= summary["duration"] <= 2.2
+    assert [round(s["reference"], 3) for s in summary["steps"]][-1] == 0.02
+    assert interrupted["criteria"] is not None
+    assert f"recording {second} stopped: the program was stopped by a command" in events
+    assert f"recording {rec_id} stopped: the program finished" in events

@@ -105,6 +105,7 @@ class Lab:
         self.batches = 0
         self.lateness: deque[float] = deque(maxlen=12000)  # s, the loop's last 60 s at 200 Hz
         self.loop_counts = {"ticks": 0, "missed": 0, "dropped_batches": 0}
+        self.program_run: tuple[str, float] | None = None  # recording id, loop time it ends
 
     # -- start / stop ---------------------------------------------------------------------
     def start(self) -> None:
@@ -173,6 +174,48 @@ class Lab:
         self.recorder.note_events(batch["events"])
         for event in batch["events"]:
             self.publish_event(event)
+        if self.program_run is not None:
+            if any(e.get("kind") == "program" for e in batch["events"]):
+                self.end_program_run("the program was stopped by a command")
+            elif samples and samples[-1]["t"] >= self.program_run[1]:
+                self.end_program_run("the program finished")
+
+    # -- the exercise's program as a graded run -------------------------------------------
+    def recording_meta(self) -> dict[str, Any]:
+        """What a recording's sidecar records about the run's set-up."""
+        return {
+            "preset_name": self.preset.name,
+            "preset": self.preset.to_dict(),
+            "gains": (self.runtime.status.get("gains") if self.runtime else None),
+            "params": _params_dict(),
+            "rig": self.config.rig,
+            "rate_hz": self.config.rate_hz,
+        }
+
+    def start_program_run(self) -> None:
+        """Record the active exercise's reference program; it is graded when it ends."""
+        if not self.preset.program or self.recorder.active:
+            return
+        try:
+            rec_id = self.recorder.start("program", self.recording_meta())
+        except OSError as exc:
+            self.publish_event({"kind": "error", "message": f"cannot record the program: {exc}"})
+            return
+        self.program_run = (rec_id, float(self.latest.get("t", 0.0)) + self.preset.length)
+        message = f"recording {rec_id} started: the exercise's program, {self.preset.length:g} s"
+        self.publish_event({"kind": "recording", "message": message})
+
+    def end_program_run(self, why: str) -> None:
+        """Stop the program's recording (if it still runs): its summary is computed."""
+        run, self.program_run = self.program_run, None
+        if run is None or self.recorder.active != run[0]:
+            return
+        try:
+            self.recorder.stop()
+        except OSError as exc:
+            self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            return
+        self.publish_event({"kind": "recording", "message": f"recording {run[0]} stopped: {why}"})
 
     def publish_event(self, event: dict[str, Any]) -> None:
         event = {"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event}
@@ -257,6 +300,9 @@ class Lab:
         except CommandError as exc:
             raise PresetError(exc.field, exc.message) from None
         result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
+        if isinstance(result, dict) and isinstance(result.get("mode"), str):
+            # the loop switched at once; its next batch says so too late for driver_lost
+            self.runtime.status = {**self.runtime.status, "mode": result["mode"]}
         return _jsonable(result)
 
     async def activate(self, preset: Preset) -> None:
@@ -265,9 +311,11 @@ class Lab:
             prepare, {"type": "preset", "preset": preset.to_dict()}, self.params
         )
         fut = self.runtime.submit(cmd)
+        self.end_program_run("the exercise changed")
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
         self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})
+        self.start_program_run()
 
     # -- driver ---------------------------------------------------------------------------
     def driver_lost(self, why: str) -> None:
@@ -536,16 +584,8 @@ def create_app(config: ServerConfig) -> FastAPI:
         lab.auth.require_command(token)
         if lab.recorder.active:
             return JSONResponse({"detail": f"recording {lab.recorder.active} is running"}, 409)
-        meta = {
-            "preset_name": lab.preset.name,
-            "preset": lab.preset.to_dict(),
-            "gains": (lab.runtime.status.get("gains") if lab.runtime else None),
-            "params": _params_dict(),
-            "rig": config.rig,
-            "rate_hz": config.rate_hz,
-        }
         try:
-            rec_id = lab.recorder.start(body.name if body else None, meta)
+            rec_id = lab.recorder.start(body.name if body else None, lab.recording_meta())
         except OSError as exc:  # the data dir's disk is full or gone
             return JSONResponse({"detail": f"cannot start a recording: {exc}"}, 507)
         lab.publish_event({"kind": "recording", "message": f"recording {rec_id} started"})
