@@ -226,7 +226,7 @@ def test_the_driver_disconnecting_mid_throw_stops_the_throw(sim_lab):
         state = sim_lab.wait_for(lambda s: s["mode"] == "stop", timeout=5.0)
         after = http.put("/api/reference", json={"d": 0.0}, headers=auth)
     assert reply["type"] == "ack" and reply["result"]["mode"] == "throw", reply
-    assert state["mode"] == "stop" and state["driver"] is None
+    assert state["mode"] == "stop" and state["driver"] is None, _events(sim_lab, "mode")
     assert "the driver disconnected" in _events(sim_lab, "driver")
     assert any("the driver disconnected during throw" in m for m in _events(sim_lab, "mode"))
     assert after.status_code == 403  # the lease went with the socket
