@@ -27,6 +27,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import textwrap
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,7 @@ from tests.conftest import TEACHER_PASSWORD
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = sorted([*ROOT.glob("docs/*.md"), ROOT / "README.md", *ROOT.glob("lab_exercises/*.md")])
-FENCE = re.compile(r"^```([\w-]*)[^\n]*\n(.*?)^```\s*$", re.M | re.S)
+FENCE = re.compile(r"^([ \t]*)```([\w-]*)[^\n]*\n(.*?)^\1```\s*$", re.M | re.S)  # may be indented
 SHELL = {"sh", "console", "shell", "bash", ""}
 NEEDS_RIG = "# needs the rig"
 HARDWARE = re.compile(r"/etc/flyingball|--rig /|\bcalibrate\b|\bcheck-rig\b|picamera2|fdcanusb")
@@ -84,7 +85,7 @@ def _blocks() -> list[Block]:
         text = path.read_text()
         for m in FENCE.finditer(text):
             line = text.count("\n", 0, m.start()) + 1
-            found.append(Block(path, line, m.group(1), m.group(2)))
+            found.append(Block(path, line, m.group(2), textwrap.dedent(m.group(3))))
     return found
 
 
@@ -95,9 +96,8 @@ def _is_commands(block: Block) -> bool:
     if block.lang:
         return True
     cmds = block.commands()
-    return bool(cmds) and all(
-        c.split()[0] in ("flyingball", "cp", "python", "python3") for c in cmds
-    )
+    known = ("flyingball", "cp", "mkdir", "python", "python3")
+    return bool(cmds) and all(c.split()[0] in known for c in cmds)
 
 
 BLOCKS = _blocks()
@@ -164,12 +164,16 @@ def test_shell_sample_runs(block: Block, tmp_path, monkeypatch, capsys):
     (tmp_path / "lab_exercises").symlink_to(ROOT / "lab_exercises")
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr("server.headless.plot_run", lambda cols, path, title="": path.touch())
+    monkeypatch.setattr("getpass.getpass", lambda prompt="": TEACHER_PASSWORD)  # set-password
     for command in cmds:
         argv, extra = _split_test_args(command)
         if argv[0] == "flyingball":
             _run_flyingball(argv[1:], extra)
         elif argv[0] == "cp" and len(argv) == 3:
             shutil.copy(argv[1], argv[2])
+        elif argv[:2] == ["mkdir", "-p"]:
+            for folder in argv[2:]:
+                Path(folder).mkdir(parents=True, exist_ok=True)
         elif argv[0] in ("python", "python3") and argv[1] == "-c":
             done = subprocess.run([sys.executable, *argv[1:]], timeout=TIMEOUT, env=_env())
             assert done.returncode == 0, command
@@ -228,7 +232,7 @@ def _teacher_token(http: httpx.Client) -> str:
 
 def test_the_documented_422_is_what_the_server_answers(lab_server):
     api = (ROOT / "docs" / "api.md").read_text()
-    documented = json.loads(next(m.group(2) for m in FENCE.finditer(api) if m.group(1) == "json"))
+    documented = json.loads(next(m.group(3) for m in FENCE.finditer(api) if m.group(2) == "json"))
     with httpx.Client(base_url=lab_server.url) as http:
         teacher = {"Authorization": f"Bearer {_teacher_token(http)}"}
         http.delete("/api/driver", headers=teacher)  # an API sample may have left it taken
