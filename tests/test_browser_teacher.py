@@ -7,11 +7,13 @@ The screenshots go to docs/img/ (teacher-presets.png, criteria.png) for the guid
 from __future__ import annotations
 
 import shutil
+import tomllib
 from pathlib import Path
 
 import httpx
 import pytest
 
+from server import tomlio
 from server.presets import Preset
 from tests.conftest import TEACHER_PASSWORD
 
@@ -86,6 +88,23 @@ def test_teacher_edits_a_preset_and_sees_the_run_graded(lab_server):
         assert saved.criteria == {"ball_lost": False, "rms_error": 0.02, "settling_time": 3.0}
         assert page.input_value("#preset-select") == "class-pid"
         assert page.get_attribute("#preset-export", "href") == "/api/presets/class-pid.toml"
+
+        exported = tomllib.loads(httpx.get(f"{lab_server.url}/api/presets/class-pid.toml").text)
+        exported["name"] = "class-b"
+        exported["reference"]["max"] = 0.5
+        broken = tomlio.dumps(exported)
+        page.set_input_files(
+            "#import-file",
+            files=[
+                {"name": "class-b.toml", "mimeType": "application/toml", "buffer": broken.encode()}
+            ],
+        )
+        page.click("#import-btn")
+        page.wait_for_selector("#import-error:has-text('reference.max')")
+        assert "class-b.toml: reference.max: must be within [0, 0.08]" in page.inner_text(
+            "#import-error"
+        )
+        assert not (lab_server.data_dir / "presets" / "class-b.toml").exists()
 
         page.click("#preset-activate")
         state = lab_server.wait_for(lambda s: s["preset"] == "class-pid")
