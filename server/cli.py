@@ -57,7 +57,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"  {'ball_lost':20s} {summary['ball_lost']}")
     for c in summary["criteria"]:
         mark = "PASS" if c["pass"] else "FAIL"
-        print(f"  [{mark}] {c['name']}: {c['value']} (limit {c['limit']} {c['unit']})")
+        note = f" -- {c['note']}" if c.get("note") else ""
+        print(f"  [{mark}] {c['name']}: {c['value']} (limit {c['limit']} {c['unit']}){note}")
     if out:
         print(f"wrote {out / 'run.csv'}, {out / 'summary.json'}, {out / 'plot.png'}")
     return 0 if summary["passed"] else 1

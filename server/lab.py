@@ -15,6 +15,7 @@ from typing import Any
 from server.control.manoeuvres import manoeuvre_factories
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
+from server.metrics import BALL_FELL_OFF
 from server.presets import SENSOR_LIMITS, Preset, PresetError
 from server.rig.base import MotorCommand, Rig
 from server.rig.simrig import SimRig
@@ -199,7 +200,7 @@ class LabCore:
                 alpha=truth.alpha, normal_force=self.rig.normal_force(), tau=self.rig.tau,
             )  # fmt: skip
             if truth.contact == "lost" and self.safety["ok"]:
-                self._trip("the ball fell off the beam")
+                self._trip(BALL_FELL_OFF)
         self.rig.advance(t + self.period)
         return sample
 

@@ -9,6 +9,11 @@ import numpy as np
 
 #: Settling band around the reference, m.
 BAND = 0.002
+#: Criteria measured on balancing: a safety trip (other than the ball falling off, which
+#: ``ball_lost`` judges) fails them, since the figures cover only part of the program.
+BALANCE_CRITERIA = ("settling_time", "overshoot", "steady_state_error", "rms_error")
+#: The safety message of a ball that left the rig (LabCore trips with it).
+BALL_FELL_OFF = "the ball fell off the beam"
 
 
 def step_metrics(t: np.ndarray, d: np.ndarray, d_ref: np.ndarray, band: float = BAND) -> list[dict]:
@@ -92,6 +97,11 @@ def check_criteria(summary: dict[str, Any], criteria: dict[str, Any]) -> list[di
     """Each criterion with the measured value and pass/fail."""
     from server.presets import CRITERIA
 
+    tripped = [
+        e["message"]
+        for e in summary.get("events", [])
+        if e.get("kind") == "safety" and e.get("message") != BALL_FELL_OFF
+    ]
     results = []
     for name, limit in criteria.items():
         unit, how = CRITERIA[name]
@@ -102,5 +112,8 @@ def check_criteria(summary: dict[str, Any], criteria: dict[str, Any]) -> list[di
             ok = value is not None and math.isfinite(value) and value <= limit
         else:
             ok = value is not None and math.isfinite(value) and value >= limit
-        results.append({"name": name, "limit": limit, "value": value, "unit": unit, "pass": ok})
+        row = {"name": name, "limit": limit, "value": value, "unit": unit, "pass": ok}
+        if tripped and name in BALANCE_CRITERIA:  # figures of a run cut short prove nothing
+            row.update({"pass": False, "note": f"the run was cut short: {tripped[0]}"})
+        results.append(row)
     return results

@@ -205,3 +205,16 @@ def test_a_prepared_throw_is_not_planned_again_in_the_loop(monkeypatch):
 
     monkeypatch.setattr(ThrowPlanner, "plan", no_planning)
     assert lab.apply(cmd)["mode"] == "throw"
+
+
+def test_a_run_cut_short_by_a_safety_trip_fails_its_balance_criteria():
+    from server.headless import find_preset, run_preset
+
+    preset = find_preset("thesis-pid")
+    data = preset.to_dict()
+    data["sensor"]["latency"] = 0.25  # no frame for 250 ms: the supervisor levels the beam
+    s = run_preset(Preset.from_dict(data), duration=1.0)
+    rows = {c["name"]: c for c in s["criteria"]}
+    assert not rows["settling_time"]["pass"]
+    assert "ball not found" in rows["settling_time"]["note"]
+    assert rows["ball_lost"]["pass"]
