@@ -48,10 +48,8 @@ HARDWARE = re.compile(r"/etc/flyingball|--rig /|\bcalibrate\b|\bcheck-rig\b|pica
 PREFIX = re.compile(r"^(\$ )?((/opt/flyingball/)?\.venv/bin/)?")
 TIMEOUT = 60.0  # s, for one Python sample or one shell block
 #: Samples that are wrong today, with why; strict: the test says so once they are fixed.
-KNOWN_BROKEN = {
-    "lab_exercises/06-state-feedback.md:94": "--set q_int=0 fails: the LQR's Riccati solve "
-    "has eigenvalues on the unit circle (an integrator with zero weight); the preset allows 0",
-}
+#: Samples known to fail, with the reason (none now); each is a strict expected failure.
+KNOWN_BROKEN: dict[str, str] = {}
 
 
 @dataclass(frozen=True)

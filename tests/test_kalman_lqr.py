@@ -157,3 +157,13 @@ def test_lqr_kalman_settles_50mm_step_within_2mm_in_3s(seed: int) -> None:
     # the filter tracks the true position to better than the camera noise at rest
     assert np.sqrt(np.mean((est[-200:] - d[-200:]) ** 2)) < 5e-4
     assert kf.counters.applied == 133 and kf.counters.too_old == 0
+
+
+def test_zero_integral_weight_designs_plain_state_feedback() -> None:
+    from server.control.lqr import design_tracking_lqr
+
+    A, B = sim.linearize("balancing")
+    ctrl, res = design_tracking_lqr(A, B, 2, np.array([100.0, 0.01, 2e5, 10.0]), 0.0, 400.0, DT)
+    assert ctrl.ki == 0.0
+    assert np.all(np.abs(res.poles) < 1.0)  # stable (z-plane)
+    assert len(res.poles) == 4

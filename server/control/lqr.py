@@ -141,13 +141,21 @@ def design_tracking_lqr(
     u_eq: float = 0.0,
     u_limit: float = math.inf,
 ) -> tuple[LQRController, LQRResult]:
-    """LQR on ``(x, z)`` with ``z' = x[output]``: weights ``diag(q, q_integral)`` and ``r``."""
+    """LQR on ``(x, z)`` with ``z' = x[output]``: weights ``diag(q, q_integral)`` and ``r``.
+
+    ``q_integral = 0`` designs plain state feedback (no integral action): the integrator
+    would be an unweighted, marginally stable mode the Riccati equation cannot place.
+    """
     A, B = np.asarray(A, float), np.asarray(B, float).reshape(-1, 1)
     n = A.shape[0]
-    Aa = np.zeros((n + 1, n + 1))
-    Aa[:n, :n], Aa[n, output] = A, 1.0
-    Ba = np.vstack([B, [[0.0]]])
-    res = lqr(Aa, Ba, np.diag([*np.asarray(q, float), q_integral]), np.array([[r]]), dt)
+    if q_integral == 0:
+        res = lqr(A, B, np.diag(np.asarray(q, float)), np.array([[r]]), dt)
+        res = LQRResult(np.hstack([res.K, [[0.0]]]), res.poles, res.S, res.dt)
+    else:
+        Aa = np.zeros((n + 1, n + 1))
+        Aa[:n, :n], Aa[n, output] = A, 1.0
+        Ba = np.vstack([B, [[0.0]]])
+        res = lqr(Aa, Ba, np.diag([*np.asarray(q, float), q_integral]), np.array([[r]]), dt)
     ctrl = LQRController(A, B, res.K, output, np.zeros(n) if x_eq is None else x_eq, u_eq, u_limit)
     return ctrl, res
 
