@@ -1,14 +1,15 @@
-"""Revolve over perturbed plants: completion rate and the smallest normal force seen.
+"""Revolve through the lab over perturbed plants: completion rate and smallest normal force.
 
-Each seed perturbs m2, r2, I1, b1, b2, d1, r1 of the plant by U(+-5 %) (as
-``benchmarks/throw_success.py``; ``--perturb dynamics``: m2, I1, b1, b2 only); the plan
-and the controller keep the nominal set. The ball starts at rest at d = 70 mm on the top
-face; :class:`RevolveBehaviour` runs on the
-supervisor's raw estimate with the default camera (30 ms frames, 30 ms latency, 0.25 mm
-noise). Complete: the behaviour reports done (the ball within 3 mm of d = 50 mm on the
-bottom face, now on top, for 0.5 s). Two nominal sets: the default parameters (the
-thesis's tuned frictions) and the same with the ball friction b2 as identified (eq. 4.1).
-Target: at least 80 % complete (on the default set).
+Each seed runs the ``revolve`` preset (the LQR pipeline balances the ball at 70 mm for
+2 s, then the program requests the revolve with target 50 mm) in :class:`LabCore` on a
+:class:`SimRig` with the full sensor model (30 ms frames, 30 ms latency, 0.25 mm noise,
+0.1 px quantization, encoder counts, 0.5 ms command latency). Only the plant is
+perturbed: m2, r2, I1, b1, b2, d1, r1 by U(+-5 %) (as ``benchmarks/throw_success.py``;
+``--perturb dynamics``: m2, I1, b1, b2 only); the supervisor and the plan keep the
+nominal set. Complete: the supervisor logs "revolve finished" (the ball within 3 mm of
+50 mm on the other face for 0.5 s). Two nominal sets: the default parameters (the
+thesis's tuned frictions, what the lab runs) and the same with the ball friction b2 as
+identified (eq. 4.1). Target: at least 80 % complete (on the default set).
 
     .venv/bin/python benchmarks/revolve_success.py [--seeds N] [--perturb all|dynamics]
 """
@@ -22,9 +23,11 @@ import time
 
 import numpy as np
 
-from server.control.revolve import RevolveBehaviour, RevolvePlan
-from server.control.trajectory import run_behaviour
-from sim import Params, Plant
+from server.headless import find_preset
+from server.lab import LabCore, initial_state
+from server.presets import Preset
+from server.rig.simrig import SimRig
+from sim import Params
 from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings
 
@@ -44,25 +47,28 @@ def perturbed(base: Params, seed: int, keys: tuple[str, ...]) -> Params:
     return base.replace(**{k: getattr(base, k) * (1 + rng.uniform(-0.05, 0.05)) for k in keys})
 
 
-def trial(nominal: Params, plan: RevolvePlan, seed: int, keys: tuple[str, ...]):
-    """``(complete, min normal force in the turn (N), failure or final phase)``."""
-    plant = Plant(
-        perturbed(nominal, seed, keys),
-        x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0},
-    )
-    run = run_behaviour(
-        RevolveBehaviour(nominal, plan=plan),
-        plant,
-        10.0,
-        sensors=SensorSettings(),
-        seed=seed,
-        estimator="raw",
-        stop_when_done=True,
-    )
-    turn = [n for n, ph in zip(run.normal_force, run.phase, strict=True) if ph == "turn"]
-    n_min = min(turn) if turn else float("nan")
-    ok = run.done and run.final.contact == "flat" and run.final.face == "bottom"
-    return ok, n_min, run.failed or ("done" if ok else run.phase[-1])
+def trial(preset: Preset, nominal: Params, seed: int, keys: tuple[str, ...]):
+    """``(complete, min normal force in the turn (N), outcome)`` of one lab run."""
+    settings = SensorSettings(torque_limit=nominal.torque_limit, **preset.sensor)
+    rig = SimRig(perturbed(nominal, seed, keys), settings, seed, x0=initial_state(preset))
+    core = LabCore(preset, rig=rig, params=nominal)
+    n_turn, outcome = [], "timed out"
+    try:
+        for k in range(round(preset.length / core.period)):
+            sample = core.tick(k * core.period)
+            if sample["phase"] == "turn":
+                n_turn.append(sample["normal_force"])
+            messages = [e["message"] for e in core.drain_events() if e["kind"] != "physics"]
+            if any("revolve finished" in m for m in messages):
+                outcome = "done"
+                break
+            failed = [m.partition("revolve failed: ")[2] for m in messages if "revolve failed" in m]
+            if failed or not core.safety["ok"]:
+                outcome = failed[0] if failed else core.safety["reason"]
+                break
+    finally:
+        core.close()
+    return outcome == "done", min(n_turn) if n_turn else float("nan"), outcome
 
 
 def main() -> int:
@@ -77,9 +83,9 @@ def main() -> int:
     print(f"perturbed by U(+-5 %): {', '.join(keys)}")
     t0 = time.perf_counter()
     rates = {}
+    preset = find_preset("revolve")
     for name, nominal in NOMINAL.items():
-        plan = RevolvePlan(nominal)
-        results = [trial(nominal, plan, seed, keys) for seed in range(args.seeds)]
+        results = [trial(preset, nominal, seed, keys) for seed in range(args.seeds)]
         rate = sum(r[0] for r in results) / args.seeds
         n_done = [r[1] for r in results if r[0]]
         n_all = [r[1] for r in results if r[1] == r[1]]

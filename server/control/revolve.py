@@ -44,6 +44,9 @@ R_MAX = 0.003
 HANDOVER = 0.003
 #: Where the face LQR parks the ball before the turn: this far from the corner, m.
 CORNER_GAP = 0.004
+#: Set-point acceleration of the approach, m/s^2: at 0.5 the face LQR's lag let the
+#: ball overshoot the start point by 3 mm and over the corner (half the lab's seeds).
+APPROACH_ACCEL = 0.1
 #: Torque limit during the turn, N m (the holding torque is at most m2 g d1/2 = 0.03).
 TURN_TORQUE = 0.5
 #: The turn's torque keeps the model's normal force above this, N (m2 g = 0.32 N).
@@ -199,6 +202,14 @@ class RevolveBehaviour:
     APPROACH_TOL, APPROACH_SPEED, APPROACH_TIMEOUT = 0.002, 0.005, 8.0
     #: Done after this long within DONE_TOL of the final point on the bottom face.
     DONE_TIME, DONE_TOL = 0.5, 0.003
+    #: The approach starts on a beam within CALM_ANGLE (rad) of level turning slower than
+    #: CALM_RATE (rad/s), with the ball slower than CALM_SPEED (m/s) between the last two
+    #: frames, the predictor's starting rate. The lab's LQR balance swings the beam by
+    #: +-0.03 rad at up to 1.3 rad/s: started there, the predictor had the ball at rest on
+    #: a moving beam and the face LQR's answer to the rate (-0.4 N m) threw it off.
+    CALM_ANGLE, CALM_RATE, CALM_SPEED = 0.02, 0.1, 0.02
+    #: Torque limit while levelling the beam for the approach, N m.
+    LEVEL_TORQUE = 0.2
     #: A tracking error beyond this (ball arc, m) means the ball is falling off.
     FALL_TOL = 0.02
 
@@ -215,7 +226,7 @@ class RevolveBehaviour:
         self.plan = plan or RevolvePlan(p)
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
         # the set point's rate ramps: a step in it would kick the ball over the corner
-        self.top = FaceBalancer(p, "top", ref_accel=0.5)
+        self.top = FaceBalancer(p, "top", ref_accel=APPROACH_ACCEL)
         self.bottom = FaceBalancer(p, "bottom", ref_accel=0.5)
         self.predictor = ModelPredictor(p)
         self.tau = 0.0
@@ -225,13 +236,23 @@ class RevolveBehaviour:
 
     def start(self, est: Estimate) -> None:
         self.tau = 0.0
+        self._frame = (-1, math.nan, math.nan)  # (seq, capture time, d) of the last frame
         self._enter("wait", est.t)
 
     def _wait(self, est: Estimate, dt: float) -> Action:
-        """Level beam until a frame shows the ball; then start the predictor there."""
-        if est.ball_found and math.isfinite(est.d_measured):
-            d = est.d_measured
-            self.predictor.start(State("flat", est.theta, est.theta_dot, d=d, d_dot=0.0), est.t)
+        """Level the beam (keeping the ball pressed on) until it is calm with the ball in
+        view; then start the predictor at the ball's measured place and rate."""
+        seen = est.ball_found and math.isfinite(est.d_measured)
+        v = math.nan
+        if seen and est.frame_seq != self._frame[0]:
+            seq, tc, d0 = self._frame
+            if seq >= 0 and est.t_capture > tc:
+                v = (est.d_measured - d0) / (est.t_capture - tc)
+            self._frame = (est.frame_seq, est.t_capture, est.d_measured)
+        calm = abs(est.theta) < self.CALM_ANGLE and abs(est.theta_dot) < self.CALM_RATE
+        if seen and calm and abs(v) < self.CALM_SPEED:
+            d = est.d_measured + v * (est.t - est.t_capture)
+            self.predictor.start(State("flat", est.theta, est.theta_dot, d=d, d_dot=v), est.t)
             near = abs(d - self.start_d) < 0.002  # no ramp (and no set-point kick) if close
             self.top.set_reference(self.start_d, ramp_from=None if near else d)
             self.top.reset()
@@ -239,6 +260,16 @@ class RevolveBehaviour:
         elif est.t - self.since > self.APPROACH_TIMEOUT:
             return Action(torque=0.0, phase="approach", failed="no camera frame with the ball")
         tau = -3.0 * est.theta - 0.08 * est.theta_dot
+        if est.ball_found and math.isfinite(est.d_measured):  # keep the ball pressed on
+            lo, hi = self.plan.torque_bounds(
+                0,
+                est.theta,
+                est.theta_dot,
+                0.5 * self.params.d1 - est.d_measured,
+                0.0,
+                self.LEVEL_TORQUE,
+            )
+            tau = min(max(tau, lo), hi)
         return Action(torque=tau, phase="approach")
 
     def _enter(self, phase: str, t: float) -> None:
