@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from server.lab import COLUMNS, LabCore
+from server.lab import COLUMNS, LabCore, csv_cell
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
 from server.presets import (
@@ -162,13 +162,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         w = csv.writer(f)
         w.writerow(COLUMNS)
         for r in rows:
-            w.writerow([_cell(r[c]) for c in COLUMNS])
-
-
-def _cell(v: Any) -> Any:
-    if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.9g}"
-    return v
+            w.writerow([csv_cell(r[c]) for c in COLUMNS])
 
 
 def _json(v: Any) -> Any:

@@ -27,6 +27,18 @@ COLUMNS = (
     "t", "mode", "phase", "contact", "theta", "theta_ref", "theta_dot", "ball_x", "ball_y",
     "d", "d_ref", "d_measured", "alpha", "tau", "normal_force", "ball_found",
 )  # fmt: skip
+
+
+def csv_cell(value: Any) -> Any:
+    """One telemetry value as run.csv and recordings write it: NaN empty, booleans 0/1,
+    floats to 9 significant digits (0.1 ms of time resolution after a day of uptime)."""
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.9g}"
+    return value
+
+
 #: Beyond this beam angle in a flat mode the rig stops, rad.
 ANGLE_LIMIT = 1.2
 

@@ -24,13 +24,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from server.lab import COLUMNS, csv_cell  # the columns of run.csv, written the same way
 from server.metrics import check_criteria, summarize
 
-#: The loop sample fields, in the CSV's column order.
-COLUMNS = (
-    "t", "mode", "phase", "contact", "theta", "theta_ref", "theta_dot", "ball_x", "ball_y",
-    "d", "d_ref", "d_measured", "alpha", "tau", "normal_force", "ball_found",
-)  # fmt: skip
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
 FLUSH_PERIOD = 1.0  # s
 #: The columns the run summary needs, kept in memory at full precision while recording.
@@ -100,14 +96,6 @@ def run_summary(
     )
 
 
-def _cell(value: Any) -> Any:
-    if isinstance(value, bool):
-        return int(value)
-    if isinstance(value, float):
-        return "" if math.isnan(value) else f"{value:.6g}"
-    return value
-
-
 class Recorder:
     """At most one recording at a time, written from the web side's batches."""
 
@@ -162,7 +150,7 @@ class Recorder:
         if self._writer is None or self._file is None:
             return
         for s in samples:
-            self._writer.writerow([_cell(s.get(c, math.nan)) for c in COLUMNS])
+            self._writer.writerow([csv_cell(s.get(c, math.nan)) for c in COLUMNS])
             for c, values in self._columns.items():
                 values.append(s.get(c, math.nan))
         self._meta["samples"] += len(samples)
