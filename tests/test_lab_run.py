@@ -218,3 +218,10 @@ def test_a_run_cut_short_by_a_safety_trip_fails_its_balance_criteria():
     assert not rows["settling_time"]["pass"]
     assert "ball not found" in rows["settling_time"]["note"]
     assert rows["ball_lost"]["pass"]
+
+
+def test_a_refused_mode_names_the_field_once():
+    lab = core()
+    with pytest.raises(CommandError) as err:
+        lab.apply({"type": "mode", "mode": "throw"})
+    assert str(err.value).startswith("mode: ") and "mode: mode" not in str(err.value)

@@ -34,10 +34,12 @@ class ModeError(ValueError):
 
     def __init__(self, current: Mode, requested: str, allowed: list[str]) -> None:
         self.current, self.requested, self.allowed = current, requested, allowed
-        super().__init__(
-            f"mode: cannot go from {current.value!r} to {requested!r}; "
+        self.field = "mode"
+        self.message = (
+            f"cannot go from {current.value!r} to {requested!r}; "
             f"allowed from {current.value!r}: {', '.join(allowed)}"
         )
+        super().__init__(f"mode: {self.message}")
 
 
 @dataclass(frozen=True)
