@@ -14,15 +14,12 @@ thesis's 90 ms, and the LQR holds the ball with the default 30 ms camera latency
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 
-from server.control.round_balance import RoundBalanceBehaviour
-from server.control.trajectory import run_behaviour
-from sim import Params, Plant
+from server.control.round_balance import tip_trial
+from sim import Params
 from sim.params import IDENTIFIED_B2
-from sim.sensors import SensorSettings
 
 LATENCIES = (0.0, 0.005, 0.010, 0.020, 0.030, 0.045, 0.060, 0.090)
 PLANTS = {
@@ -33,19 +30,7 @@ PLANTS = {
 
 def held(params: Params, controller: str, latency: float, seed: int, duration: float) -> bool:
     """True if the ball is still on the right end, not given up, after ``duration``."""
-    plant = Plant(
-        params,
-        x0={"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
-            "alpha_dot": 0.0},
-    )  # fmt: skip
-    run = run_behaviour(
-        RoundBalanceBehaviour(params, controller),
-        plant,
-        duration,
-        sensors=SensorSettings(latency=latency),
-        seed=seed,
-        estimator="raw",
-    )
+    run = tip_trial(params, controller, latency, seed, duration)
     return not run.failed and run.final.contact == "rounded" and run.final.end == "right"
 
 

@@ -17,7 +17,6 @@ import argparse
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,22 +26,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import websockets
+from serve_process import free_port, rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 RATIO_FLOOR_MS = 0.05
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def _jitter(url: str) -> dict:
@@ -109,7 +96,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per phase")
     args = ap.parse_args()
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as data:
         cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
@@ -136,7 +123,7 @@ def main() -> int:
             idle = _jitter(base)
             load = asyncio.run(_load(base, args.duration))
             loaded = _jitter(base)
-            rss_web, rss_loop = _rss_mb(proc.pid), _rss_mb(loaded["pid"])
+            rss_web, rss_loop = rss_mb(proc.pid), rss_mb(loaded["pid"])
         finally:
             proc.terminate()
             proc.wait(10)

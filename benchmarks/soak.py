@@ -23,7 +23,6 @@ import itertools
 import json
 import os
 import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,24 +31,12 @@ from pathlib import Path
 
 import httpx
 import websockets
+from serve_process import free_port, rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 WARMUP = 30.0  # s before the memory baseline (imports, caches, the first recordings)
 MAX_GROWTH_MB = 10.0
 MAX_MISSED_PCT = 0.1
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 async def _observer(url: str, stay: float, errors: list[str]) -> int:
@@ -164,7 +151,7 @@ def main() -> int:
     args = ap.parse_args()
     if not args.duration >= 10.0:
         ap.error(f"--duration: must be at least 10 s, got {args.duration}")
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as data:
         cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
@@ -180,11 +167,11 @@ def main() -> int:
 
             def warm() -> None:
                 timing = httpx.get(f"{base}/api/loop", timeout=10).json()
-                marks.update(rss0=(_rss_mb(proc.pid), _rss_mb(loop_pid)), loop0=timing)
+                marks.update(rss0=(rss_mb(proc.pid), rss_mb(loop_pid)), loop0=timing)
 
             result = asyncio.run(_soak(base, args.duration, warm))
             loop1 = httpx.get(f"{base}/api/loop", timeout=10).json()
-            rss1 = (_rss_mb(proc.pid), _rss_mb(loop_pid))
+            rss1 = (rss_mb(proc.pid), rss_mb(loop_pid))
             with httpx.Client(base_url=base, timeout=10) as http:
                 for rec_id in result["recordings"]:
                     if problem := _check_recording(http, rec_id):

@@ -2,41 +2,20 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import scipy.signal
 
-from server.control.round_balance import RoundBalanceBehaviour
-from server.control.trajectory import run_behaviour
-from sim import Params, Plant, linearize
+from server.control.round_balance import RoundBalanceBehaviour, tip_trial
+from sim import Params, linearize
 from sim.params import IDENTIFIED_B2
-from sim.sensors import SensorSettings
 
 IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
 
 
-def _run(params: Params, controller: str, latency: float, seed: int, duration: float):
-    plant = Plant(
-        params,
-        x0={"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
-            "alpha_dot": 0.0},
-    )  # fmt: skip
-    run = run_behaviour(
-        RoundBalanceBehaviour(params, controller),
-        plant,
-        duration,
-        sensors=SensorSettings(latency=latency),
-        seed=seed,
-        estimator="raw",
-    )
-    return run
-
-
 @pytest.mark.parametrize("seed", range(2))
 def test_lqr_with_kalman_holds_the_ball_with_the_default_camera(seed):
-    run = _run(IDENTIFIED, "lqr", 0.03, seed, 4.0)
+    run = tip_trial(IDENTIFIED, "lqr", 0.03, seed, 4.0)
     assert not run.failed
     assert run.final.contact == "rounded" and run.final.end == "right"
     late = np.array(run.alpha[len(run.alpha) // 2 :])
@@ -48,12 +27,12 @@ def test_lqr_with_kalman_holds_the_ball_with_the_default_camera(seed):
 
 
 def test_lqr_fails_beyond_its_delay_margin():
-    run = _run(IDENTIFIED, "lqr", 0.09, 0, 4.0)
+    run = tip_trial(IDENTIFIED, "lqr", 0.09, 0, 4.0)
     assert run.failed == "ball fell off"
 
 
 def test_pid_fails_with_the_thesis_90_ms_loop():
-    run = _run(IDENTIFIED, "pid", 0.09, 0, 2.0)
+    run = tip_trial(IDENTIFIED, "pid", 0.09, 0, 2.0)
     assert run.failed and run.t[-1] < 1.0
 
 
@@ -73,7 +52,7 @@ def test_tuned_ball_friction_puts_a_zero_next_to_the_unstable_pole():
 
 
 def test_default_model_loses_the_ball():
-    run = _run(Params.thesis(), "lqr", 0.0, 0, 2.0)
+    run = tip_trial(Params.thesis(), "lqr", 0.0, 0, 2.0)
     assert run.failed == "ball fell off"
 
 

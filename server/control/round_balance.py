@@ -130,3 +130,22 @@ class RoundBalanceBehaviour:
         # beam turns *against* alpha and overshoots under the ball
         u = self.pid.update(0.0, alpha, dt)
         return Action(theta_ref=0.5 * math.pi + u, phase="balance_round")
+
+
+def tip_trial(params: Params, controller: str, latency: float, seed: int, duration: float):
+    """The ball started 0.02 rad from the tip of the vertical beam, balanced for
+    ``duration`` s with the default camera at ``latency`` (the delay-margin trial)."""
+    from server.control.trajectory import run_behaviour
+    from sim.plant import Plant
+    from sim.sensors import SensorSettings
+
+    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
+          "alpha_dot": 0.0}  # fmt: skip
+    return run_behaviour(
+        RoundBalanceBehaviour(params, controller),
+        Plant(params, x0=x0),
+        duration,
+        sensors=SensorSettings(latency=latency),
+        seed=seed,
+        estimator="raw",
+    )
