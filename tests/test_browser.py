@@ -13,6 +13,7 @@ pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
 )
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+DOCS_IMG = Path(__file__).resolve().parents[1] / "docs" / "img"  # the README's screenshot
 ARGS = [
     "--no-sandbox",
     "--use-angle=swiftshader",
@@ -62,7 +63,7 @@ def test_page_drives_the_lab(lab_server, browser):
     assert state["reference"]["d"] == 0.03 and state["mode"] == "balance"
     page.evaluate("window.scrollTo(0, 0)")  # clicks scrolled down to the controls
     page.wait_for_timeout(1500)
-    page.screenshot(path=str(ARTIFACTS / "lab-page.png"), full_page=False)
+    page.screenshot(path=str(DOCS_IMG / "lab-page.png"), full_page=False)
     page.eval_on_selector("#viser", "el => el.remove()")  # software WebGL is slow here
 
     page.click("#stop-btn")
