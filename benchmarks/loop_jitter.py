@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,7 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import websockets
-from serve_process import free_port, rss_mb
+from serve_process import rss_mb, start_server, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 RATIO_FLOOR_MS = 0.05
@@ -96,26 +94,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per phase")
     args = ap.parse_args()
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as data:
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
-               "--port", str(port), "--viser-port", "0", "--data-dir", data]  # fmt: skip
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+        proc, base = start_server(data)
         try:
-            t0 = time.monotonic()
-            while True:
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1).json()["ok"]:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() - t0 > 30 or proc.poll() is not None:
-                    print("the server did not start")
-                    return 1
-                time.sleep(0.1)
-            ready = time.monotonic() - t0
+            ready = wait_ready(base, proc)
+            if ready is None:
+                print("the server did not start")
+                return 1
             print(f"server ready in {ready:.2f} s (target <= 3 s)")
             time.sleep(2.0)
             start = _jitter(base)

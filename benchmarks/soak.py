@@ -21,9 +21,7 @@ import csv
 import io
 import itertools
 import json
-import os
 import random
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,7 +29,7 @@ from pathlib import Path
 
 import httpx
 import websockets
-from serve_process import free_port, rss_mb
+from serve_process import rss_mb, start_server, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 WARMUP = 30.0  # s before the memory baseline (imports, caches, the first recordings)
@@ -133,33 +131,16 @@ async def _soak(base: str, duration: float, on_warm) -> dict:
     return {"errors": errors, **counts}
 
 
-def _wait_ready(base: str, proc: subprocess.Popen) -> bool:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 30 and proc.poll() is None:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1).json()["ok"]:
-                return True
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    return False
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=600.0, help="seconds (default 600)")
     args = ap.parse_args()
     if not args.duration >= 10.0:
         ap.error(f"--duration: must be at least 10 s, got {args.duration}")
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as data:
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
-               "--port", str(port), "--viser-port", "0", "--data-dir", data]  # fmt: skip
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+        proc, base = start_server(data)
         try:
-            if not _wait_ready(base, proc):
+            if wait_ready(base, proc) is None:
                 print("the server did not start")
                 return 1
             loop_pid = httpx.get(f"{base}/api/loop", timeout=10).json()["pid"]
