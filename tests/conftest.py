@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Iterator
@@ -92,6 +93,14 @@ def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
     )
     app = create_app(config)
     mp.undo()
+    with serving(app) as port:
+        lab = app.state.lab
+        yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, lab.scene.port, app)
+
+
+@contextlib.contextmanager
+def serving(app) -> Iterator[int]:
+    """Run ``app`` on a real uvicorn at an ephemeral 127.0.0.1 port (in a thread); the port."""
     server = uvicorn.Server(uvicorn_config(app, "127.0.0.1", 0))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -100,8 +109,8 @@ def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
         time.sleep(0.05)
     if not server.started:
         raise RuntimeError("the lab server did not start")
-    port = server.servers[0].sockets[0].getsockname()[1]
-    lab = app.state.lab
-    yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, lab.scene.port, app)
-    server.should_exit = True
-    thread.join(15)
+    try:
+        yield server.servers[0].sockets[0].getsockname()[1]
+    finally:
+        server.should_exit = True
+        thread.join(15)

@@ -23,22 +23,19 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 import websockets
 
 from server.api.app import ServerConfig, create_app
 from server.api.recordings import COLUMNS
-from server.api.serve import uvicorn_config
 from server.lab import LabCore
 from server.presets import Preset
-from tests.conftest import LabServer, _presets
+from tests.conftest import LabServer, _presets, serving
 
 ROOT = Path(__file__).resolve().parents[1]
 P = 0.005  # s, the loop period at 200 Hz
@@ -94,19 +91,8 @@ def _server(root: Path, rig: str = "sim", rate_hz: float = 200.0, **kw) -> Itera
         **kw,
     )
     app = create_app(config)
-    server = uvicorn.Server(uvicorn_config(app, "127.0.0.1", 0))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    end = time.monotonic() + 30
-    while not server.started and thread.is_alive() and time.monotonic() < end:
-        time.sleep(0.05)
-    assert server.started, "the lab server did not start"
-    port = server.servers[0].sockets[0].getsockname()[1]
-    try:
+    with serving(app) as port:
         yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, 0, app)
-    finally:
-        server.should_exit = True
-        thread.join(15)
 
 
 def _inject(lab: LabServer, **cmd) -> dict:
