@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from server.control.manoeuvres import manoeuvre_factories
+from server.control.manoeuvres import manoeuvre_factories, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
 from server.metrics import BALL_FELL_OFF
@@ -92,7 +92,7 @@ def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any
     from server.control.throw import ThrowPlanner
 
     planner = ThrowPlanner(params)
-    keys = {(e.release or -0.05, e.target or 0.05) for e in preset.program if e.mode == "throw"}
+    keys = {throw_key(e.release, e.target) for e in preset.program if e.mode == "throw"}
     return {key: planner.plan(*key) for key in keys}
 
 
@@ -105,7 +105,7 @@ def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
     from server.control.throw import ThrowPlanner
 
     if command.get("type") == "mode" and command.get("mode") == "throw":
-        key = (command.get("release", -0.05), command.get("target", 0.05))
+        key = throw_key(command.get("release"), command.get("target"))
         try:
             return {**command, "plan": ThrowPlanner(params).plan(*key)}
         except ValueError as exc:
@@ -226,7 +226,7 @@ class LabCore:
                     kwargs = {k: getattr(ev, k) for k in ("release", "target")}
                     kwargs = {k: v for k, v in kwargs.items() if v is not None}
                     if ev.mode == "throw":
-                        key = (kwargs.get("release", -0.05), kwargs.get("target", 0.05))
+                        key = throw_key(kwargs.get("release"), kwargs.get("target"))
                         kwargs["plan"] = self.plans.get(key)
                     self.supervisor.request_mode(ev.mode, t, "reference program", **kwargs)
             except ModeError as exc:

@@ -22,6 +22,17 @@ from sim.params import Params
 from sim.sensors import Frame
 from sim.state import State
 
+#: Release and landing points of a throw request that names neither, m (section 7.4's demo).
+DEFAULT_RELEASE, DEFAULT_TARGET = -0.05, 0.05
+
+
+def throw_key(release: float | None, target: float | None) -> tuple[float, float]:
+    """The (release, target) a throw request means, with the defaults filled in."""
+    return (
+        DEFAULT_RELEASE if release is None else release,
+        DEFAULT_TARGET if target is None else target,
+    )
+
 
 class PredictedThrow:
     """A :class:`ThrowBehaviour` fed by a model predictor started from the measured ball."""
@@ -64,7 +75,10 @@ def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..
     """
 
     def throw(
-        release: float = -0.05, target: float = 0.05, plan: ThrowPlan | None = None, **_: float
+        release: float = DEFAULT_RELEASE,
+        target: float = DEFAULT_TARGET,
+        plan: ThrowPlan | None = None,
+        **_: float,
     ) -> Behaviour:
         return PredictedThrow(params, release, target, plan)
 
