@@ -61,5 +61,8 @@ def serve(args: argparse.Namespace) -> int:
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
         return 2
     server = uvicorn.Server(uvicorn_config(app, args.host, args.port))
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
+        print("flyingball serve: stopped", file=sys.stderr)
     return 0 if server.started else 1
