@@ -1,9 +1,11 @@
 """Per-cycle cost of the moteus driver over the virtual bus with the emulated controller.
 
-Measures ``SyncMoteusMotor.cycle`` (moteus library + python-can virtual bus + the
-emulator's reply thread + a persistent event loop) and, for comparison, the bare
-``transport.cycle`` of the library on the same bus. Target: mean <= 2 ms per cycle
-(a 200 Hz loop spends at most 40 % of its period on the motor).
+Measures ``SyncMoteusMotor.cycle`` (command + query: moteus library + python-can
+virtual bus + the emulator's reply thread + a persistent event loop), the query-only
+``SyncMoteusMotor.query``, a whole tick of :class:`HardwareRig` (query at ``read``, one
+command at ``command``) and, for comparison, the bare ``transport.cycle`` of the library
+on the same bus. Target: mean <= 2 ms per cycle (a 200 Hz loop spends at most 40 % of
+its period on the motor).
 """
 
 from __future__ import annotations
@@ -31,11 +33,17 @@ def main() -> int:
     try:
         for _ in range(200):
             motor.cycle(hold)
-        ours = []
+        ours, query, tick = [], [], []
         for _ in range(N):
             t0 = time.perf_counter()
             motor.cycle(hold)
-            ours.append(time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            motor.query()
+            t2 = time.perf_counter()
+            motor.cycle(hold)
+            ours.append(t1 - t0)
+            query.append(t2 - t1)
+            tick.append(time.perf_counter() - t1)
             emu.advance(0.005)
         raw_cmd = motor.motor.make_command(hold)
         loop: asyncio.AbstractEventLoop = motor._loop
@@ -47,7 +55,13 @@ def main() -> int:
     finally:
         motor.close()
         emu.close()
-    for name, samples in (("SyncMoteusMotor.cycle", ours), ("bare transport.cycle", bare)):
+    rows = (
+        ("SyncMoteusMotor.cycle", ours),
+        ("SyncMoteusMotor.query", query),
+        ("tick (query + cycle)", tick),
+        ("bare transport.cycle", bare),
+    )
+    for name, samples in rows:
         ms = np.array(samples) * 1e3
         print(
             f"{name:24s} mean {ms.mean():.3f} ms  median {statistics.median(ms):.3f} ms  "

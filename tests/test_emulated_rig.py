@@ -8,6 +8,8 @@ import threading
 import time
 import uuid
 
+import can
+import moteus
 import numpy as np
 import pytest
 
@@ -28,6 +30,7 @@ from sim.plant import Plant
 from sim.sensors import SensorSettings
 
 P = 0.005  # loop period, s
+R = moteus.Register
 AT_REST = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
 BALANCE = Preset.from_dict({"name": "x", "modes": ["hold", "balance"]})
 
@@ -273,3 +276,31 @@ def test_the_threaded_camera_maps_capture_times_onto_the_loop_clock(closer):
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
         build_emulated_rig(**kw)
+
+
+def test_each_tick_commands_the_controller_once(rigs):
+    """CAN frames on the virtual bus per tick: a query-only request (nothing written)
+    for the encoder at the tick, one command that also queries, and the two replies."""
+    rig = rigs(x0=AT_REST)
+    tap = can.Bus(interface="virtual", channel=rig.emulator.channel, fd=True)
+    wanted = {R.MODE, R.POSITION, R.VELOCITY, R.TORQUE, R.FAULT, R.TEMPERATURE}
+    try:
+        for k in range(20):
+            tick(rig, k, MotorCommand(torque=0.01))
+            frames = []
+            while (msg := tap.recv(timeout=0)) is not None:
+                frames.append(msg)
+            sources = [(m.arbitration_id >> 8) & 0x7F for m in frames]
+            host = [
+                moteus.parse_registers(bytes(m.data))
+                for m, s in zip(frames, sources, strict=True)
+                if s == 0
+            ]
+            assert sorted(sources) == [0, 0, 1, 1]  # two requests from the host, two replies
+            assert [R.MODE in h.command for h in host] == [False, True]  # query, then command
+            assert not host[0].command  # the query writes nothing
+            for h in host:
+                assert wanted <= {reg for reg, _ in h.query}
+    finally:
+        tap.shutdown()
+    assert rig.emulator.commands == 20  # one commanding frame per tick

@@ -1,13 +1,14 @@
 """HardwareRig: the moteus motor and the camera behind the ``Rig`` interface.
 
-Motor: ``read(t)`` runs one motor cycle that re-sends the active command and queries the
-state, so the encoder it returns is the one *at* ``t`` (the timing contract of
-:mod:`server.rig.base`); ``command(cmd)`` runs one cycle with the new command (command +
-query) and keeps its state. A :class:`MotorFault` (controller fault, watchdog timeout,
-CAN timeout, limit trip) is reported as ``RigReading(motor_ok=False, fault=<name>)``; the
-driver stays latched and only stop commands go through. If the loop keeps commanding
-torque into the latched fault for ``fault_ticks`` ticks, ``read`` raises
-:class:`RigFault` so the loop's watchdog stops the rig.
+Motor: ``read(t)`` runs a query-only motor cycle, so the encoder it returns is the one
+*at* ``t`` (the timing contract of :mod:`server.rig.base`) and nothing is re-sent;
+``command(cmd)`` runs the tick's one commanding cycle (command + query) and keeps its
+state. So the controller is commanded once per tick. A :class:`MotorFault` (controller
+fault, watchdog timeout, CAN timeout, limit trip) is reported as
+``RigReading(motor_ok=False, fault=<name>)``; the driver stays latched and only stop
+commands go through. If the loop keeps commanding torque into the latched fault for
+``fault_ticks`` ticks, ``read`` raises :class:`RigFault` so the loop's watchdog stops
+the rig.
 
 Camera: frames are grabbed and detected off the loop's critical path, in a thread that
 keeps only the newest measurement (``threaded=False``: the caller feeds frames with
@@ -34,7 +35,6 @@ from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
 from sim.camera import CameraModel
 
 NAN = math.nan
-STOP = MotorCommand(stop=True)
 
 
 class HardwareRig:
@@ -65,7 +65,6 @@ class HardwareRig:
         self.camera_model = camera_model
         self.clock = clock
         self.fault_ticks = fault_ticks
-        self._active = STOP  # the command the controller is acting on
         self._state: MotorState | None = None
         self._refused = 0  # consecutive non-stop commands refused by a latched fault
         self._lock = threading.Lock()
@@ -85,7 +84,7 @@ class HardwareRig:
         if self._camera_error:
             raise RigFault(self._camera_error)
         try:
-            state = self.motor.stop() if self.motor.fault else self.motor.cycle(self._active)
+            state = self.motor.stop() if self.motor.fault else self.motor.query()
             self._state = state
         except MotorFault as exc:
             self._state = exc.state or self._state
@@ -105,17 +104,14 @@ class HardwareRig:
         except MotorFault as exc:
             self._state = exc.state or self._state
             self._refused = 0 if cmd.stop else self._refused + 1
-            self._active = STOP
             return
         self._refused = 0
-        self._active = cmd
 
     def advance(self, t: float) -> None:
         """The real world runs by itself: returns at once."""
 
     def safe_stop(self) -> None:
         """Send a stop (best effort: the motor may be unreachable); never raises."""
-        self._active = STOP
         with contextlib.suppress(Exception):
             self._state = self.motor.stop()
 

@@ -7,10 +7,12 @@ module converts at the boundary between our SI beam coordinates (rad, rad/s, N m
 rev/s, N m), and turns the controller's fault and timeout modes into a latched
 :class:`MotorFault` that names the cause.
 
-Every tick is one ``transport.cycle([...])`` that commands and queries position,
-velocity, torque, mode, fault, voltage and temperature. Every position-mode command
-carries the watchdog timeout, so a loop that dies leaves the controller in its timeout
-mode within ``watchdog_timeout`` seconds.
+Every tick commands the controller once: one ``transport.cycle([...])`` that commands
+and queries position, velocity, torque, mode, fault, voltage and temperature
+(``query=True``). Reading the state without commanding is a query-only cycle
+(:meth:`MoteusMotor.query`), which the rig uses for the encoder at the start of a tick.
+Every position-mode command carries the watchdog timeout, so a loop that dies leaves
+the controller in its timeout mode within ``watchdog_timeout`` seconds.
 """
 
 from __future__ import annotations
@@ -400,14 +402,28 @@ class MoteusMotor:
         if self.fault and not cmd.stop:
             raise MotorFault(f"motor stopped: {self.fault}", self.last_state)
         state = await self._exchange(self.make_command(cmd))
+        await self._check(state, limits=not cmd.stop)
+        return state
+
+    async def query(self) -> MotorState:
+        """Read the controller without commanding it (a query-only cycle: nothing is
+        written, so the active command and its watchdog run on). MotorFault like
+        :meth:`cycle` when the controller reports a fault or timeout, or a beam it is
+        driving (position mode) breaks the angle or velocity limit."""
+        state = await self._exchange(self.controller.make_query())
+        await self._check(state, limits=state.mode == moteus.Mode.POSITION)
+        return state
+
+    async def _check(self, state: MotorState, limits: bool) -> None:
+        """Keep ``state`` as the last one; trip on a fault, a timeout or (``limits``) a
+        limit break."""
         self.last_state = state
         problem = state.describe_fault() or (
-            self.config.limit_error(state.theta, state.theta_dot) if not cmd.stop else ""
+            self.config.limit_error(state.theta, state.theta_dot) if limits else ""
         )
         if problem:
             await self._trip(problem)
             raise MotorFault(problem, state)
-        return state
 
     async def stop(self) -> MotorState:
         """Stop mode (clears the controller's fault or timeout, not the driver's latch)."""
@@ -471,6 +487,9 @@ class SyncMoteusMotor:
 
     def cycle(self, cmd: MotorCommand) -> MotorState:
         return self._loop.run_until_complete(self.motor.cycle(cmd))
+
+    def query(self) -> MotorState:
+        return self._loop.run_until_complete(self.motor.query())
 
     def stop(self) -> MotorState:
         return self._loop.run_until_complete(self.motor.stop())
