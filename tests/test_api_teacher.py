@@ -88,7 +88,7 @@ def test_import_validates_and_stores_the_file(lab_server):
         )
         assert "[0, 0.08]" in r.json()["message"]  # the allowed range is named
         r = http.post("/api/presets/import", content=b"x" * 70000, headers=_toml(teacher))
-        assert r.status_code == 422 and r.json()["field"] == "toml"
+        assert r.status_code == 413 and r.json()["max_bytes"] == 64 * 1024  # a file is kBs
     assert not (lab_server.data_dir / "presets" / "evil.toml").exists()
 
 

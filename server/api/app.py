@@ -32,6 +32,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api import models
 from server.api.auth import Auth, AuthError, load_password_hash
+from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_large
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
@@ -384,6 +385,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         description="REST and WebSocket API of the lab server. SI units: m, rad, s, N m.",
     )
     app.state.lab = lab
+    app.add_middleware(BodyLimit)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -447,21 +449,21 @@ def create_app(config: ServerConfig) -> FastAPI:
         return list(lab.events)
 
     # -- roles ------------------------------------------------------------------------
-    @app.post("/api/driver")
+    @app.post("/api/driver", responses=responses(409))
     async def take_lease(request: Request) -> dict[str, Any]:
         owner = request.client.host if request.client else "someone"
         token = lab.auth.acquire(f"driver at {owner}")
         lab.publish_event({"kind": "driver", "message": f"{owner} drives", "driver": owner})
         return {"token": token, "expires_in": lab.auth.lease_timeout}
 
-    @app.delete("/api/driver")
+    @app.delete("/api/driver", responses=responses(403))
     async def release_lease(token: str | None = token_dep) -> dict[str, Any]:
         released = lab.auth.release(token)
         if released:
             lab.driver_lost("the driver lease was released")
         return {"released": released}
 
-    @app.post("/api/login")
+    @app.post("/api/login", responses=responses(*BODY, 401, 429, 503))
     async def login(body: models.LoginBody, request: Request) -> dict[str, Any]:
         client = request.client.host if request.client else "?"
         token = await asyncio.to_thread(lab.auth.login, body.password, client)
@@ -473,32 +475,32 @@ def create_app(config: ServerConfig) -> FastAPI:
         return {"ok": True}
 
     # -- commands ---------------------------------------------------------------------
-    @app.put("/api/reference")
+    @app.put("/api/reference", responses=responses(*COMMAND))
     async def put_reference(body: models.ReferenceCommand, token: str | None = token_dep):
         return {"ok": True, "result": await lab.command(body, token)}
 
-    @app.put("/api/gains")
+    @app.put("/api/gains", responses=responses(*COMMAND))
     async def put_gains(body: dict[str, float | bool], token: str | None = token_dep):
         cmd = models.GainsCommand(values=body)
         return {"ok": True, "result": await lab.command(cmd, token)}
 
-    @app.post("/api/mode")
+    @app.post("/api/mode", responses=responses(*COMMAND))
     async def post_mode(body: models.ModeCommand, token: str | None = token_dep):
         return {"ok": True, "result": await lab.command(body, token)}
 
-    @app.post("/api/stop")
+    @app.post("/api/stop", responses=responses(*BODY, 503))
     async def post_stop(body: models.StopCommand | None = None):
         return {"ok": True, "result": await lab.command(body or models.StopCommand(), None)}
 
-    @app.post("/api/sim/reset")
+    @app.post("/api/sim/reset", responses=responses(*COMMAND, 409))
     async def sim_reset(body: models.SimResetCommand, token: str | None = token_dep):
         return {"ok": True, "result": await lab.command(body, token)}
 
-    @app.post("/api/sim/push")
+    @app.post("/api/sim/push", responses=responses(*COMMAND, 409))
     async def sim_push(body: models.SimPushCommand, token: str | None = token_dep):
         return {"ok": True, "result": await lab.command(body, token)}
 
-    @app.put("/api/sim/sensor")
+    @app.put("/api/sim/sensor", responses=responses(*COMMAND))
     async def sim_sensor(body: models.SensorCommand, token: str | None = token_dep):
         return {"ok": True, "result": await lab.command(body, token)}
 
@@ -512,7 +514,7 @@ def create_app(config: ServerConfig) -> FastAPI:
             "criteria_kinds": {k: {"unit": u, "compare": how} for k, (u, how) in CRITERIA.items()},
         }
 
-    @app.get("/api/presets/{name}.toml")
+    @app.get("/api/presets/{name}.toml", responses=responses(404, 422))
     async def export_preset(name: str):
         """The preset as a TOML file (what ``POST /api/presets/import`` reads back)."""
         if name not in lab.store.presets:
@@ -521,7 +523,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         text = lab.store.get(name).to_toml()
         return Response(text, media_type="application/toml", headers=disposition)
 
-    @app.post("/api/presets/import")
+    @app.post("/api/presets/import", responses=responses(*TEACHER, 413))
     async def import_preset(
         request: Request, name: str | None = None, token: str | None = token_dep
     ):
@@ -529,7 +531,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         lab.auth.require_teacher(token)
         raw = await request.body()
         if len(raw) > _IMPORT_MAX_BYTES:
-            raise PresetError("toml", f"the file is larger than {_IMPORT_MAX_BYTES} bytes")
+            return too_large(_IMPORT_MAX_BYTES)
         try:
             data = tomllib.loads(raw.decode("utf-8"))
         except UnicodeDecodeError:
@@ -545,13 +547,13 @@ def create_app(config: ServerConfig) -> FastAPI:
             await lab.activate(preset)
         return {"ok": True, "preset": preset.to_dict()}
 
-    @app.get("/api/presets/{name}")
+    @app.get("/api/presets/{name}", responses=responses(404, 422))
     async def get_preset(name: str) -> dict[str, Any]:
         if name not in lab.store.presets:
             return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
         return lab.store.get(name).to_dict()
 
-    @app.put("/api/presets/{name}")
+    @app.put("/api/presets/{name}", responses=responses(*TEACHER, *BODY))
     async def put_preset(name: str, body: dict[str, Any], token: str | None = token_dep):
         lab.auth.require_teacher(token)
         preset = lab.store.save(name, body)
@@ -559,7 +561,7 @@ def create_app(config: ServerConfig) -> FastAPI:
             await lab.activate(preset)
         return {"ok": True, "preset": preset.to_dict()}
 
-    @app.post("/api/presets/{name}/activate")
+    @app.post("/api/presets/{name}/activate", responses=responses(*TEACHER, 404))
     async def activate_preset(name: str, token: str | None = token_dep):
         lab.auth.require_teacher(token)
         if name not in lab.store.presets:
@@ -577,7 +579,7 @@ def create_app(config: ServerConfig) -> FastAPI:
     async def list_recordings() -> list[dict[str, Any]]:
         return lab.recorder.list()
 
-    @app.post("/api/recordings")
+    @app.post("/api/recordings", responses=responses(*BODY, 401, 403, 409, 507))
     async def start_recording(
         body: models.RecordingStart | None = None, token: str | None = token_dep
     ):
@@ -591,7 +593,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         lab.publish_event({"kind": "recording", "message": f"recording {rec_id} started"})
         return {"id": rec_id}
 
-    @app.post("/api/recordings/stop")
+    @app.post("/api/recordings/stop", responses=responses(401, 403, 507))
     async def stop_recording(token: str | None = token_dep):
         lab.auth.require_command(token)
         rec_id = lab.recorder.active
@@ -614,11 +616,11 @@ def create_app(config: ServerConfig) -> FastAPI:
             return JSONResponse({"detail": f"no recording {rec_id!r}"}, 404)
         return FileResponse(path, media_type=media, filename=path.name)
 
-    @app.get("/api/recordings/{rec_id}.csv")
+    @app.get("/api/recordings/{rec_id}.csv", responses=responses(404, 422))
     async def recording_csv(rec_id: str):
         return _recording_file(rec_id, ".csv", "text/csv")
 
-    @app.get("/api/recordings/{rec_id}.json")
+    @app.get("/api/recordings/{rec_id}.json", responses=responses(404, 422))
     async def recording_json(rec_id: str):
         return _recording_file(rec_id, ".json", "application/json")
 
