@@ -44,6 +44,8 @@ ANGLE_LIMIT = 1.2
 
 
 RIGS = ("sim", "emulated")
+#: commands refused while the teacher calibrates the camera (stop and hold still work)
+_BLOCKED_WHILE_CALIBRATING = ("mode", "reference", "gains", "preset", "sim_reset", "sim_push")
 
 
 def initial_state(preset: Preset) -> dict[str, Any]:
@@ -151,6 +153,7 @@ class LabCore:
         #: a simulated or emulated rig knows the true state (telemetry shows it)
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
+        self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
         self.configure(preset)
 
     # -- configuration ----------------------------------------------------------------------
@@ -186,6 +189,10 @@ class LabCore:
         self.t = t
         self._play_program(t)
         r = self.rig.read(t)
+        if self.calibration is not None and self.calibration.observe(
+            r, self.supervisor, self.period
+        ):
+            self._end_calibration()
         sup = self.supervisor
         tk = sup.step(r)
         cmd = tk.command
@@ -211,7 +218,7 @@ class LabCore:
                 contact=truth.contact, ball_x=truth.x, ball_y=truth.y, d=truth.d,
                 alpha=truth.alpha, normal_force=self.rig.normal_force(), tau=self.rig.tau,
             )  # fmt: skip
-            if truth.contact == "lost" and self.safety["ok"]:
+            if truth.contact == "lost" and self.safety["ok"] and self.calibration is None:
                 self._trip(BALL_FELL_OFF)
         self.rig.advance(t + self.period)
         return sample
@@ -251,6 +258,15 @@ class LabCore:
     def apply(self, command: dict[str, Any]) -> dict[str, Any]:
         """Apply one command between ticks; raises :class:`CommandError` if refused."""
         kind = command.get("type")
+        if (
+            self.calibration is not None
+            and kind in _BLOCKED_WHILE_CALIBRATING
+            and not (kind == "mode" and command.get("mode") in ("hold", "stop"))
+        ):
+            raise CommandError(
+                "mode" if kind == "mode" else "type",
+                "the camera calibration is in progress: finish it on the calibration page first",
+            )
         if kind in ("reference", "mode", "gains") and self.program and not command.get("program"):
             self.program = []  # a person took over: the exercise's program stops here
             self._events.append(
@@ -356,6 +372,52 @@ class LabCore:
             self.supervisor.camera_period = changes["frame_period"]
         return {k: getattr(settings, k) for k in SENSOR_LIMITS}
 
+    def _cmd_calibration(self, c: dict[str, Any]) -> dict[str, Any]:
+        """The calibration page's commands (see :mod:`server.rig.calibration_session`)."""
+        from server.rig.calibration_session import CalibrationError, CalibrationSession
+
+        action = c.get("action")
+        try:
+            if action == "start":
+                if self.calibration is None:
+                    mode = self.supervisor.mode
+                    if mode not in (Mode.HOLD, Mode.STOP):
+                        raise CommandError(
+                            "mode", f"calibration starts in hold or stop (the lab is in "
+                            f"{mode.value}): put the lab in hold first",
+                        )  # fmt: skip
+                    self.calibration = CalibrationSession(self.rig, self.t)
+                    self.program = []  # the exercise's program must not move the beam
+                    self._events.append(
+                        {
+                            "kind": "calibration",
+                            "t": self.t,
+                            "message": "camera calibration started",
+                        }
+                    )
+                return self.calibration.status()
+            if self.calibration is None:
+                if action == "status":
+                    return {"active": False}
+                raise CommandError("action", "no calibration in progress: start one first")
+            if action == "finish":
+                if self.supervisor.mode == Mode.HOLD:
+                    self.calibration.finish()  # ends once the beam is level again
+                else:
+                    self._end_calibration()
+                return {"active": self.calibration is not None, "finishing": True}
+            return self.calibration.apply(c, self.supervisor, self.t)
+        except CalibrationError as exc:
+            raise CommandError(exc.field, exc.message) from None
+
+    def _end_calibration(self) -> None:
+        session, self.calibration = self.calibration, None
+        if hasattr(self.rig, "place_ball") and session.settled():  # emulated: ball back on
+            self.rig.place_ball(self.preset.ball_initial)
+        self._events.append(
+            {"kind": "calibration", "t": self.t, "message": "camera calibration finished"}
+        )
+
     def _cmd_preset(self, c: dict[str, Any]) -> dict[str, Any]:
         preset = c.get("preset")
         if not isinstance(preset, Preset):
@@ -370,6 +432,7 @@ class LabCore:
             "t": self.t, "mode": sup.mode.value, "phase": "", "gains": dict(sup.gains),
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
+            "calibrating": self.calibration is not None,
         }  # fmt: skip
 
     def drain_events(self) -> list[dict[str, Any]]:

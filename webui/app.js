@@ -5,7 +5,6 @@
 const WINDOW_S = 15; // plot history, s
 const MAX_POINTS = 200 * WINDOW_S;
 const DEG = 180 / Math.PI;
-const $ = (id) => document.getElementById(id);
 
 const app = {
   token: sessionStorage.getItem("fbb-token"),
@@ -22,39 +21,9 @@ const app = {
   shownResults: "",
 };
 
-// -- messages -------------------------------------------------------------------------
-function say(text, kind = "error") {
-  const div = document.createElement("div");
-  div.className = kind;
-  div.textContent = text;
-  $("messages").prepend(div);
-  setTimeout(() => div.remove(), kind === "error" ? 8000 : 4000);
-  while ($("messages").children.length > 4) $("messages").lastChild.remove();
-}
-
-function errorText(body, status) {
-  if (!body) return `HTTP ${status}`;
-  if (typeof body.detail === "string") return body.detail;
-  if (body.message) return body.message;
-  if (Array.isArray(body.detail) && body.detail.length) {
-    const e = body.detail[0];
-    return `${(e.loc || []).slice(1).join(".") || "request"}: ${e.msg}`;
-  }
-  return `HTTP ${status}`;
-}
-
-async function api(method, path, body, token = app.token || app.teacher) {
-  const headers = { "content-type": "application/json" };
-  if (token) headers.authorization = `Bearer ${token}`;
-  const res = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-  let data = null;
-  try { data = await res.json(); } catch (_) { data = null; }
-  if (!res.ok) {
-    const err = new Error(errorText(data, res.status));
-    err.status = res.status;
-    throw err;
-  }
-  return data;
+// say, errorText and request come from common.js (shared with the calibration page).
+function api(method, path, body, token = app.token || app.teacher) {
+  return request(method, path, body, token);
 }
 
 async function command(method, path, body) {

@@ -30,7 +30,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from server.api import models
+from server.api import calibration, models
 from server.api.auth import Auth, AuthError, load_password_hash
 from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_large
 from server.api.hub import Hub
@@ -422,6 +422,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         return JSONResponse({"detail": "the control loop did not answer in time"}, 503)
 
     token_dep = Depends(_bearer)
+    app.include_router(calibration.router)  # the teacher's camera calibration page
 
     # -- status -----------------------------------------------------------------------
     @app.get("/healthz")

@@ -55,6 +55,9 @@ class EmulatedRig:
             motor, source, detector, source.camera, clock=lambda: emulator.t, threaded=False
         )
         self.camera_stalled = False  # fault injection: True stops new frames
+        #: calibration: a marker on the beam's axis this far from the pivot (m) is what the
+        #: camera shows in place of the ball; None: the ball as the plant has it
+        self.marker: float | None = None
         self.events: list[Event] = []
         self._next_capture = emulator.t
         self._in_flight: deque[tuple[float, Frame]] = deque()  # (arrival time, frame)
@@ -113,6 +116,20 @@ class EmulatedRig:
 
     def normal_force(self) -> float:
         return self.plant.normal_force()
+
+    # -- calibration: the teacher takes the ball off and puts it back -----------------------
+    def remove_ball(self) -> None:
+        """Take the ball off the rig (the beam turns on as it was)."""
+        self._collect_events()
+        self.plant.reset(State("lost", self.plant.th, self.plant.thd), t=self.plant.t)
+
+    def place_ball(self, d: float) -> None:
+        """Put the ball at rest at ``d`` (m) on the face that is up now."""
+        th, thd = self.plant.th, self.plant.thd
+        face = "top" if math.cos(th) >= 0 else "bottom"
+        x0 = {"contact": "flat", "theta": th, "theta_dot": thd, "d": d, "d_dot": 0.0, "face": face}
+        self._collect_events()
+        self.plant.reset(x0, t=self.plant.t)
 
     # -- helpers ----------------------------------------------------------------------------
     def _run_to(self, t: float) -> None:
@@ -173,11 +190,16 @@ def build_emulated_rig(
         raise
 
     def scene() -> tuple[float, float, tuple[float, float] | None]:
-        """What the camera sees now: the emulator's time, beam angle and ball."""
+        """What the camera sees now: the emulator's time, beam angle and ball (or the
+        calibration marker; ``rig`` is bound below, before the first frame is rendered)."""
         st = plant.state
+        if rig.marker is not None:
+            return emulator.t, st.theta, (rig.marker * math.cos(st.theta),
+                                          rig.marker * math.sin(st.theta))  # fmt: skip
         return emulator.t, st.theta, None if st.contact == "lost" else (st.x, st.y)
 
     source = RenderedCameraSource(
         scene, camera_model or CameraModel.default(), params, noise_std=pixel_noise, seed=seed
     )
-    return EmulatedRig(emulator, motor, source, BallDetector(), frame_period, latency)
+    rig = EmulatedRig(emulator, motor, source, BallDetector(), frame_period, latency)
+    return rig

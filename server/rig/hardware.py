@@ -69,6 +69,7 @@ class HardwareRig:
         self._refused = 0  # consecutive non-stop commands refused by a latched fault
         self._lock = threading.Lock()
         self._newest: CameraMeasurement | None = None  # times on ``clock``
+        self.newest_frame: Frame | None = None  # the image behind ``_newest`` (calibration view)
         self._camera_error = ""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -148,6 +149,7 @@ class HardwareRig:
         )  # fmt: skip
         with self._lock:
             self._newest = m
+            self.newest_frame = frame
         return m
 
     def _grab_frames(self) -> None:

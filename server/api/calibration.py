@@ -1,0 +1,193 @@
+"""The teacher's camera calibration page and its endpoints (``/api/calibration/*``).
+
+The camera and the motor belong to the loop process: every endpoint is one
+``calibration`` command over the runtime's queues (see
+:mod:`server.rig.calibration_session`), answered between ticks. Teacher login is needed
+for everything but the page itself. Bad input is a 422 naming the field and its range;
+a request that does not fit the calibration's state (a rig without camera images, no
+calibration started, the lab not in hold, steps missing) is a 409 saying why.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import FileResponse, HTMLResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
+
+from server import tomlio
+from server.api.auth import AuthError
+from server.api.errors import BODY, responses
+from server.rig.calibration import Calibration, save_calibration
+from server.rig.calibration_session import (
+    MAX_FRAMES,
+    SETTING_LIMITS,
+    SETTLE_TIMEOUT,
+    STEPS,
+)
+from server.runtime import CommandRejected, LoopUnavailable
+
+WEBUI = Path(__file__).resolve().parents[2] / "webui"
+#: fields whose refusal means "not now" (409) rather than "bad value" (422)
+_STATE_FIELDS = ("rig", "action", "mode", "steps")
+_POLL = 0.1  # s between status polls while a capture runs
+
+router = APIRouter()
+STATE = responses(401, 403, 409, 503)  # what a teacher's calibration command can answer
+WITH_BODY = responses(*BODY, 401, 403, 409, 503)
+JPEG = {200: {"content": {"image/jpeg": {}}, "description": "the camera view"}}
+
+
+def _app() -> Any:
+    """The app module (it imports this one, so it is imported when first needed)."""
+    from server.api import app
+
+    return app
+
+
+def _teacher(request: Request) -> Any:
+    """The lab, once the request's token is the teacher's (401 / 403 otherwise)."""
+    lab = request.app.state.lab
+    lab.auth.require_teacher(_app()._bearer(request))
+    return lab
+
+
+Teacher = Annotated[Any, Depends(_teacher)]
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _range(name: str, what: str) -> Any:
+    low, high = SETTING_LIMITS[name]
+    return Field(None, ge=low, le=high, description=f"{what}, {low:g}..{high:g}")
+
+
+class SettingsBody(_Body):
+    threshold: float | None = _range("threshold", "detector threshold, grey levels")
+    red_gain: float | None = _range("red_gain", "white balance: red gain relative to green")
+    blue_gain: float | None = _range("blue_gain", "white balance: blue gain relative to green")
+
+
+class StepBody(_Body):
+    step: int = Field(ge=1, le=STEPS, strict=True, description=f"marker step, 1..{STEPS}")
+
+
+async def _call(lab: Any, action: str, timeout: float = 2.0, **args: Any) -> Any:
+    """One calibration command to the loop; a refusal about the state becomes a 409."""
+    if lab.runtime is None:
+        raise LoopUnavailable("the control loop is not running")
+    fut = lab.runtime.submit({"type": "calibration", "action": action, **args})
+    try:
+        result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+    except CommandRejected as exc:
+        if exc.field in _STATE_FIELDS:
+            raise AuthError(409, f"{exc.field}: {exc.message}") from None
+        raise
+    return result if action == "view" else _app()._jsonable(result)  # the view holds bytes
+
+
+def config_path(lab: Any) -> Path:
+    """Where the calibration is saved: the rig config, or the data folder's
+    ``emulated-rig.toml`` for the emulated rig."""
+    rig = lab.config.rig
+    return Path(rig) if rig.endswith(".toml") else lab.config.data_dir / f"{rig}-rig.toml"
+
+
+@router.get("/calibration", response_class=HTMLResponse, include_in_schema=False)
+async def calibration_page() -> FileResponse:
+    return FileResponse(WEBUI / "calibration.html", media_type="text/html")
+
+
+@router.get("/api/calibration", responses=STATE)
+async def calibration_status(lab: Teacher) -> dict[str, Any]:
+    """The calibration's state (``active`` false before it starts)."""
+    return await _call(lab, "status")
+
+
+@router.post("/api/calibration/start", responses=STATE)
+async def calibration_start(lab: Teacher) -> dict[str, Any]:
+    """Start calibrating (the lab must be in hold or stop; the program stops)."""
+    return await _call(lab, "start")
+
+
+@router.get("/api/calibration/frame.jpg", response_class=Response, responses={**JPEG, **STATE})
+async def calibration_frame(lab: Teacher) -> Response:
+    """The newest camera frame, 240 px, upright, the detection mask tinted green."""
+    view = await _call(lab, "view")
+    if view.get("jpeg") is None:
+        raise AuthError(409, "camera: no frame has arrived yet")
+    return Response(view["jpeg"], media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+
+@router.put("/api/calibration/settings", responses=WITH_BODY)
+async def calibration_settings(body: SettingsBody, lab: Teacher) -> dict[str, Any]:
+    """Detector threshold and white balance (the running detector uses them at once)."""
+    return await _call(lab, "settings", **body.model_dump(exclude_none=True))
+
+
+@router.post("/api/calibration/move", responses=WITH_BODY)
+async def calibration_move(body: StepBody, lab: Teacher) -> dict[str, Any]:
+    """Turn the beam to the step's angle (hold mode only) and hold it there."""
+    return await _call(lab, "move", step=body.step)
+
+
+@router.post("/api/calibration/capture", responses=WITH_BODY)
+async def calibration_capture(body: StepBody, lab: Teacher) -> dict[str, Any]:
+    """Measure the step's marker: waits for the beam to settle and the detections."""
+    await _call(lab, "capture", step=body.step)
+    frame_period = lab.preset.sensor["frame_period"]
+    end = time.monotonic() + SETTLE_TIMEOUT + 2 * MAX_FRAMES * frame_period + 2.0
+    while True:
+        status = await _call(lab, "status")
+        if not status.get("active"):
+            raise AuthError(409, "action: the calibration ended during the capture")
+        if status["capture"] is None:
+            break
+        if time.monotonic() > end:
+            raise AuthError(409, f"step: the capture of step {body.step} did not finish")
+        await asyncio.sleep(_POLL)
+    if status["failure"]:
+        raise CommandRejected("step", status["failure"])
+    return status
+
+
+@router.post("/api/calibration/fit", responses=STATE)
+async def calibration_fit(lab: Teacher) -> dict[str, Any]:
+    """Fit the homography to the 12 steps; the reprojection error in mm per step."""
+    return await _call(lab, "fit")
+
+
+@router.post("/api/calibration/save", responses=STATE)
+async def calibration_save(lab: Teacher) -> dict[str, Any]:
+    """Use the fitted calibration in the running rig and write it, with the detector
+    settings, to the rig config."""
+    status = await _call(lab, "apply")
+    tables = status.pop("calibration")
+    path = config_path(lab)
+
+    def write() -> None:
+        save_calibration(path, Calibration.from_table(tables["camera"]))
+        tomlio.update_table(path, "detector", tables["detector"])
+
+    try:
+        await run_in_threadpool(write)
+    except OSError as exc:
+        raise AuthError(503, f"could not write {path}: {exc.strerror or exc}") from None
+    camera = tables["camera"]
+    message = f"camera calibration saved to {path} (RMS {camera['rms_mm']:.2f} mm)"
+    lab.publish_event({"kind": "calibration", "message": message})
+    saved = {key: camera[key] for key in ("date", "rms_mm", "max_mm")}
+    return {**status, "saved": {"path": str(path), **saved}}
+
+
+@router.post("/api/calibration/finish", responses=STATE)
+async def calibration_finish(lab: Teacher) -> dict[str, Any]:
+    """End calibrating: the beam goes back to level (the emulated rig's ball comes back)."""
+    return await _call(lab, "finish")

@@ -1,0 +1,246 @@
+// The teacher's camera calibration page: live view with the detection mask, detector
+// sliders, the 12 marker steps, the fitted homography. Every call is a REST request
+// with the teacher's token (the same one the lab page keeps in sessionStorage).
+"use strict";
+
+const cal = {
+  teacher: sessionStorage.getItem("fbb-teacher"),
+  status: null, // GET /api/calibration
+  lab: null, // GET /api/state
+  busy: false, // a move/capture is running
+  frameUrl: null,
+  sliderTimer: null,
+};
+
+const tapi = (method, path, body) => request(method, path, body, cal.teacher);
+
+function fmt(x, digits = 1) {
+  return x == null ? "-" : Number(x).toFixed(digits);
+}
+
+// -- login ---------------------------------------------------------------------------
+function showLogin(needed) {
+  $("login-card").hidden = !needed;
+  $("role").textContent = needed ? "observer" : "teacher";
+  $("role").className = needed ? "badge" : "badge on";
+}
+
+$("login-form").onsubmit = async (ev) => {
+  ev.preventDefault();
+  try {
+    const res = await request("POST", "/api/login", { password: $("password").value });
+    cal.teacher = res.token;
+    sessionStorage.setItem("fbb-teacher", res.token);
+    $("password").value = "";
+    showLogin(false);
+    refresh();
+  } catch (err) {
+    say(err.message);
+  }
+};
+
+$("stop-btn").onclick = () =>
+  request("POST", "/api/stop", { reason: "STOP pressed on the calibration page" }).catch((e) => say(e.message));
+
+// -- state polling -------------------------------------------------------------------
+async function refresh() {
+  try {
+    cal.lab = await request("GET", "/api/state");
+    $("mode").textContent = `mode ${cal.lab.mode || "?"}`;
+  } catch (_) { /* the status call below reports */ }
+  if (!cal.teacher) return showLogin(true);
+  try {
+    cal.status = await tapi("GET", "/api/calibration");
+    showLogin(false);
+  } catch (err) {
+    if (err.status === 401 || err.status === 403) {
+      cal.teacher = null;
+      sessionStorage.removeItem("fbb-teacher");
+      showLogin(true);
+    }
+    $("cal-message").textContent = err.message;
+    return;
+  }
+  render();
+}
+
+function render() {
+  const s = cal.status;
+  const active = Boolean(s && s.active);
+  $("start-btn").disabled = active;
+  $("finish-btn").disabled = !active || s.finishing;
+  $("next-btn").disabled = !active || cal.busy || s.finishing;
+  $("fit-btn").disabled = !active || cal.busy || s.steps.some((p) => p.u == null);
+  $("save-btn").disabled = !active || !s.result;
+  $("beam").textContent = active && s.theta_deg != null ? `beam ${fmt(s.theta_deg)} deg` : "beam ?";
+  if (!active) {
+    $("cal-message").textContent = "Not calibrating. Start puts the lab in hold (beam level) first.";
+    return;
+  }
+  $("cal-message").textContent = s.finishing ? "Finishing: the beam goes back to level."
+    : s.capture ? `Capturing step ${s.capture.step}: ${s.capture.found} detections in ${s.capture.frames} frames`
+      : s.step ? `Beam at step ${s.step} (${s.settled ? "settled" : "moving"})` : "Calibrating.";
+  const d = s.detection;
+  $("detection").textContent = !d ? "no frame yet" : d.found ? `found at u ${fmt(d.u)} px, v ${fmt(d.v)} px` : "nothing found";
+  for (const key of Object.keys(s.settings)) {
+    const input = $(key);
+    if (document.activeElement !== input && !cal.sliderTimer) {
+      input.value = s.settings[key];
+      $(`${key}-value`).textContent = key === "threshold" ? fmt(s.settings[key], 0) : fmt(s.settings[key], 2);
+    }
+  }
+  renderSteps(s);
+  if (s.result) {
+    $("result-figures").innerHTML = "";
+    const p = document.createElement("span");
+    p.innerHTML = `Reprojection error: RMS <b id="rms"></b> mm, max <b id="max"></b> mm (fitted ${s.result.date})`;
+    $("result-figures").append(p);
+    $("rms").textContent = fmt(s.result.rms_mm, 3);
+    $("max").textContent = fmt(s.result.max_mm, 3);
+  }
+}
+
+function renderSteps(s) {
+  const body = $("steps-table").tBodies[0];
+  body.innerHTML = "";
+  for (const p of s.steps) {
+    const tr = document.createElement("tr");
+    tr.dataset.step = p.step;
+    if (p.step === s.step) tr.className = "current";
+    else if (p.u != null) tr.className = "done";
+    const cells = [
+      `${p.step}/12`, `${p.angle_deg} deg`, `${fmt(p.marker_mm, 0)} mm`,
+      p.u == null ? "-" : `${fmt(p.u, 2)}, ${fmt(p.v, 2)}`,
+      p.error_mm == null ? "-" : `${fmt(p.error_mm, 3)} mm`,
+    ];
+    cells.forEach((text, i) => {
+      const td = document.createElement("td");
+      td.textContent = text;
+      if (i === 3) td.className = "pixel";
+      tr.append(td);
+    });
+    const td = document.createElement("td");
+    const go = document.createElement("button");
+    go.type = "button";
+    go.textContent = "Move";
+    go.disabled = cal.busy || s.finishing;
+    go.onclick = () => moveTo(p.step);
+    const cap = document.createElement("button");
+    cap.type = "button";
+    cap.textContent = "Capture";
+    cap.disabled = cal.busy || s.step !== p.step;
+    cap.onclick = () => capture(p.step);
+    td.append(go, " ", cap);
+    tr.append(td);
+    body.append(tr);
+  }
+}
+
+// -- camera view ---------------------------------------------------------------------
+async function refreshFrame() {
+  if (!cal.teacher || !cal.status || !cal.status.active) return;
+  try {
+    const res = await fetch("/api/calibration/frame.jpg", { headers: { authorization: `Bearer ${cal.teacher}` } });
+    if (!res.ok) return;
+    const url = URL.createObjectURL(await res.blob());
+    $("cam").src = url;
+    if (cal.frameUrl) URL.revokeObjectURL(cal.frameUrl);
+    cal.frameUrl = url;
+  } catch (_) { /* the next poll tries again */ }
+}
+
+// -- actions -------------------------------------------------------------------------
+$("start-btn").onclick = async () => {
+  try {
+    if (cal.lab && !["hold", "stop"].includes(cal.lab.mode)) {
+      await tapi("POST", "/api/mode", { mode: "hold" });
+    }
+    cal.status = await tapi("POST", "/api/calibration/start");
+    render();
+    refreshFrame();
+  } catch (err) {
+    $("cal-message").textContent = err.message;
+    say(err.message);
+  }
+};
+
+$("finish-btn").onclick = async () => {
+  try {
+    await tapi("POST", "/api/calibration/finish");
+    refresh();
+  } catch (err) {
+    say(err.message);
+  }
+};
+
+async function moveTo(step) {
+  $("step-error").textContent = "";
+  try {
+    cal.status = await tapi("POST", "/api/calibration/move", { step });
+  } catch (err) {
+    $("step-error").textContent = err.message;
+  }
+  render();
+}
+
+async function capture(step) {
+  $("step-error").textContent = "";
+  cal.busy = true;
+  render();
+  try {
+    cal.status = await tapi("POST", "/api/calibration/capture", { step });
+  } catch (err) {
+    $("step-error").textContent = err.message;
+  }
+  cal.busy = false;
+  render();
+}
+
+$("next-btn").onclick = async () => {
+  const next = cal.status.steps.find((p) => p.u == null);
+  if (!next) return;
+  await moveTo(next.step);
+  if (cal.status.step === next.step) await capture(next.step);
+};
+
+$("fit-btn").onclick = async () => {
+  try {
+    cal.status = await tapi("POST", "/api/calibration/fit");
+    render();
+  } catch (err) {
+    $("result-figures").textContent = err.message;
+  }
+};
+
+$("save-btn").onclick = async () => {
+  try {
+    const res = await tapi("POST", "/api/calibration/save");
+    $("saved").textContent = `Saved to ${res.saved.path} (${res.saved.date}); the running rig uses it now.`;
+  } catch (err) {
+    $("saved").textContent = err.message;
+  }
+};
+
+for (const input of document.querySelectorAll("input[data-setting]")) {
+  input.oninput = () => {
+    const key = input.dataset.setting;
+    $(`${key}-value`).textContent = key === "threshold" ? fmt(input.value, 0) : fmt(input.value, 2);
+    clearTimeout(cal.sliderTimer);
+    cal.sliderTimer = setTimeout(async () => {
+      cal.sliderTimer = null;
+      const error = document.querySelector(`[data-error-for="${key}"]`);
+      try {
+        cal.status = await tapi("PUT", "/api/calibration/settings", { [key]: Number(input.value) });
+        error.textContent = "";
+        render();
+        refreshFrame();
+      } catch (err) {
+        error.textContent = err.message;
+      }
+    }, 150);
+  };
+}
+
+refresh();
+setInterval(refresh, 500);
+setInterval(refreshFrame, 250);

@@ -1,0 +1,41 @@
+// Helpers shared by the lab page (app.js) and the calibration page (calibration.js).
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+
+// -- messages -------------------------------------------------------------------------
+function say(text, kind = "error") {
+  const div = document.createElement("div");
+  div.className = kind;
+  div.textContent = text;
+  $("messages").prepend(div);
+  setTimeout(() => div.remove(), kind === "error" ? 8000 : 4000);
+  while ($("messages").children.length > 4) $("messages").lastChild.remove();
+}
+
+function errorText(body, status) {
+  if (!body) return `HTTP ${status}`;
+  if (typeof body.detail === "string") return body.detail;
+  if (body.message) return body.message;
+  if (Array.isArray(body.detail) && body.detail.length) {
+    const e = body.detail[0];
+    return `${(e.loc || []).slice(1).join(".") || "request"}: ${e.msg}`;
+  }
+  return `HTTP ${status}`;
+}
+
+// A JSON request with an optional bearer token; throws an Error with the server's message
+// and the HTTP status.
+async function request(method, path, body, token) {
+  const headers = { "content-type": "application/json" };
+  if (token) headers.authorization = `Bearer ${token}`;
+  const res = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let data = null;
+  try { data = await res.json(); } catch (_) { data = null; }
+  if (!res.ok) {
+    const err = new Error(errorText(data, res.status));
+    err.status = res.status;
+    throw err;
+  }
+  return data;
+}
