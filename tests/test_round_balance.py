@@ -7,6 +7,7 @@ import pytest
 import scipy.signal
 
 from server.control.round_balance import RoundBalanceBehaviour, tip_trial
+from server.control.tip_limits import min_peak_alpha, tip_floor
 from sim import Params, linearize
 from sim.params import IDENTIFIED_B2
 
@@ -51,9 +52,33 @@ def test_tuned_ball_friction_puts_a_zero_next_to_the_unstable_pole():
         assert pole_range[0] < max(poles.real) < pole_range[1]
 
 
-def test_default_model_loses_the_ball():
-    run = tip_trial(Params.thesis(), "lqr", 0.0, 0, 2.0)
-    assert run.failed == "ball fell off"
+def test_default_model_is_balanced_with_a_noise_free_camera_only():
+    """The tuned b2 leaves the tip stabilizable: a noise-free camera with the default 30 ms
+    latency holds it; the default camera's 0.25 mm noise walks the ball off."""
+    quiet = tip_trial(Params.thesis(), "lqr", 0.03, 0, 4.0, noise=0.0)
+    assert not quiet.failed and quiet.final.contact == "rounded"
+    noisy = tip_trial(Params.thesis(), "lqr", 0.03, 0, 4.0)
+    assert noisy.failed == "ball fell off" and noisy.t[-1] < 2.0
+
+
+def test_lqg_floor_of_the_default_plant_is_fifty_times_the_identified_one():
+    """No controller keeps rms alpha below the floor; the tuned b2 raises it ~50-fold."""
+    default = tip_floor(Params.thesis(), latency=0.03)
+    identified = tip_floor(IDENTIFIED, latency=0.03)
+    assert 0.22 < default.alpha < 0.26 and identified.alpha < 0.006
+    assert default.error < 0.007  # the estimate is good: the control must amplify it
+    assert 0.06 < tip_floor(Params.thesis(), latency=0.03, output="psi").rms < 0.09
+    # a five times quieter camera: about a third (the encoder's counts add their own)
+    assert 0.06 < tip_floor(Params.thesis(), noise=0.00005, latency=0.03).alpha < 0.08
+    # more latency, more wander
+    assert tip_floor(Params.thesis(), latency=0.09).alpha > default.alpha
+
+
+def test_any_torque_program_rolls_the_ball_far_on_the_default_plant():
+    """From alpha = 0.02 rad with the full state: 15 times that on the default plant."""
+    assert 0.28 < min_peak_alpha(Params.thesis(), 0.02) < 0.31
+    assert 0.37 < min_peak_alpha(Params.thesis(), 0.02, torque_limit=0.1) < 0.41
+    assert min_peak_alpha(IDENTIFIED, 0.02) < 0.02
 
 
 def test_bad_arguments_name_the_field():
@@ -61,3 +86,9 @@ def test_bad_arguments_name_the_field():
         RoundBalanceBehaviour(IDENTIFIED, "mpc")
     with pytest.raises(ValueError, match="torque_limit"):
         RoundBalanceBehaviour(IDENTIFIED, torque_limit=0.0)
+    with pytest.raises(ValueError, match="noise"):
+        tip_floor(IDENTIFIED, noise=0.0)
+    with pytest.raises(ValueError, match="output"):
+        tip_floor(IDENTIFIED, output="theta")
+    with pytest.raises(ValueError, match="alpha0"):
+        min_peak_alpha(IDENTIFIED, 0.0)

@@ -17,9 +17,13 @@ and own their estimator:
 Physics that shapes the design (``docs/manoeuvres.md`` has the numbers): the ball
 leaves the 27 mm end as soon as the beam moves fast (a few rad/s), so the LQR weights
 keep the torque tiny (about 0.5 N m/rad) and the torque is limited to 0.1 N m. With
-the default parameters the tuned ball friction ``b2`` puts a right-half-plane zero
-(8.2 rad/s) next to the unstable pole (9.7 rad/s) of the ball's world angle, and no
-controller we tried holds the ball; with the identified ``b2`` it balances.
+the default parameters the tuned ball friction ``b2`` nearly cancels the unstable
+pole (9.68 rad/s) with a zero in every channel (8.2 rad/s to psi, 9.67 rad/s to
+theta): the tip is stabilizable (this LQR holds the ball with a noise-free camera up
+to 30 ms latency) but only from within about 0.01 rad, and the default camera's
+0.25 mm noise alone walks the ball off: no controller can keep ``rms alpha`` below
+0.24 rad there (:func:`server.control.tip_limits.tip_floor`). With the identified
+``b2`` it balances with the default camera.
 
 The ball gets onto the tip by starting there in simulation (contact "rounded"), or as
 the middle of a revolve (:mod:`server.control.revolve` passes theta = pi/2 with the
@@ -37,8 +41,9 @@ from server.control.kalman import BallKalman
 from server.control.lqr import revolving_lqr
 from server.control.pid import PID
 from server.control.thesis_blocks import LinearEstimator
-from server.control.trajectory import LOOP_DT
-from sim import Params, linearize
+from server.control.trajectory import LOOP_DT, Rollout, run_behaviour
+from sim import Params, Plant, linearize
+from sim.sensors import SensorSettings
 
 #: Beyond this |alpha| the ball is falling off the end: the manoeuvre has failed, rad.
 ALPHA_LIMIT = math.pi / 3
@@ -47,6 +52,9 @@ ALPHA_LIMIT = math.pi / 3
 ROUND_MAXIMA = (0.1, 0.2, 0.1, 0.1, 0.1, 0.003)
 #: Standard deviation of the camera's alpha (0.25 mm noise on the 27.3 mm radius), rad.
 ALPHA_NOISE = 0.01
+#: Start of the tip trials, rad (0.14 mm off the tip). On the default plant the region
+#: from which even a perfect-state LQR recovers ends between 0.01 and 0.02 rad.
+TIP_START = 0.005
 #: Frames without the ball after which the manoeuvre has failed, s.
 LOST_AFTER = 0.2
 
@@ -132,20 +140,25 @@ class RoundBalanceBehaviour:
         return Action(theta_ref=0.5 * math.pi + u, phase="balance_round")
 
 
-def tip_trial(params: Params, controller: str, latency: float, seed: int, duration: float):
-    """The ball started 0.02 rad from the tip of the vertical beam, balanced for
-    ``duration`` s with the default camera at ``latency`` (the delay-margin trial)."""
-    from server.control.trajectory import run_behaviour
-    from sim.plant import Plant
-    from sim.sensors import SensorSettings
-
-    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
+def tip_trial(
+    params: Params,
+    controller: str,
+    latency: float,
+    seed: int,
+    duration: float,
+    noise: float = 0.00025,
+    alpha0: float = TIP_START,
+) -> Rollout:
+    """The ball started ``alpha0`` rad from the tip of the vertical beam, balanced for
+    ``duration`` s with the default camera at ``latency`` s and ``noise`` m (the
+    delay-margin trial)."""
+    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": alpha0,
           "alpha_dot": 0.0}  # fmt: skip
     return run_behaviour(
         RoundBalanceBehaviour(params, controller),
         Plant(params, x0=x0),
         duration,
-        sensors=SensorSettings(latency=latency),
+        sensors=SensorSettings(latency=latency, noise=noise),
         seed=seed,
         estimator="raw",
     )
