@@ -380,13 +380,14 @@ class LabCore:
         try:
             if action == "start":
                 if self.calibration is None:
+                    CalibrationSession.check(self.rig)
                     mode = self.supervisor.mode
                     if mode not in (Mode.HOLD, Mode.STOP):
                         raise CommandError(
                             "mode", f"calibration starts in hold or stop (the lab is in "
                             f"{mode.value}): put the lab in hold first",
                         )  # fmt: skip
-                    self.calibration = CalibrationSession(self.rig, self.t)
+                    self.calibration = CalibrationSession(self.rig)
                     self.program = []  # the exercise's program must not move the beam
                     self._events.append(
                         {

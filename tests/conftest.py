@@ -77,10 +77,9 @@ def _presets(folder: Path) -> Path:
     return folder
 
 
-@pytest.fixture(scope="module")
-def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
-    """A running ``flyingball serve`` equivalent on 127.0.0.1 with its own data dir."""
-    root = tmp_path_factory.mktemp("lab")
+@contextlib.contextmanager
+def _lab(root: Path, **options) -> Iterator[LabServer]:
+    """A lab server with the test presets and its own data dir under ``root``."""
     mp = pytest.MonkeyPatch()
     mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     config = ServerConfig(
@@ -88,14 +87,30 @@ def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
         presets_dir=_presets(root / "presets"),
         preset="test-balance",
         viser_host="127.0.0.1",
-        viser_port=0,
-        lease_timeout=30.0,
+        **options,
     )
     app = create_app(config)
     mp.undo()
     with serving(app) as port:
-        lab = app.state.lab
-        yield LabServer(f"http://127.0.0.1:{port}", config.data_dir, lab.scene.port, app)
+        scene = app.state.lab.scene
+        yield LabServer(
+            f"http://127.0.0.1:{port}", config.data_dir, scene.port if scene else 0, app
+        )
+
+
+@pytest.fixture(scope="module")
+def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
+    """A running ``flyingball serve`` equivalent on 127.0.0.1 with its own data dir."""
+    with _lab(tmp_path_factory.mktemp("lab"), viser_port=0, lease_timeout=30.0) as lab:
+        yield lab
+
+
+@pytest.fixture(scope="module")
+def emulated_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
+    """``flyingball serve --rig emulated`` (real moteus driver over the virtual bus,
+    rendered camera, real detector), no 3D view."""
+    with _lab(tmp_path_factory.mktemp("emulated"), rig="emulated", viser_port=None) as lab:
+        yield lab
 
 
 @contextlib.contextmanager

@@ -91,12 +91,11 @@ function render() {
   }
   renderSteps(s);
   if (s.result) {
-    $("result-figures").innerHTML = "";
-    const p = document.createElement("span");
-    p.innerHTML = `Reprojection error: RMS <b id="rms"></b> mm, max <b id="max"></b> mm (fitted ${s.result.date})`;
-    $("result-figures").append(p);
-    $("rms").textContent = fmt(s.result.rms_mm, 3);
-    $("max").textContent = fmt(s.result.max_mm, 3);
+    const bold = (text) => Object.assign(document.createElement("b"), { textContent: text });
+    $("result-figures").replaceChildren(
+      "Reprojection error: RMS ", bold(fmt(s.result.rms_mm, 3)), " mm, max ",
+      bold(fmt(s.result.max_mm, 3)), ` mm (fitted ${s.result.date})`,
+    );
   }
 }
 

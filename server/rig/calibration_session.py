@@ -93,14 +93,8 @@ class _Capture:
 class CalibrationSession:
     """One calibration on the page, from start to finish (see the module docstring)."""
 
-    def __init__(self, rig: Any, t: float) -> None:
-        hardware = camera_rig(rig)
-        if hardware is None:
-            raise CalibrationError(
-                "rig",
-                f"the {getattr(rig, 'kind', '?')} rig has no camera images (it measures the "
-                "ball directly): start the server with --rig emulated or a rig config",
-            )
+    def __init__(self, rig: Any) -> None:
+        hardware = self.check(rig)
         self.rig = rig
         self.hw = hardware
         self.base = hardware.detector.config
@@ -119,6 +113,18 @@ class CalibrationSession:
         self._view_t = -math.inf
         if hasattr(rig, "remove_ball"):  # emulated: the teacher takes the ball off
             rig.remove_ball()
+
+    @staticmethod
+    def check(rig: Any) -> HardwareRig:
+        """The rig's camera side; CalibrationError when it has no camera images."""
+        hardware = camera_rig(rig)
+        if hardware is None:
+            raise CalibrationError(
+                "rig",
+                f"the {getattr(rig, 'kind', '?')} rig has no camera images (it measures the "
+                "ball directly): start the server with --rig emulated or a rig config",
+            )
+        return hardware
 
     # -- the tick ---------------------------------------------------------------------------
     def observe(self, r: RigReading, supervisor: Any, period: float) -> bool:
@@ -369,17 +375,21 @@ class CalibrationSession:
         h, w = image.shape[:2]
         scale = VIEW_SIZE / max(h, w)
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        small = cv2.resize(image, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         s = self.settings
-        small *= np.array([s["red_gain"], 1.0, s["blue_gain"]], dtype=np.float32)
-        mask = small @ np.asarray(self.base.weights, dtype=np.float32) > s["threshold"]
-        out = np.clip(small, 0, 255).astype(np.uint8)
-        out[mask] = (0.4 * out[mask] + (0, 150, 0)).astype(np.uint8)
+        gains = np.array([s["red_gain"], 1.0, s["blue_gain"]])
+        lut = np.clip(np.arange(256)[:, None] * gains, 0, 255).astype(np.uint8)
+        out = cv2.LUT(small, lut.reshape(1, 256, 3))  # white-balanced
+        weights = (np.asarray(self.base.weights) * gains).reshape(1, 3)
+        grey = cv2.transform(small.astype(np.float32), weights)  # the detector's grey
+        mask = (grey > s["threshold"]).astype(np.uint8)
+        tint = cv2.add(cv2.convertScaleAbs(out, alpha=0.4), (0, 150, 0, 0))
+        cv2.copyTo(tint, mask, out)  # above the threshold: tinted green
         cam = self.reading.camera if self.reading is not None else None
         if cam is not None and cam.found:
             centre = (round(cam.u * scale), round(cam.v * scale))
             cv2.drawMarker(out, centre, (255, 230, 0), cv2.MARKER_CROSS, 14, 1)
-        upright = np.ascontiguousarray(out[::-1, ::-1])  # the camera's image is upside down
+        upright = cv2.flip(out, -1)  # the camera's image is upside down
         ok, data = cv2.imencode(".jpg", cv2.cvtColor(upright, cv2.COLOR_RGB2BGR))
         if not ok:
             raise CalibrationError("view", "the frame could not be encoded")
