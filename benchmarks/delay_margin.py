@@ -8,13 +8,16 @@ same with the ball friction ``b2`` as identified in chapter 4 (eq. 4.1); the
 controllers are designed on the plant they run on. On the default plant the LQR also
 runs with a five times quieter camera (0.05 mm).
 
-Under the table, the LQG floor (:func:`server.control.tip_limits.tip_floor`): the
-smallest rms alpha any controller can reach with the default camera at that latency,
-on the linearized plant. On the default plant it is 0.2-0.3 rad, several times the
-floor at which the ball still stays on in these runs, so no controller holds it there
-with this camera; the targets are therefore the thesis's finding (the PID fails at
-90 ms, on both plants) and our LQR holding with the default 30 ms latency on the plant
-where the floor allows it (identified b2), whose delay margin is printed.
+Under the table, the LQG floors (:func:`server.control.tip_limits.tip_floor`): the
+smallest rms alpha and rms psi (the ball's world angle) any controller can reach with
+that camera and latency on the linearized plant, with the rig's encoder. On the
+default plant with the default camera they are 0.21-0.29 and 0.07-0.10 rad, above the
+largest rms of every run that held here (printed), so no controller is to be expected
+to hold it there; with the identified b2 they are 0.005 and 0.001 rad. The targets are
+therefore the thesis's finding (the PID fails at 90 ms, on both plants) and our LQR
+holding with the default 30 ms latency on the plant where the floor allows it
+(identified b2), whose delay margin is printed; the default plant's rows stay in the
+table as measured.
 
     .venv/bin/python benchmarks/delay_margin.py [--seeds N] [--duration S]
 """
@@ -22,8 +25,11 @@ where the floor allows it (identified b2), whose delay margin is printed.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+
+import numpy as np
 
 from server.control.round_balance import TIP_START, tip_trial
 from server.control.tip_limits import OUTPUTS, TipFloor, min_peak_alpha, tip_floor
@@ -51,10 +57,15 @@ CAMERAS = (("default", NOISE), ("default", QUIET), ("identified b2", NOISE))
 
 def held(
     params: Params, controller: str, latency: float, seed: int, duration: float, noise: float
-) -> bool:
-    """True if the ball is still on the right end, not given up, after ``duration``."""
+) -> tuple[float, float] | None:
+    """``(rms alpha, rms psi)`` over the second half (rad) if the ball is still on the
+    right end, not given up, after ``duration``; None if it was lost."""
     run = tip_trial(params, controller, latency, seed, duration, noise=noise)
-    return not run.failed and run.final.contact == "rounded" and run.final.end == "right"
+    if run.failed or run.final.contact != "rounded" or run.final.end != "right":
+        return None
+    alpha = np.array(run.alpha[len(run.alpha) // 2 :])
+    psi = alpha + np.array(run.theta[len(run.theta) // 2 :]) - 0.5 * math.pi
+    return float(np.sqrt(np.mean(alpha**2))), float(np.sqrt(np.mean(psi**2)))
 
 
 def margin(rates: dict[float, int], seeds: int) -> float:
@@ -81,14 +92,16 @@ def main() -> int:
         f"{args.seeds} seeds, 30 ms frames, 0.25 mm noise unless stated"
     )
     print(f"{'latency (ms)':<30}" + "".join(f"{lat * 1e3:>6.0f}" for lat in LATENCIES))
+    held_rms: list[tuple[float, float]] = []
     for label, plant, controller, noise in ROWS:
-        rates = {
-            lat: sum(
+        rates = {}
+        for lat in LATENCIES:
+            runs = [
                 held(PLANTS[plant], controller, lat, s, args.duration, noise)
                 for s in range(args.seeds)
-            )
-            for lat in LATENCIES
-        }
+            ]
+            held_rms += [r for r in runs if r is not None]
+            rates[lat] = sum(r is not None for r in runs)
         results[label] = rates
         print(f"{label:<30}" + "".join(f"{rates[lat]:>6d}" for lat in LATENCIES))
     floors: dict[tuple[str, str, float], dict[float, TipFloor]] = {}
@@ -103,20 +116,16 @@ def main() -> int:
             label = f"{plant}, {noise * 1e3:g} mm camera"
             print(f"  {label:<28}" + "".join(f"{floor[lat].rms:>6.3f}" for lat in LATENCIES))
     peaks = {p: min_peak_alpha(PLANTS[p], alpha0=0.02) for p in PLANTS}
+    ideal = tip_floor(PLANTS["default"], latency=0.03, encoder_counts=1 << 40)
+    unknown = tip_floor(PLANTS["default"], latency=0.03, torque_noise=1e-4)
     print(f"({time.perf_counter() - t0:.0f} s)")
 
     pid_fails_90 = all(results[row[0]][0.090] == 0 for row in ROWS if row[2] == "pid")
     ident = margin(results["identified b2, lqr"], args.seeds)
     quiet = margin(results["default, lqr, 0.05 mm"], args.seeds)
     default = margin(results["default, lqr"], args.seeds)
-    held_floor = {
-        output: max(
-            floors[(output, p, n)][lat].rms
-            for (label, p, c, n) in ROWS if c == "lqr" and (p, n) in CAMERAS
-            for lat in LATENCIES if results[label][lat] == args.seeds
-        )
-        for output in OUTPUTS
-    }  # fmt: skip
+    most = (max((r[0] for r in held_rms), default=math.nan),
+            max((r[1] for r in held_rms), default=math.nan))  # fmt: skip
     worst = {o: floors[(o, "default", NOISE)] for o in OUTPUTS}
 
     def says(m: float) -> str:
@@ -129,17 +138,28 @@ def main() -> int:
         f"default with the 0.05 mm camera {says(quiet)}"
     )
     a30, ia30 = worst["alpha"][0.030], floors[("alpha", "identified b2", NOISE)][0.030]
+    p30 = worst["psi"][0.030]
+    index = (a30.rms / most[0]) ** 2 + (p30.rms / most[1]) ** 2
     print(
-        f"default plant, default camera: floors {a30.rms:.2f} rad rms alpha, "
-        f"{worst['psi'][0.030].rms:.3f} rad rms psi at 30 ms (0-90 ms: "
-        f"{worst['alpha'][0.0].rms:.2f}-{worst['alpha'][0.090].rms:.2f}, "
-        f"{worst['psi'][0.0].rms:.3f}-{worst['psi'][0.090].rms:.3f}), above the largest floors "
-        f"at which the LQR held on every seed ({held_floor['alpha']:.3f}, "
-        f"{held_floor['psi']:.3f}): no controller is to be expected to hold it with this "
-        f"camera. The estimate of alpha is good to {a30.error:.4f} rad rms; the floor is "
+        f"default plant, default camera, 30 ms: any controller has rms alpha >= {a30.rms:.3f} "
+        f"and rms psi >= {p30.rms:.3f} rad (0-90 ms: {worst['alpha'][0.0].rms:.2f}-"
+        f"{worst['alpha'][0.090].rms:.2f}, {worst['psi'][0.0].rms:.3f}-"
+        f"{worst['psi'][0.090].rms:.3f}); the runs that held here had at most {most[0]:.3f} "
+        f"and {most[1]:.3f} (second halves), so (alpha/{most[0]:.3f})^2 + (psi/{most[1]:.3f})^2 "
+        f"is >= {index:.1f} for any controller there, <= 2 for every run that held: no "
+        "controller is to be expected to hold it with this camera"
+    )
+    print(
+        f"why: the estimate of alpha is good to {a30.error:.4f} rad rms, the floor is "
         f"{a30.rms / a30.error:.0f} times that (identified b2: {ia30.rms / ia30.error:.0f}): "
         "the tuned b2 puts a zero beside the unstable pole, so the torque moves the "
         "unstable mode only by moving the ball far"
+    )
+    print(
+        "the beam's encoder sees the ball through its reaction: with a perfect encoder and "
+        f"the torque known exactly (an idealization of this harness, no rig's) the 30 ms "
+        f"floor would be {ideal.alpha:.3f} rad; with 1e-4 N m rms of unknown torque per tick "
+        f"{unknown.alpha:.2f} rad. The LQR here does not use that channel"
     )
     print(
         "without noise, from alpha = 0.02 rad any torque program (<= 1 N m, full state) "

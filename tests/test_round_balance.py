@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 
+from server.control.lqr import discretize
 from server.control.round_balance import RoundBalanceBehaviour, tip_trial
 from server.control.tip_limits import min_peak_alpha, tip_floor
 from sim import Params, linearize
@@ -92,3 +94,35 @@ def test_bad_arguments_name_the_field():
         tip_floor(IDENTIFIED, output="theta")
     with pytest.raises(ValueError, match="alpha0"):
         min_peak_alpha(IDENTIFIED, 0.0)
+
+
+def test_lqg_floor_matches_a_monte_carlo_of_the_same_loop():
+    """The covariance propagation of tip_floor against a simulation of its controller."""
+    params, latency, rho, noise = Params.thesis(), 0.01, 1e-2, 0.00025
+    floor = tip_floor(params, noise, latency=latency, rho=rho)
+    A, B = linearize("revolving", params)
+    Phi, Gam = discretize(A, B, 0.005)
+    g = Gam[:, 0]
+    delay, n = 2, 6  # 10 ms of latency: alpha two ticks old
+    F = np.zeros((n, n))
+    F[:4, :4], F[4, 2], F[5, 4] = Phi, 1.0, 1.0
+    G = np.r_[g, 0.0, 0.0]
+    S = scipy.linalg.solve_discrete_are(Phi, Gam, np.diag([1e-9, 1e-9, 1.0, 1e-9]), [[rho]])
+    K = np.r_[np.linalg.solve(rho + Gam.T @ S @ Gam, Gam.T @ S @ Phi)[0], 0.0, 0.0]
+    v_enc, v_cam = (2 * np.pi / 16384) ** 2 / 12, (noise / params.R) ** 2
+    rng = np.random.default_rng(0)
+    x, xh, P = np.zeros(n), np.zeros(n), np.eye(n) * 1e-2
+    alphas = []
+    for k in range(60000):
+        for row, v in [(0, v_enc)] + ([(3 + delay, v_cam)] if k % 6 == 0 else []):
+            y = x[row] + rng.normal() * np.sqrt(v)
+            gain = P[:, row] / (P[row, row] + v)
+            xh = xh + gain * (y - xh[row])
+            P = P - np.outer(gain, P[row])
+        if k >= 1000:
+            alphas.append(x[2])
+        u = -K @ xh
+        x = F @ x + G * (u + 1e-6 * rng.normal())
+        xh = F @ xh + G * u
+        P = F @ P @ F.T + 1e-12 * np.outer(G, G)
+    assert np.sqrt(np.mean(np.square(alphas))) == pytest.approx(floor.alpha, rel=0.1)
