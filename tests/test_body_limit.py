@@ -21,11 +21,10 @@ JSON = {"content-type": "application/json"}
 LIMIT_DETAIL = "the request body is larger than the limit of 1 MiB (1048576 bytes)"
 
 
-def _chunks(total: int, sent: list[int] | None = None) -> Iterator[bytes]:
-    """``total`` bytes of JSON-ish padding in 64 KiB chunks; counts them in ``sent``."""
+def _chunks(total: int, sent: list[int]) -> Iterator[bytes]:
+    """``total`` bytes of spaces in 64 KiB chunks, each counted in ``sent`` as it goes."""
     for _ in range(total // CHUNK):
-        if sent is not None:
-            sent.append(CHUNK)
+        sent.append(CHUNK)
         yield b" " * CHUNK
 
 
@@ -57,12 +56,14 @@ def test_a_body_of_exactly_the_limit_reaches_the_route(lab_server):
     assert r.json()["detail"].startswith("commands need a token")
 
 
-@pytest.mark.parametrize("path", ["/api/reference", "/api/login", "/api/presets/x"])
-def test_a_chunked_body_over_the_limit_gets_413(lab_server, path):
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [("PUT", "/api/reference"), ("POST", "/api/login"), ("PUT", "/api/presets/x")],
+)
+def test_a_chunked_body_over_the_limit_gets_413(lab_server, method, path):
     sent: list[int] = []
     with lab_server.client() as http:
-        r = http.request("PUT" if path != "/api/login" else "POST", path,
-                         content=_chunks(64 * MAX_BODY_BYTES, sent))  # fmt: skip
+        r = http.request(method, path, content=_chunks(64 * MAX_BODY_BYTES, sent))
         assert "content-length" not in r.request.headers  # sent chunked
         again = http.get("/healthz")
     _assert_413(r)
