@@ -89,7 +89,8 @@ class BodyLimit:
 
     A ``Content-Length`` over the limit is refused before any body is read; otherwise
     the body is read here, counting the bytes (chunked bodies have no length), and
-    handed on once whole. Memory stays under the limit plus one chunk.
+    handed on once whole. It holds at most the limit plus one chunk (twice the limit
+    for a moment while the chunks are joined).
     """
 
     def __init__(self, app: ASGIApp, max_bytes: int = MAX_BODY_BYTES) -> None:
