@@ -404,6 +404,10 @@ class LabCore:
             if action == "finish":
                 if self.supervisor.mode == Mode.HOLD:
                     self.calibration.finish()  # ends once the beam is level again
+                elif hasattr(self.rig, "place_ball"):
+                    raise CommandError(
+                        "mode", "finish in hold: the beam goes level and the ball is put back"
+                    )
                 else:
                     self._end_calibration()
                 return {"active": self.calibration is not None, "finishing": True}

@@ -12,6 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
+from server.lab import CommandError, LabCore
+from server.presets import Preset
 from server.rig.calibration import load_calibration
 from sim.camera import CameraModel
 from tests.conftest import TEACHER_PASSWORD
@@ -158,3 +160,51 @@ def test_the_sim_rig_has_no_camera_images(lab_server):
         r = http.post("/api/calibration/start", headers=_teacher(http))
     assert r.status_code == 409
     assert "no camera images" in r.json()["detail"] and "--rig emulated" in r.json()["detail"]
+
+
+def test_the_beam_moves_only_in_hold_on_a_teachers_step():
+    """LabCore on the emulated rig, on the virtual clock: a stop cancels the step and the
+    beam stays put; finishing levels the beam and puts the ball back (no safety trip)."""
+    core = LabCore(Preset.from_dict({"name": "x", "modes": ["hold", "balance"],
+                                     "initial_mode": "hold"}), rig="emulated")  # fmt: skip
+    ticks = iter(range(100_000))
+
+    def run(seconds: float) -> None:
+        for _ in range(round(seconds / core.period)):
+            core.tick(next(ticks) * core.period)
+
+    def cal(action: str, **kw) -> dict:
+        return core.apply({"type": "calibration", "action": action, **kw})
+
+    try:
+        run(0.1)
+        cal("start")
+        run(1.0)
+        assert abs(core.rig.truth().theta) < 1e-3  # started: nothing moves by itself
+        cal("move", step=3)  # 60 deg, at 2 rad/s
+        run(0.25)
+        theta = core.rig.truth().theta
+        assert 0.3 < theta < 0.7  # turning
+        core.apply({"type": "mode", "mode": "stop"})
+        run(0.05)
+        assert cal("status")["step"] is None  # the stop cancelled the step
+        with pytest.raises(CommandError, match="mode: the beam moves only in hold"):
+            cal("move", step=4)
+        with pytest.raises(CommandError, match="mode: finish in hold"):
+            cal("finish")
+        with pytest.raises(CommandError, match="calibration is in progress"):
+            core.apply({"type": "mode", "mode": "balance"})
+        core.apply({"type": "mode", "mode": "hold"})  # re-arm: hold levels the beam
+        run(2.0)
+        assert abs(core.rig.truth().theta) < 0.02
+        cal("move", step=3)
+        run(2.0)
+        assert core.rig.truth().theta == pytest.approx(np.pi / 3, abs=np.radians(1.0))
+        cal("finish")
+        run(2.0)
+        assert not cal("status")["active"]
+        truth = core.rig.truth()
+        assert truth.contact == "flat" and abs(truth.theta) < 0.02
+        assert core.safety["ok"] and core.supervisor.mode.value == "hold"
+    finally:
+        core.close()
