@@ -40,9 +40,14 @@ def _assert_413(r: httpx.Response, limit: int = MAX_BODY_BYTES) -> None:
     assert r.json()["max_bytes"] == limit
 
 
-def test_a_body_with_a_content_length_over_1_mib_gets_413(lab_server):
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [("PUT", "/api/reference"), ("POST", "/api/presets/import"), ("GET", "/api/state")],
+)
+def test_a_body_with_a_content_length_over_1_mib_gets_413(lab_server, method, path):
+    """Also where the route would answer without reading it (no token, a GET)."""
     with lab_server.client() as http:
-        over = http.put("/api/reference", content=_padded(MAX_BODY_BYTES + 1), headers=JSON)
+        over = http.request(method, path, content=_padded(MAX_BODY_BYTES + 1), headers=JSON)
         health = http.get("/healthz")
     _assert_413(over)
     assert over.json()["detail"] == LIMIT_DETAIL

@@ -21,6 +21,7 @@ import httpx
 import pytest
 
 from server.api.recordings import COLUMNS
+from tests.conftest import TEACHER_PASSWORD
 from tests.test_faults import ROOT, _assert_contiguous, _drive, _events, _rows, _server
 
 
@@ -121,9 +122,16 @@ def _fill(folder: Path) -> Path:
     return filler
 
 
-def test_a_full_disk_stops_the_recording_with_a_message_and_the_loop_goes_on(tmp_path, tiny_disk):
+def test_a_full_disk_stops_the_recording_with_a_message_and_the_loop_goes_on(
+    tmp_path, tiny_disk, monkeypatch
+):
+    """The recording stops with a message; new recordings and preset saves get 507."""
+    monkeypatch.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     with _server(tmp_path, data_dir=tiny_disk) as lab, lab.client() as http:
         auth = _drive(http)
+        login = http.post("/api/login", json={"password": TEACHER_PASSWORD}).json()
+        teacher = {"Authorization": f"Bearer {login['token']}"}
+        spare = {**http.get("/api/presets/test-balance").json(), "name": "spare"}
         rec = http.post("/api/recordings", json={"name": "full"}, headers=auth).json()["id"]
         state = lab.wait_for(lambda s: s["recording"] is None, timeout=30.0)
         events = _events(lab, "error")
@@ -131,11 +139,13 @@ def test_a_full_disk_stops_the_recording_with_a_message_and_the_loop_goes_on(tmp
         on_disk = _rows(csv_path.read_text())
         filler = _fill(tiny_disk)
         refused = http.post("/api/recordings", json={"name": "no-room"}, headers=auth)
+        unsaved = http.put("/api/presets/spare", json=spare, headers=teacher)
         filler.unlink()
         csv_path.unlink()  # the teacher frees space: recording works again
         again = http.post("/api/recordings", json={"name": "after"}, headers=auth)
         time.sleep(0.3)
         stopped = http.post("/api/recordings/stop", headers=auth).json()
+        saved = http.put("/api/presets/spare", json=spare, headers=teacher)
         after = _rows(http.get(f"/api/recordings/{again.json()['id']}.csv").text)
         http.delete("/api/driver", headers=auth)
         health = http.get("/healthz").json()
@@ -143,6 +153,9 @@ def test_a_full_disk_stops_the_recording_with_a_message_and_the_loop_goes_on(tmp
     assert any(m.startswith("recording stopped: [Errno 28] No space left") for m in events)
     _assert_contiguous(on_disk)  # what reached the disk is whole, from the start
     assert refused.status_code == 507 and "No space left" in refused.json()["detail"]
+    assert unsaved.status_code == 507, unsaved.text  # was a 500
+    assert unsaved.json()["detail"].startswith("cannot save the preset: [Errno 28] No space")
+    assert saved.status_code == 200 and (tiny_disk / "presets" / "spare.toml").is_file()
     assert again.status_code == 200 and stopped["id"] == again.json()["id"]
     _assert_contiguous(after)
     assert health["ok"] is True

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
-from fastapi import Depends, FastAPI, Request, WebSocket
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -524,7 +524,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         text = lab.store.get(name).to_toml()
         return Response(text, media_type="application/toml", headers=disposition)
 
-    @app.post("/api/presets/import", responses=responses(*TEACHER, 413))
+    @app.post("/api/presets/import", responses=responses(*TEACHER, 413, 507))
     async def import_preset(
         request: Request, name: str | None = None, token: str | None = token_dep
     ):
@@ -543,10 +543,7 @@ def create_app(config: ServerConfig) -> FastAPI:
             data["name"] = name
         if not isinstance(data.get("name"), str):
             raise PresetError("name", 'give the preset a name: name = "..." in the file or ?name=')
-        preset = lab.store.save(data["name"], data)
-        if preset.name == lab.preset.name:
-            await lab.activate(preset)
-        return {"ok": True, "preset": preset.to_dict()}
+        return await _store_preset(data["name"], data)
 
     @app.get("/api/presets/{name}", responses=responses(404, 422))
     async def get_preset(name: str) -> dict[str, Any]:
@@ -554,10 +551,17 @@ def create_app(config: ServerConfig) -> FastAPI:
             return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
         return lab.store.get(name).to_dict()
 
-    @app.put("/api/presets/{name}", responses=responses(*TEACHER, *BODY))
+    @app.put("/api/presets/{name}", responses=responses(*TEACHER, *BODY, 507))
     async def put_preset(name: str, body: dict[str, Any], token: str | None = token_dep):
         lab.auth.require_teacher(token)
-        preset = lab.store.save(name, body)
+        return await _store_preset(name, body)
+
+    async def _store_preset(name: str, data: dict[str, Any]) -> dict[str, Any]:
+        """Validate and store a teacher's preset; it takes effect at once if it is active."""
+        try:
+            preset = lab.store.save(name, data)
+        except OSError as exc:  # the data dir's disk is full or gone: the old file stays
+            raise HTTPException(507, f"cannot save the preset: {exc}") from None
         if preset.name == lab.preset.name:
             await lab.activate(preset)
         return {"ok": True, "preset": preset.to_dict()}

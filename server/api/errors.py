@@ -90,7 +90,9 @@ class BodyLimit:
     A ``Content-Length`` over the limit is refused before any body is read; otherwise
     the body is read here, counting the bytes (chunked bodies have no length), and
     handed on once whole. It holds at most the limit plus one chunk (twice the limit
-    for a moment while the chunks are joined).
+    for a moment while the chunks are joined). Not FastAPI's own ``max_body_size``
+    (0.168): tried, it answers a plain-text "Content Too Large" without the limit and
+    reads a chunked body to its end (64 MiB in the test) before answering.
     """
 
     def __init__(self, app: ASGIApp, max_bytes: int = MAX_BODY_BYTES) -> None:
