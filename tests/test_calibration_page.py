@@ -83,6 +83,9 @@ def test_the_twelve_steps_give_a_saved_homography(emulated_server):
         teacher = _teacher(http)
         assert not http.get("/api/calibration", headers=teacher).json()["active"]
         # balance is not a safe mode to start from: the teacher puts the lab in hold first
+        # (hold first here too: it re-arms a lab that a slow start-up tripped into stop)
+        assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
+        assert http.post("/api/mode", json={"mode": "balance"}, headers=teacher).status_code == 200
         r = http.post("/api/calibration/start", headers=teacher)
         assert r.status_code == 409 and r.json()["detail"].startswith("mode: ")
         assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
@@ -111,7 +114,7 @@ def test_the_twelve_steps_give_a_saved_homography(emulated_server):
             assert http.post("/api/calibration/move", json={"step": step},
                              headers=teacher).status_code == 200  # fmt: skip
             r = http.post("/api/calibration/capture", json={"step": step}, headers=teacher)
-            assert r.status_code == 200, r.text
+            assert r.status_code == 200, (r.text, http.get("/api/events").json()[-5:])
             captured = r.json()["steps"][step - 1]
             assert captured["u"] is not None
             # the measured beam angle is the step's (the world point uses the measured one)
