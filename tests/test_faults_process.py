@@ -47,11 +47,11 @@ def _serve(data: Path, port: int) -> subprocess.Popen:
 
 
 def _record_then_kill(base: str, proc: subprocess.Popen, sig: int) -> tuple[str, float]:
-    """Record 3 s, send ``sig``; the recording's id and the loop time just before."""
+    """Record 2 s (two flush periods), send ``sig``; the id and the loop time just before."""
     with httpx.Client(base_url=base, timeout=10) as http:
         auth = _drive(http)
         rec = http.post("/api/recordings", json={"name": sig.name}, headers=auth).json()["id"]
-        time.sleep(3.0)
+        time.sleep(2.0)
         t_last = http.get("/api/state").json()["sample"]["t"]
         loop_pid = http.get("/api/loop").json()["pid"]
     proc.send_signal(sig)
