@@ -36,31 +36,41 @@ from server.control.tip_limits import OUTPUTS, TipFloor, min_peak_alpha, tip_flo
 from sim import Params
 from sim.params import IDENTIFIED_B2
 
-LATENCIES = (0.0, 0.005, 0.010, 0.020, 0.030, 0.045, 0.060, 0.090)
+LATENCIES = (0.0, 0.010, 0.020, 0.030, 0.045, 0.060, 0.090, 0.120, 0.200)
 PLANTS = {
     "default": Params.thesis(),
     "identified b2": Params.thesis().replace(b2=IDENTIFIED_B2),
 }
 #: Camera noise of the default sensor model and of the quieter camera, m.
 NOISE, QUIET = 0.00025, 0.00005
-#: (label, plant, controller, camera noise) of each row of the table.
-ROWS = (
-    ("default, pid", "default", "pid", NOISE),
-    ("default, lqr", "default", "lqr", NOISE),
-    ("default, lqr, 0.05 mm", "default", "lqr", QUIET),
-    ("identified b2, pid", "identified b2", "pid", NOISE),
-    ("identified b2, lqr", "identified b2", "lqr", NOISE),
+#: (label, plant, controller, camera noise, changes of the simulated plant from the one
+#: the controller is designed on) of each row of the table.
+ROWS: tuple[tuple[str, str, str, float, dict[str, float]], ...] = (
+    ("default, pid", "default", "pid", NOISE, {}),
+    ("default, lqr", "default", "lqr", NOISE, {}),
+    ("default, lqr, 0.05 mm", "default", "lqr", QUIET, {}),
+    ("default, lqr-beam", "default", "lqr-beam", NOISE, {}),
+    ("identified b2, pid", "identified b2", "pid", NOISE, {}),
+    ("identified b2, lqr", "identified b2", "lqr", NOISE, {}),
+    ("identified b2, lqr-beam", "identified b2", "lqr-beam", NOISE, {}),
+    ("  same, plant I1 +5 %", "identified b2", "lqr-beam", NOISE, {"I1": 1.05}),
 )
 #: (plant, camera noise) pairs whose LQG floor is printed.
 CAMERAS = (("default", NOISE), ("default", QUIET), ("identified b2", NOISE))
 
 
 def held(
-    params: Params, controller: str, latency: float, seed: int, duration: float, noise: float
+    params: Params,
+    controller: str,
+    latency: float,
+    seed: int,
+    duration: float,
+    noise: float,
+    plant: Params,
 ) -> tuple[float, float] | None:
     """``(rms alpha, rms psi)`` over the second half (rad) if the ball is still on the
     right end, not given up, after ``duration``; None if it was lost."""
-    run = tip_trial(params, controller, latency, seed, duration, noise=noise)
+    run = tip_trial(params, controller, latency, seed, duration, noise=noise, plant=plant)
     if run.failed or run.final.contact != "rounded" or run.final.end != "right":
         return None
     alpha = np.array(run.alpha[len(run.alpha) // 2 :])
@@ -93,11 +103,13 @@ def main() -> int:
     )
     print(f"{'latency (ms)':<30}" + "".join(f"{lat * 1e3:>6.0f}" for lat in LATENCIES))
     held_rms: list[tuple[float, float]] = []
-    for label, plant, controller, noise in ROWS:
+    for label, plant, controller, noise, scale in ROWS:
+        params = PLANTS[plant]
+        simulated = params.replace(**{k: getattr(params, k) * f for k, f in scale.items()})
         rates = {}
         for lat in LATENCIES:
             runs = [
-                held(PLANTS[plant], controller, lat, s, args.duration, noise)
+                held(params, controller, lat, s, args.duration, noise, simulated)
                 for s in range(args.seeds)
             ]
             held_rms += [r for r in runs if r is not None]
@@ -122,6 +134,8 @@ def main() -> int:
 
     pid_fails_90 = all(results[row[0]][0.090] == 0 for row in ROWS if row[2] == "pid")
     ident = margin(results["identified b2, lqr"], args.seeds)
+    beam = margin(results["identified b2, lqr-beam"], args.seeds)
+    beam_off = margin(results["  same, plant I1 +5 %"], args.seeds)
     quiet = margin(results["default, lqr, 0.05 mm"], args.seeds)
     default = margin(results["default, lqr"], args.seeds)
     most = (max((r[0] for r in held_rms), default=math.nan),
@@ -129,13 +143,17 @@ def main() -> int:
     worst = {o: floors[(o, "default", NOISE)] for o in OUTPUTS}
 
     def says(m: float) -> str:
+        if m == LATENCIES[-1]:
+            return f"holds at every latency tested (to {m * 1e3:.0f} ms)"
         return f"holds up to {m * 1e3:.0f} ms" if m >= 0 else "never holds"
 
     ok = pid_fails_90 and ident >= 0.030
     print(f"PID at 90 ms (the thesis's loop): {'fails' if pid_fails_90 else 'HOLDS'}, both plants")
     print(
         f"LQR + Kalman, default camera: identified b2 {says(ident)}; default {says(default)}; "
-        f"default with the 0.05 mm camera {says(quiet)}"
+        f"default with the 0.05 mm camera {says(quiet)}; lqr-beam (the encoder also reads "
+        f"the ball): identified b2 {says(beam)}, "
+        f"{says(beam_off)} if the plant's I1 is 5 % off its model"
     )
     a30, ia30 = worst["alpha"][0.030], floors[("alpha", "identified b2", NOISE)][0.030]
     p30 = worst["psi"][0.030]
@@ -146,8 +164,12 @@ def main() -> int:
         f"{worst['alpha'][0.090].rms:.2f}, {worst['psi'][0.0].rms:.3f}-"
         f"{worst['psi'][0.090].rms:.3f}); the runs that held here had at most {most[0]:.3f} "
         f"and {most[1]:.3f} (second halves), so (alpha/{most[0]:.3f})^2 + (psi/{most[1]:.3f})^2 "
-        f"is >= {index:.1f} for any controller there, <= 2 for every run that held: no "
-        "controller is to be expected to hold it with this camera"
+        f"is >= {index:.1f} for any controller there, <= 2 for every run that held: "
+        + (
+            "no controller is to be expected to hold it with this camera"
+            if index > 2
+            else "the floor does not rule a controller out"
+        )
     )
     print(
         f"why: the estimate of alpha is good to {a30.error:.4f} rad rms, the floor is "
@@ -159,7 +181,7 @@ def main() -> int:
         "the beam's encoder sees the ball through its reaction: with a perfect encoder and "
         f"the torque known exactly (an idealization of this harness, no rig's) the 30 ms "
         f"floor would be {ideal.alpha:.3f} rad; with 1e-4 N m rms of unknown torque per tick "
-        f"{unknown.alpha:.2f} rad. The LQR here does not use that channel"
+        f"{unknown.alpha:.2f} rad (lqr-beam trusts the beam's row to 3e-3 N m)"
     )
     print(
         "without noise, from alpha = 0.02 rad any torque program (<= 1 N m, full state) "

@@ -9,6 +9,7 @@ import scipy.signal
 
 from server.control.lqr import discretize
 from server.control.round_balance import RoundBalanceBehaviour, tip_trial
+from server.control.tip_kalman import TipKalman
 from server.control.tip_limits import min_peak_alpha, tip_floor
 from sim import Params, linearize
 from sim.params import IDENTIFIED_B2
@@ -94,6 +95,9 @@ def test_bad_arguments_name_the_field():
         tip_floor(IDENTIFIED, output="theta")
     with pytest.raises(ValueError, match="alpha0"):
         min_peak_alpha(IDENTIFIED, 0.0)
+    A, B = linearize("revolving", IDENTIFIED)
+    with pytest.raises(ValueError, match="torque_noise"):
+        TipKalman(A, B, 0.01, torque_noise=-1.0)
 
 
 def test_lqg_floor_matches_a_monte_carlo_of_the_same_loop():
@@ -126,3 +130,40 @@ def test_lqg_floor_matches_a_monte_carlo_of_the_same_loop():
         xh = F @ xh + G * u
         P = F @ P @ F.T + 1e-12 * np.outer(G, G)
     assert np.sqrt(np.mean(np.square(alphas))) == pytest.approx(floor.alpha, rel=0.1)
+
+
+def test_tip_kalman_applies_a_late_frame_as_if_it_had_come_on_time():
+    A, B = linearize("revolving", IDENTIFIED)
+    rng = np.random.default_rng(3)
+    readings = [(0.005 * k, *rng.normal(0, 1e-3, 2), rng.normal(0, 0.01)) for k in range(12)]
+    on_time, late = TipKalman(A, B, 0.01), TipKalman(A, B, 0.01)
+    for f in (on_time, late):
+        f.reset(np.zeros(4), np.eye(4) * 1e-2, 0.0)
+    for k, (t, th, thd, tau) in enumerate(readings):
+        on_time.tick(t, th, thd, tau)
+        late.tick(t, th, thd, tau)
+        if k == 3:
+            assert on_time.correct(0.02, t, seq=0)
+        if k == 9:  # the same frame, 30 ms late
+            assert late.correct(0.02, readings[3][0], seq=0)
+            assert not late.correct(0.02, readings[3][0], seq=0)  # a duplicate
+    np.testing.assert_allclose(late.x, on_time.x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(late.P, on_time.P, rtol=1e-9, atol=1e-15)
+
+
+def test_reading_the_ball_from_the_beam_outlasts_the_camera_latency():
+    """lqr-beam: the encoder sees the ball's push on the beam, so 200 ms of camera
+    latency still holds it (identified b2, exact model); the camera-only LQR fails at 90."""
+    run = tip_trial(IDENTIFIED, "lqr-beam", 0.2, 0, 4.0)
+    assert not run.failed and run.final.contact == "rounded"
+    # it wanders less than the camera-only LQR does at 30 ms (0.14 rad rms)
+    assert np.sqrt(np.mean(np.square(run.alpha[len(run.alpha) // 2 :]))) < 0.1
+
+
+def test_reading_the_ball_from_the_beam_needs_the_beam_model():
+    """With the plant's beam inertia 5 % off the model the beam's push misleads it at
+    90 ms; at the default 30 ms it still holds."""
+    plant = IDENTIFIED.replace(I1=IDENTIFIED.I1 * 1.05)
+    assert tip_trial(IDENTIFIED, "lqr-beam", 0.09, 0, 4.0, plant=plant).failed
+    held = tip_trial(IDENTIFIED, "lqr-beam", 0.03, 0, 4.0, plant=plant)
+    assert not held.failed and held.final.contact == "rounded"

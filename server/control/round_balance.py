@@ -1,7 +1,7 @@
 """Balancing the ball on the tip of the right rounded end (thesis section 7.3).
 
 The beam stands at theta = pi/2 and the ball sits on the end's tip, alpha = 0: an
-unstable equilibrium. Both controllers take the supervisor's raw :class:`Estimate`
+unstable equilibrium. Each controller takes the supervisor's raw :class:`Estimate`
 (``alpha_measured``: the newest frame through (5.29)-(5.30) at the capture-time angle)
 and own their estimator:
 
@@ -13,6 +13,11 @@ and own their estimator:
   :class:`server.control.kalman.BallKalman` on the alpha row of the same model (the
   camera's alpha applied at its capture time, predicted to now with the encoder and
   the torques applied).
+- ``controller="lqr-beam"``: the same LQR fed by
+  :class:`server.control.tip_kalman.TipKalman`, which also reads the ball from the
+  beam (the encoder every tick sees the ball's push on the beam). With the identified
+  ``b2`` it holds the ball whatever the camera's latency, as long as the beam's model
+  is right (5 % of inertia off and it fails at 90 ms).
 
 Physics that shapes the design (``docs/manoeuvres.md`` has the numbers): the ball
 leaves the 27 mm end as soon as the beam moves fast (a few rad/s), so the LQR weights
@@ -41,6 +46,7 @@ from server.control.kalman import BallKalman
 from server.control.lqr import revolving_lqr
 from server.control.pid import PID
 from server.control.thesis_blocks import LinearEstimator
+from server.control.tip_kalman import TipKalman
 from server.control.trajectory import LOOP_DT, Rollout, run_behaviour
 from sim import Params, Plant, linearize
 from sim.sensors import SensorSettings
@@ -58,7 +64,7 @@ TIP_START = 0.005
 #: Frames without the ball after which the manoeuvre has failed, s.
 LOST_AFTER = 0.2
 
-CONTROLLERS = ("lqr", "pid")
+CONTROLLERS = ("lqr", "lqr-beam", "pid")
 
 
 class RoundBalanceBehaviour:
@@ -84,6 +90,7 @@ class RoundBalanceBehaviour:
         A, B = linearize("revolving", self.params)
         self.lqr, self.design = revolving_lqr(A, B, maxima=ROUND_MAXIMA, u_limit=torque_limit)
         self.kalman = BallKalman(A, B, camera_noise=ALPHA_NOISE, accel_noise=accel_noise)
+        self.tip = TipKalman(A, B, camera_noise=ALPHA_NOISE)
         kp, ki, kd = pid_gains
         self.pid = PID(kp, ki, kd, output_min=-0.6, output_max=0.6, integral_limit=0.1)
         self.linear = LinearEstimator(camera_period=camera_period, loop_period=LOOP_DT)
@@ -95,6 +102,8 @@ class RoundBalanceBehaviour:
     def start(self, est: Estimate) -> None:
         a0 = est.alpha_measured if math.isfinite(est.alpha_measured) else 0.0
         self.kalman.reset(a0, 0.0, est.t, P0=np.diag([ALPHA_NOISE**2, 0.1**2]))
+        x0 = np.array([est.theta - 0.5 * math.pi, est.theta_dot, a0, 0.0])
+        self.tip.reset(x0, np.diag([1e-6, 1e-4, ALPHA_NOISE**2, 0.1**2]), est.t)
         self.lqr.reset()
         self.pid.reset()
         self.linear.reset()
@@ -111,7 +120,19 @@ class RoundBalanceBehaviour:
             return Action(torque=0.0, phase="balance_round", failed="ball lost")
         if self.controller == "pid":
             return self._pid(est, new, dt)
+        if self.controller == "lqr-beam":
+            return self._lqr_beam(est, new, dt)
         return self._lqr(est, new, dt)
+
+    def _lqr_beam(self, est: Estimate, new: bool, dt: float) -> Action:
+        x = self.tip.tick(est.t, est.theta - 0.5 * math.pi, est.theta_dot, self.tau)
+        if new and est.ball_found and math.isfinite(est.alpha_measured):
+            self.tip.correct(est.alpha_measured, est.t_capture, est.frame_seq)
+            x = self.tip.x
+        if abs(x[2]) > ALPHA_LIMIT:
+            return Action(torque=0.0, phase="balance_round", failed="ball fell off")
+        self.tau = self.lqr.update(np.array([est.theta, est.theta_dot, x[2], x[3]]), 0.0, dt)
+        return Action(torque=self.tau, phase="balance_round")
 
     def _lqr(self, est: Estimate, new: bool, dt: float) -> Action:
         kf = self.kalman
@@ -148,15 +169,17 @@ def tip_trial(
     duration: float,
     noise: float = 0.00025,
     alpha0: float = TIP_START,
+    plant: Params | None = None,
 ) -> Rollout:
     """The ball started ``alpha0`` rad from the tip of the vertical beam, balanced for
     ``duration`` s with the default camera at ``latency`` s and ``noise`` m (the
-    delay-margin trial)."""
+    delay-margin trial); the controller is designed on ``params`` and runs on ``plant``
+    (default: the same)."""
     x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": alpha0,
           "alpha_dot": 0.0}  # fmt: skip
     return run_behaviour(
         RoundBalanceBehaviour(params, controller),
-        Plant(params, x0=x0),
+        Plant(plant or params, x0=x0),
         duration,
         sensors=SensorSettings(latency=latency, noise=noise),
         seed=seed,
