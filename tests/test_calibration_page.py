@@ -122,6 +122,11 @@ def test_the_twelve_steps_give_a_saved_homography(emulated_server):
                 pytest.approx(0.0, abs=1.0)
             )
         result = http.post("/api/calibration/fit", headers=teacher).json()
+        path = emulated_server.data_dir / "emulated-rig.toml"
+        path.mkdir()  # the config cannot be written: 507, and nothing is half-written
+        r = http.post("/api/calibration/save", headers=teacher)
+        assert r.status_code == 507 and str(path) in r.json()["detail"]
+        path.rmdir()
         saved = http.post("/api/calibration/save", headers=teacher).json()["saved"]
         finish = http.post("/api/calibration/finish", headers=teacher)
         assert finish.status_code == 200
@@ -143,7 +148,6 @@ def test_the_twelve_steps_give_a_saved_homography(emulated_server):
     tx, ty = truth.pixel_to_world(u.ravel(), v.ravel())
     assert 1000 * np.max(np.hypot(x - tx, y - ty)) < 0.1  # mm, over the markers' circle
 
-    path = emulated_server.data_dir / "emulated-rig.toml"
     assert saved["path"] == str(path)
     stored = load_calibration(path)
     assert stored.rms_mm == pytest.approx(fit["rms_mm"]) and len(stored.points) == 12

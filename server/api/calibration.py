@@ -164,7 +164,7 @@ async def calibration_fit(lab: Teacher) -> dict[str, Any]:
     return await _call(lab, "fit")
 
 
-@router.post("/api/calibration/save", responses=STATE)
+@router.post("/api/calibration/save", responses={**STATE, **responses(507)})
 async def calibration_save(lab: Teacher) -> dict[str, Any]:
     """Use the fitted calibration in the running rig and write it, with the detector
     settings, to the rig config."""
@@ -178,8 +178,8 @@ async def calibration_save(lab: Teacher) -> dict[str, Any]:
 
     try:
         await run_in_threadpool(write)
-    except OSError as exc:
-        raise AuthError(503, f"could not write {path}: {exc.strerror or exc}") from None
+    except OSError as exc:  # disk full or gone: the old file stays (tomlio writes atomically)
+        raise AuthError(507, f"cannot save the calibration to {path}: {exc}") from None
     camera = tables["camera"]
     message = f"camera calibration saved to {path} (RMS {camera['rms_mm']:.2f} mm)"
     lab.publish_event({"kind": "calibration", "message": message})
