@@ -89,11 +89,10 @@ class Scene:
         self.params = p = params or Params.thesis()
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
-        # A small collapsible panel leaves the beam visible on a phone; no share button,
-        # since sharing goes through viser's internet relay and the classroom may be offline.
-        self.server.gui.configure_theme(
-            control_layout="collapsible", control_width="small", show_share_button=False
-        )
+        # A small panel that starts minimized leaves the beam visible on a phone; no share
+        # button, since sharing goes through viser's internet relay (the room may be offline).
+        self.server.gui.configure_theme(control_width="small", show_share_button=False)
+        self.server.gui.main_panel.minimize()
         self._lock = threading.Lock()
         self._recordings = recordings or dict
         self._replay: dict[str, np.ndarray] | None = None
