@@ -65,10 +65,7 @@ def test_reference_solution_changes_only_what_the_student_may(name: str) -> None
 
 
 #: Presets whose manoeuvre does not yet reach its criteria (issue 3 stays open for them).
-NOT_YET = {
-    "revolve": "the revolve completes 0/10 seeds on the default (tuned) ball friction and "
-    "4/10 with the identified one through the lab path (docs/manoeuvres.md)",
-}
+NOT_YET: dict[str, str] = {}
 
 
 @pytest.mark.parametrize(

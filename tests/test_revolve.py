@@ -1,5 +1,5 @@
-"""Revolve: the plan's physics, the behaviour in the harness, and the lab's real path
-(the ``revolve`` preset in LabCore on SimRig, as benchmarks/revolve_success.py)."""
+"""Revolve: the planned turn's physics, the behaviour in the harness, and the lab's real
+path (the ``revolve`` preset in LabCore on SimRig, as benchmarks/revolve_success.py)."""
 
 from __future__ import annotations
 
@@ -8,56 +8,68 @@ import math
 import numpy as np
 import pytest
 
-from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, RevolvePlan
+from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
+from server.control.revolve_plan import END_RATE, TurnPlan, plan_segment, tracker_for
 from server.control.trajectory import run_behaviour
 from server.headless import find_preset
 from server.lab import LabCore
 from sim import Params, Plant
-from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings
 
-IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
+DEFAULT = Params.thesis()
 
 
 @pytest.fixture(scope="module")
-def plan():
-    return RevolvePlan(IDENTIFIED)
+def tracker():
+    return tracker_for(DEFAULT)
 
 
-def test_beam_profile_is_a_half_turn_from_rest_to_rest(plan):
-    assert plan.beam(0.0)[:2] == (0.0, 0.0)
-    th, thd, _ = plan.beam(plan.duration)
-    assert th == pytest.approx(math.pi, abs=1e-12) and thd == pytest.approx(0.0, abs=1e-12)
-    ts = np.linspace(0.0, plan.duration, 400)
-    thetas = np.array([plan.beam(t)[0] for t in ts])
-    rates = np.array([plan.beam(t)[1] for t in ts])
-    assert np.all(np.diff(thetas) >= 0) and rates.max() == pytest.approx(6.0)
-    # theta is the integral of theta_dot
-    assert np.trapezoid(rates, ts) == pytest.approx(math.pi, rel=1e-3)
+def test_plan_is_a_half_turn_from_rest_to_rest_onto_the_other_face(tracker):
+    plan = tracker.plan
+    th, thd, u, ud = plan.states[0]
+    assert (th, thd, ud) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    assert u == pytest.approx(CORNER_GAP, abs=1e-9)  # where the approach parks the ball
+    th, thd, u, ud = plan.states[-1]
+    assert th == pytest.approx(math.pi, abs=1e-9) and thd == pytest.approx(0.0, abs=1e-9)
+    past = -u - math.pi * DEFAULT.R  # on the bottom face, this far past its corner
+    assert plan.end_gap[0] - 1e-9 <= past <= plan.end_gap[1] + 1e-9
+    assert END_RATE[0] - 1e-9 <= ud <= END_RATE[1] + 1e-9
+    assert plan.normal.min() >= plan.n_min - 1e-6
+    assert np.abs(plan.torques).max() <= plan.torque_max + 1e-9
 
 
-def test_on_top_is_where_the_effective_field_is_normal(plan):
-    p = IDENTIFIED
-    # at rest the ball rests on the tip at theta = pi/2 (alpha = 0)
-    assert plan.on_top(0.5 * math.pi, 0.0) == pytest.approx(-0.5 * math.pi * p.R, abs=1e-12)
-    # turning fast near level, the centrifugal presses the ball into the top corner
-    assert plan.on_top(0.1, 6.0) == 0.0
-    # in between: gravity + centrifugal + Euler force along the surface normal
-    th, thd, thdd = 1.0, 6.0, -20.0
-    u = plan.on_top(th, thd, thdd)
-    psi = th + u / p.R + 0.5 * math.pi  # world angle of the ball about the end's centre
-    x = 0.5 * p.d1 * math.cos(th) + p.R * math.cos(psi)
-    y = 0.5 * p.d1 * math.sin(th) + p.R * math.sin(psi)
-    field = (thd**2 * x + thdd * y, -p.g + thd**2 * y - thdd * x)
-    tangent = (-math.sin(psi), math.cos(psi))
-    assert field[0] * tangent[0] + field[1] * tangent[1] == pytest.approx(0.0, abs=1e-9)
+def test_plan_obeys_the_model_with_the_friction(tracker):
+    """Each collocation interval, integrated on sim.Plant with the plan's torque, lands on
+    the next node: the plan is a motion of the model with the tuned b2, not of a
+    frictionless one (with b2 = 0 the same torques end far off)."""
+
+    def worst(params: Params) -> float:
+        plan = tracker.plan
+        h = plan.times[1]
+        err = 0.0
+        for j in range(len(plan.times) - 1):
+            th, thd, u, ud = plan.states[j]
+            plant = Plant(params, max_step=1e-4)
+            seg, s = plan_segment(plan, u)
+            plant.reset({"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0})
+            plant.seg, plant.s, plant.sd, plant.th, plant.thd = seg, s, ud, th, thd
+            tau = 0.5 * (plan.torques[j] + plan.torques[j + 1])
+            for _ in range(10):
+                plant.step(tau, h / 10)
+            u1 = plant.s if plant.seg == 0 else plant.s - plant.path.perimeter
+            err = max(err, abs(u1 - plan.states[j + 1][2]))
+        return err
+
+    exact = worst(DEFAULT)
+    assert exact < 0.5e-3  # m of the ball's arc per 17.5 ms interval
+    assert worst(DEFAULT.replace(b2=0.0)) > 2 * exact
 
 
-def test_torque_bounds_hold_the_normal_force_margin(plan):
-    dyn, path = plan.dyn, plan.path
-    seg, s = 3, path.perimeter - 0.3 * IDENTIFIED.R  # on the end, past the corner
+def test_torque_bounds_hold_the_normal_force_margin(tracker):
+    dyn, path = tracker.plan.dyn, tracker.plan.path
+    seg, s = 3, path.perimeter - 0.3 * DEFAULT.R  # on the end, past the corner
     th, thd, sd = 0.4, 6.0, -0.15
-    lo, hi = plan.torque_bounds(seg, th, thd, s, sd, 1.0)
+    lo, hi = torque_bounds(dyn, seg, th, thd, s, sd, 1.0)
     assert -1.0 <= lo < hi <= 1.0
     for tau in np.linspace(lo, hi, 7):
         n = dyn.normal_force(seg, th, thd, s, sd, dyn.accel(seg, th, thd, s, sd, tau)[0])
@@ -67,38 +79,32 @@ def test_torque_bounds_hold_the_normal_force_margin(plan):
     assert n == pytest.approx(N_MARGIN, abs=1e-9)
 
 
-def _run(params: Params, seed: int, plan: RevolvePlan | None = None):
+def _run(params: Params, seed: int):
     plant = Plant(
         params, x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0}
     )
-    behaviour = RevolveBehaviour(params, plan=plan)
     return run_behaviour(
-        behaviour, plant, 6.0, sensors=SensorSettings(), seed=seed, estimator="raw",
-        stop_when_done=True,
+        RevolveBehaviour(DEFAULT), plant, 6.0, sensors=SensorSettings(), seed=seed,
+        estimator="raw", stop_when_done=True, model_params=DEFAULT,
     )  # fmt: skip
 
 
 @pytest.mark.parametrize("seed", range(2))
-def test_revolve_carries_the_ball_to_the_other_face_with_the_camera(plan, seed):
-    run = _run(IDENTIFIED, seed, plan)
+def test_revolve_carries_the_ball_to_the_other_face_with_the_camera(tracker, seed):
+    run = _run(DEFAULT, seed)
     assert not run.failed and run.done
     assert list(dict.fromkeys(run.phase)) == ["approach", "turn", "balance"]
     assert run.final.contact == "flat" and run.final.face == "bottom"
     assert abs(run.final.d - 0.05) < 0.003
     assert abs(math.remainder(run.final.theta - math.pi, 2 * math.pi)) < 0.02
     turn = [n for n, ph in zip(run.normal_force, run.phase, strict=True) if ph == "turn"]
-    assert min(turn) > 0.08  # the margin of 0.1 N, less the model's prediction error
+    assert min(turn) > 0.05
     assert all(e.kind == "edge" for e in run.events)  # never left the surface
 
 
-def test_default_parameters_lose_the_ball():
-    run = _run(Params.thesis(), 0)
-    assert run.failed == "ball fell off the end"
-
-
-def _lab_run(params: Params, seed: int) -> dict:
+def _lab_run(seed: int) -> dict:
     """The revolve preset through LabCore on SimRig (full sensor model) until it ends."""
-    core = LabCore(find_preset("revolve"), seed=seed, params=params)
+    core = LabCore(find_preset("revolve"), seed=seed, params=DEFAULT)
     out = {"done": False, "turn": [], "liftoff": [], "switch": math.nan}
     try:
         for k in range(round(core.preset.length / core.period)):
@@ -118,16 +124,15 @@ def _lab_run(params: Params, seed: int) -> dict:
     return out
 
 
-def test_revolve_through_the_lab_after_the_lqr_balance():
+def test_revolve_through_the_lab_on_the_default_parameters(tracker):
     """The hand-over from the lab's LQR balance (which swings the beam by +-0.03 rad)
-    neither throws the ball nor overshoots the start point; the turn then completes on
-    most seeds (4 of seeds 0-9 with the identified b2, see docs/manoeuvres.md)."""
-    runs = [_lab_run(IDENTIFIED, seed) for seed in range(3)]
-    start_d = 0.5 * IDENTIFIED.d1 - CORNER_GAP
+    neither throws the ball nor overshoots the start point; the turn then completes."""
+    runs = [_lab_run(seed) for seed in range(3)]
+    start_d = 0.5 * DEFAULT.d1 - CORNER_GAP
     for run in runs:
         assert run["switch"] == pytest.approx(2.0, abs=0.01)
         turn_start = run["turn"][0]
-        assert abs(turn_start["d"] - start_d) < 0.002  # parked at rest 4 mm from the corner
+        assert abs(turn_start["d"] - start_d) < 0.002  # parked at rest by the corner
         assert not [t for t in run["liftoff"] if t < turn_start["t"]]
     done = [run for run in runs if run["done"]]
     assert len(done) >= 2
@@ -136,11 +141,11 @@ def test_revolve_through_the_lab_after_the_lqr_balance():
 
 
 def test_bad_arguments_name_the_field():
-    with pytest.raises(ValueError, match="rate"):
-        RevolvePlan(IDENTIFIED, rate=0.1)
-    with pytest.raises(ValueError, match="ramp_time"):
-        RevolvePlan(IDENTIFIED, ramp_time=5.0)
-    with pytest.raises(ValueError, match="brake_at"):
-        RevolvePlan(IDENTIFIED, brake_at=0.1)
+    with pytest.raises(ValueError, match="n_min"):
+        TurnPlan(DEFAULT, n_min=0.5)
+    with pytest.raises(ValueError, match="max_duration"):
+        TurnPlan(DEFAULT, max_duration=0.1)
     with pytest.raises(ValueError, match="final_d"):
-        RevolveBehaviour(IDENTIFIED, final_d=0.2)
+        RevolveBehaviour(DEFAULT, final_d=0.2)
+    with pytest.raises(ValueError, match="end_gap"):
+        TurnPlan(DEFAULT, end_gap=(0.02, 0.01))

@@ -1,0 +1,285 @@
+"""The revolve's half turn planned on the nonlinear model with the ball friction.
+
+:class:`TurnPlan` solves the whole turn as one optimal-control problem by direct
+collocation (trapezoidal, ``scipy.optimize.minimize`` with SLSQP): the decision
+variables are the duration and, at each node, the beam angle and rate, the ball's arc
+coordinate ``u`` and its rate (``u`` from the top face's right corner, positive onto the
+top face, negative round the right end and on along the bottom face) and the motor
+torque. The dynamics are the exact model's (:mod:`sim.model`, the segment chosen by
+``u``), so the tuned ball friction ``b2``, which drags the ball along with the turning
+beam, is in the plan rather than a disturbance. Constraints: the ball starts at rest
+``start_gap`` from the corner on a level, still beam; the beam ends at rest at pi with
+the ball past the bottom face's corner, at rest or rolling inwards; the normal force
+stays above ``n_min`` at every node; the torque within ``torque_max``. The cost is the
+torque's energy and smoothness plus the ball's relative rolling speed (the friction).
+
+The plan is tracked with a time-varying LQR: :func:`~server.control.trajectory.
+linearize_at` along the plan at the loop rate, the discrete Riccati recursion run
+backwards from the bottom face's stationary LQR at the end.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+from scipy.optimize import minimize
+
+from server.control.trajectory import LOOP_DT, discretize, linearize_at
+from sim import Params
+from sim.model import Dynamics, end_accel, end_normal, flat_accel, flat_normal
+
+#: Collocation nodes over the turn.
+NODES = 40
+#: Scales of the dynamics defects (theta, theta_dot, u, u_dot) so SLSQP sees O(1) rows.
+DEFECT_SCALE = np.array([1.0, 10.0, 0.01, 0.1])
+#: Cost weights: torque energy, the ball's relative rolling (the friction), smoothness.
+W_TORQUE, W_ROLL, W_SMOOTH = 10.0, 100.0, 10.0
+#: The ball's arc rate at the end of the turn, m/s (negative: rolling inwards).
+END_RATE = (-0.05, 0.02)
+#: Where the turn starts the ball: on the top face this far from its right corner, m.
+START_GAP = 0.004
+
+
+def _check(name: str, value: float, low: float, high: float) -> None:
+    if not (math.isfinite(value) and low <= value <= high):
+        raise ValueError(f"{name}: must be within [{low:g}, {high:g}], got {value!r}")
+
+
+class TurnPlan:
+    """The planned half turn: node times, states ``(theta, theta_dot, u, u_dot)``, torques.
+
+    ``start_gap``: the ball's start on the top face, m from the corner; ``end_gap``: the
+    range of its end on the bottom face, m past the corner; ``n_min``: the normal force's
+    floor, N; ``torque_max``: N m; ``max_duration``: the longest turn, s (the optimum
+    takes all of it: a slower turn needs less torque). Solving takes 10-60 s: see
+    :func:`tracker_for`, which caches one plan per parameter set.
+    """
+
+    def __init__(
+        self,
+        params: Params | None = None,
+        start_gap: float = START_GAP,
+        end_gap: tuple[float, float] = (0.010, 0.030),
+        n_min: float = 0.12,
+        torque_max: float = 0.5,
+        max_duration: float = 0.7,
+    ) -> None:
+        self.params = p = params or Params.thesis()
+        _check("start_gap", start_gap, 0.0, 0.02)
+        _check("end_gap[0]", end_gap[0], 0.0, 0.05)
+        _check("end_gap[1]", end_gap[1], end_gap[0], 0.05)
+        _check("n_min", n_min, 0.0, 0.3)
+        _check("torque_max", torque_max, 0.05, p.torque_limit)
+        _check("max_duration", max_duration, 0.4, 2.0)
+        self.dyn = dyn = Dynamics(p)
+        self.path = dyn.path
+        self.half = math.pi * p.R  # arc length of an end
+        self.start_gap, self.end_gap = start_gap, end_gap
+        self.n_min, self.torque_max = n_min, torque_max
+        self._fns = {}
+        for seg in (0, 3, 2):
+            k = dyn.constants(seg)
+            acc = (flat_accel if seg != 3 else end_accel)(k, np.cos, np.sin)
+            nrm = (flat_normal if seg != 3 else end_normal)(acc, k, np.cos, np.sin)
+            self._fns[seg] = (acc, nrm)
+        z = self._solve(max_duration)
+        self.duration = float(z[0])
+        X = z[1:].reshape(NODES + 1, 5)
+        self.times = np.linspace(0.0, self.duration, NODES + 1)
+        self.states, self.torques = X[:, :4], X[:, 4]
+        self.normal = self._f(*X.T)[2]
+
+    # -- model on the arc coordinate ------------------------------------------------------
+    def _f(self, th, thd, u, ud, tau):
+        """``(theta_ddot, u_ddot, N)`` arrays, each node on the segment its ``u`` is on."""
+        s = np.where(u >= 0, u, self.path.perimeter + u)
+        masks = ((0, u >= 0), (3, (u < 0) & (u >= -self.half)), (2, u < -self.half))
+        out = [np.zeros(np.shape(u)) for _ in range(3)]
+        for seg, m in masks:
+            acc, nrm = self._fns[seg]
+            a, b = acc(th, thd, s, ud, tau)
+            n = nrm(th, thd, s, ud, tau)
+            out = [np.where(m, v, o) for v, o in zip((a, b, n), out, strict=True)]
+        return out
+
+    # -- the optimal-control problem ------------------------------------------------------
+    def _unpack(self, z):
+        return z[0], z[1:].reshape(NODES + 1, 5)
+
+    def _node_terms(self, X):
+        """``F = (theta_dot, theta_ddot, u_dot, u_ddot)`` and ``N`` at every node."""
+        th, thd, u, ud, tau = X.T
+        a, b, n = self._f(th, thd, u, ud, tau)
+        return np.stack([thd, a, ud, b], 1), n
+
+    def _node_jac(self, X, eps=1e-7):
+        """``dF/dX`` (nodes, 4, 5) and ``dN/dX`` (nodes, 5) node by node: each node's terms
+        depend on its own variables only, so one perturbation serves all nodes."""
+        F0, n0 = self._node_terms(X)
+        dF, dn = np.zeros((NODES + 1, 4, 5)), np.zeros((NODES + 1, 5))
+        for c in range(5):
+            Xp = X.copy()
+            Xp[:, c] += eps
+            F1, n1 = self._node_terms(Xp)
+            dF[:, :, c], dn[:, c] = (F1 - F0) / eps, (n1 - n0) / eps
+        return F0, n0, dF, dn
+
+    def _eq(self, z):
+        T, X = self._unpack(z)
+        F, _ = self._node_terms(X)
+        h = T / NODES
+        d = (X[1:, :4] - X[:-1, :4] - 0.5 * h * (F[1:] + F[:-1])) / DEFECT_SCALE
+        start = (X[0, :4] - (0.0, 0.0, self.start_gap, 0.0)) / (1.0, 1.0, 0.01, 0.1)
+        return np.concatenate([d.ravel(), start, [X[-1, 0] - math.pi, X[-1, 1]]])
+
+    def _eq_jac(self, z):
+        T, X = self._unpack(z)
+        F, _, dF, _ = self._node_jac(X)
+        h, n = T / NODES, NODES
+        J = np.zeros((4 * n + 6, len(z)))
+        eye = np.zeros((4, 5))
+        eye[:, :4] = np.eye(4)
+        scale = DEFECT_SCALE[None, :, None]
+        left = (-eye[None] - 0.5 * h * dF[:-1]) / scale  # d defect_j / d X_j
+        right = (eye[None] - 0.5 * h * dF[1:]) / scale  # d defect_j / d X_{j+1}
+        for j in range(n):
+            rows = slice(4 * j, 4 * j + 4)
+            J[rows, 1 + 5 * j : 6 + 5 * j] = left[j]
+            J[rows, 6 + 5 * j : 11 + 5 * j] = right[j]
+        J[: 4 * n, 0] = (-0.5 / n * (F[1:] + F[:-1]) / DEFECT_SCALE).ravel()
+        for k, sc in enumerate((1.0, 1.0, 0.01, 0.1)):
+            J[4 * n + k, 1 + k] = 1.0 / sc
+        J[4 * n + 4, 1 + 5 * n] = J[4 * n + 5, 2 + 5 * n] = 1.0
+        return J
+
+    def _end_terms(self, X):
+        lo, hi = self.end_gap
+        u, ud = X[-1, 2], X[-1, 3]
+        return np.array(
+            [-(self.half + lo) - u, u + self.half + hi, END_RATE[1] - ud, ud - END_RATE[0]]
+        ) / (0.01, 0.01, 0.1, 0.1)
+
+    def _ineq(self, z):
+        _, X = self._unpack(z)
+        _, n = self._node_terms(X)
+        return np.concatenate([(n - self.n_min) / 0.1, self._end_terms(X)])
+
+    def _ineq_jac(self, z):
+        _, X = self._unpack(z)
+        _, _, _, dn = self._node_jac(X)
+        J = np.zeros((NODES + 5, len(z)))
+        for j in range(NODES + 1):
+            J[j, 1 + 5 * j : 6 + 5 * j] = dn[j] / 0.1
+        iu, iud = 1 + 5 * NODES + 2, 1 + 5 * NODES + 3
+        J[NODES + 1, iu], J[NODES + 2, iu] = -100.0, 100.0
+        J[NODES + 3, iud], J[NODES + 4, iud] = -10.0, 10.0
+        return J
+
+    def _cost(self, z):
+        T, X = self._unpack(z)
+        tau, ud = X[:, 4], X[:, 3]
+        h = T / NODES
+        return (
+            W_TORQUE * h * tau @ tau + W_ROLL * h * ud @ ud + W_SMOOTH * np.sum(np.diff(tau) ** 2)
+        )
+
+    def _cost_grad(self, z):
+        T, X = self._unpack(z)
+        tau, ud = X[:, 4], X[:, 3]
+        h = T / NODES
+        g = np.zeros_like(X)
+        g[:, 4] = 2 * W_TORQUE * h * tau
+        dt = np.diff(tau)
+        g[1:, 4] += 2 * W_SMOOTH * dt
+        g[:-1, 4] -= 2 * W_SMOOTH * dt
+        g[:, 3] = 2 * W_ROLL * h * ud
+        return np.concatenate([[(W_TORQUE * tau @ tau + W_ROLL * ud @ ud) / NODES], g.ravel()])
+
+    def _initial(self, T):
+        """A cosine half turn with the ball moving evenly from the start to the end point."""
+        t = np.linspace(0.0, T, NODES + 1)
+        c, sn = np.cos(math.pi * t / T), np.sin(math.pi * t / T)
+        u_end = -(self.half + sum(self.end_gap) / 2)
+        span = u_end - self.start_gap
+        th, thd = 0.5 * math.pi * (1 - c), 0.5 * math.pi**2 / T * sn
+        u, ud = self.start_gap + 0.5 * span * (1 - c), 0.5 * span * math.pi / T * sn
+        X = np.stack([th, thd, u, ud, np.zeros_like(t)], 1)
+        return np.concatenate([[T], X.ravel()])
+
+    def _solve(self, max_duration: float) -> np.ndarray:
+        tm = self.torque_max
+        node = [(-1.0, 4.0), (-20.0, 20.0), (-0.12, 0.03), (-1.0, 1.0), (-tm, tm)]
+        bounds = [(0.35, max_duration)] + node * (NODES + 1)
+        res = minimize(
+            self._cost,
+            self._initial(max_duration),
+            jac=self._cost_grad,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=[
+                {"type": "eq", "fun": self._eq, "jac": self._eq_jac},
+                {"type": "ineq", "fun": self._ineq, "jac": self._ineq_jac},
+            ],
+            options={"maxiter": 150, "ftol": 1e-9},
+        )
+        if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
+            raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
+        return res.x
+
+
+class TurnTracker:
+    """Time-varying LQR along a :class:`TurnPlan` at the loop rate (gains per tick)."""
+
+    def __init__(
+        self,
+        plan: TurnPlan,
+        q_max: tuple[float, float, float, float] = (0.1, 0.2, 0.003, 0.003),
+        r_max: float = 0.3,
+    ) -> None:
+        self.plan = plan
+        dyn = plan.dyn
+        n = math.ceil(plan.duration / LOOP_DT)
+        self.times = np.arange(n + 1) * LOOP_DT
+        cols = np.column_stack([plan.states, plan.torques])
+        self.ref = np.column_stack([np.interp(self.times, plan.times, c) for c in cols.T])
+        Q = np.diag([1 / m**2 for m in q_max])
+        R = np.array([[1 / r_max**2]])
+        models = []
+        for th, thd, u, ud, tau in self.ref:
+            seg, s = plan_segment(plan, u)
+            models.append(discretize(*linearize_at(dyn, seg, (th, thd, s, ud), tau), LOOP_DT))
+        Ad, Bd = models[-1]
+        P = solve_discrete_are(Ad, Bd, Q, R)
+        self.gains = [np.zeros((1, 4))] * (n + 1)
+        for k in range(n, -1, -1):
+            Ad, Bd = models[k]
+            K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+            self.gains[k] = K[0]
+            P = Q + Ad.T @ P @ (Ad - Bd @ K)
+            P = 0.5 * (P + P.T)
+
+    def at(self, t: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """``(reference state, torque feed-forward, gain)`` at ``t`` s into the turn."""
+        k = min(max(round(t / LOOP_DT), 0), len(self.times) - 1)
+        return self.ref[k, :4], float(self.ref[k, 4]), self.gains[k]
+
+
+def plan_segment(plan: TurnPlan, u: float) -> tuple[int, float]:
+    """``(segment, s)`` of the arc coordinate ``u`` (top face, right end, bottom face)."""
+    if u >= 0:
+        return 0, u
+    s = plan.path.perimeter + u
+    return plan.path.segment_of(s), s
+
+
+@functools.lru_cache(maxsize=4)
+def tracker_for(params: Params) -> TurnTracker:
+    """The plan and its tracker for one parameter set, computed once and kept.
+
+    Planning takes 10-60 s, far longer than a 5 ms tick: call this when a preset with
+    the revolve is loaded (the lab does), so the request itself finds it ready.
+    """
+    return TurnTracker(TurnPlan(params))
