@@ -90,8 +90,16 @@ def rig_params(rig: str) -> Params:
 
 
 def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any]:
-    """The throws of a preset's program, planned ahead (keyed by release and target)."""
+    """The throws of a preset's program, planned ahead (keyed by release and target).
+
+    A preset with the revolve also gets its turn planned here (2-60 s, kept in
+    :func:`~server.control.revolve_plan.tracker_for`'s cache), not in a tick.
+    """
+    from server.control.revolve_plan import tracker_for
     from server.control.throw import ThrowPlanner
+
+    if "revolve" in preset.modes:
+        tracker_for(params)
 
     planner = ThrowPlanner(params)
     keys = {throw_key(e.release, e.target) for e in preset.program if e.mode == "throw"}

@@ -39,6 +39,8 @@ DEFECT_SCALE = np.array([1.0, 10.0, 0.01, 0.1])
 W_TORQUE, W_ROLL, W_SMOOTH = 10.0, 100.0, 10.0
 #: The ball's arc rate at the end of the turn, m/s (negative: rolling inwards).
 END_RATE = (-0.05, 0.02)
+#: The normal force's floor of the last attempt of :func:`tracker_for`, N.
+FALLBACK_N_MIN = 0.06
 #: Where the turn starts the ball: on the top face this far from its right corner, m.
 START_GAP = 0.004
 
@@ -54,8 +56,10 @@ class TurnPlan:
     ``start_gap``: the ball's start on the top face, m from the corner; ``end_gap``: the
     range of its end on the bottom face, m past the corner; ``n_min``: the normal force's
     floor, N; ``torque_max``: N m; ``max_duration``: the longest turn, s (the optimum
-    takes all of it: a slower turn needs less torque). Solving takes 10-60 s: see
-    :func:`tracker_for`, which caches one plan per parameter set.
+    takes all of it: a slower turn needs less torque); ``initial``: a plan to start the
+    solver from (by default a cosine half turn). Solving takes 2-60 s: see
+    :func:`tracker_for`, which caches one plan per parameter set. Raises
+    ``RuntimeError`` if the solver finds no plan within the constraints.
     """
 
     def __init__(
@@ -66,6 +70,7 @@ class TurnPlan:
         n_min: float = 0.12,
         torque_max: float = 0.5,
         max_duration: float = 0.7,
+        initial: TurnPlan | None = None,
     ) -> None:
         self.params = p = params or Params.thesis()
         _check("start_gap", start_gap, 0.0, 0.02)
@@ -85,7 +90,7 @@ class TurnPlan:
             acc = (flat_accel if seg != 3 else end_accel)(k, np.cos, np.sin)
             nrm = (flat_normal if seg != 3 else end_normal)(acc, k, np.cos, np.sin)
             self._fns[seg] = (acc, nrm)
-        z = self._solve(max_duration)
+        z = self._solve(max_duration, initial)
         self.duration = float(z[0])
         X = z[1:].reshape(NODES + 1, 5)
         self.times = np.linspace(0.0, self.duration, NODES + 1)
@@ -209,13 +214,18 @@ class TurnPlan:
         X = np.stack([th, thd, u, ud, np.zeros_like(t)], 1)
         return np.concatenate([[T], X.ravel()])
 
-    def _solve(self, max_duration: float) -> np.ndarray:
+    def _solve(self, max_duration: float, initial: TurnPlan | None) -> np.ndarray:
         tm = self.torque_max
         node = [(-1.0, 4.0), (-20.0, 20.0), (-0.12, 0.03), (-1.0, 1.0), (-tm, tm)]
         bounds = [(0.35, max_duration)] + node * (NODES + 1)
+        if initial is None:
+            z0 = self._initial(max_duration)
+        else:  # continuation from another parameter set's plan
+            nodes = np.column_stack([initial.states, initial.torques]).ravel()
+            z0 = np.concatenate([[min(initial.duration, max_duration)], nodes])
         res = minimize(
             self._cost,
-            self._initial(max_duration),
+            z0,
             jac=self._cost_grad,
             method="SLSQP",
             bounds=bounds,
@@ -223,7 +233,7 @@ class TurnPlan:
                 {"type": "eq", "fun": self._eq, "jac": self._eq_jac},
                 {"type": "ineq", "fun": self._ineq, "jac": self._ineq_jac},
             ],
-            options={"maxiter": 150, "ftol": 1e-9},
+            options={"maxiter": 500, "ftol": 1e-9},
         )
         if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
             raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
@@ -279,7 +289,21 @@ def plan_segment(plan: TurnPlan, u: float) -> tuple[int, float]:
 def tracker_for(params: Params) -> TurnTracker:
     """The plan and its tracker for one parameter set, computed once and kept.
 
-    Planning takes 10-60 s, far longer than a 5 ms tick: call this when a preset with
-    the revolve is loaded (the lab does), so the request itself finds it ready.
+    Planning takes 2-60 s, far longer than a 5 ms tick: call this when a preset with
+    the revolve is loaded (``server.lab.throw_plans`` does), so the request finds it
+    ready. If the solver fails from the cosine guess, it starts again from the default
+    parameters' plan, and then with the normal force's floor lowered to
+    :data:`FALLBACK_N_MIN` (a set with more ball friction than the default has no turn
+    of 0.7 s with 0.12 N).
     """
-    return TurnTracker(TurnPlan(params))
+    try:
+        return TurnTracker(TurnPlan(params))
+    except RuntimeError:
+        default = Params.thesis()
+        if params == default:
+            raise
+    start = tracker_for(default).plan
+    try:
+        return TurnTracker(TurnPlan(params, initial=start))
+    except RuntimeError:  # more friction than the default: less normal-force margin
+        return TurnTracker(TurnPlan(params, n_min=FALLBACK_N_MIN, initial=start))
