@@ -98,7 +98,7 @@ def test_revolve_carries_the_ball_to_the_other_face_with_the_camera(tracker, see
     assert abs(run.final.d - 0.05) < 0.003
     assert abs(math.remainder(run.final.theta - math.pi, 2 * math.pi)) < 0.02
     turn = [n for n, ph in zip(run.normal_force, run.phase, strict=True) if ph == "turn"]
-    assert min(turn) > 0.05
+    assert min(turn) > N_MARGIN - 0.005  # the clip's margin, less the model's error
     assert all(e.kind == "edge" for e in run.events)  # never left the surface
 
 
@@ -137,7 +137,7 @@ def test_revolve_through_the_lab_on_the_default_parameters(tracker):
     done = [run for run in runs if run["done"]]
     assert len(done) >= 2
     for run in done:
-        assert min(s["normal_force"] for s in run["turn"]) > 0.05
+        assert min(s["normal_force"] for s in run["turn"]) > N_MARGIN - 0.005
 
 
 def test_bad_arguments_name_the_field():

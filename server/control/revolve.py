@@ -35,8 +35,10 @@ CORNER_GAP = START_GAP
 APPROACH_ACCEL = 0.1
 #: Torque limit during the turn, N m (the plan's torque stays within 0.35 N m).
 TURN_TORQUE = 0.5
-#: The turn's torque keeps the model's normal force above this, N (m2 g = 0.32 N).
-N_MARGIN = 0.1
+#: The turn's torque keeps the model's normal force above this, N (m2 g = 0.32 N; the
+#: plan keeps 0.12). At 0.1 the clip held back the feedback on perturbed plants, whose
+#: normal force the nominal model mispredicts: 7 of 50 completed, at 0.05 15 of 50.
+N_MARGIN = 0.05
 
 
 def torque_bounds(
