@@ -42,7 +42,7 @@ END_RATE = (-0.05, 0.02)
 #: The normal force's floor of the last attempt of :func:`tracker_for`, N.
 FALLBACK_N_MIN = 0.06
 #: Where the turn starts the ball: on the top face this far from its right corner, m.
-START_GAP = 0.004
+START_GAP = 0.006
 
 
 def _check(name: str, value: float, low: float, high: float) -> None:
