@@ -26,16 +26,15 @@ import inspect
 import math
 import os
 import sys
-import tempfile
 import textwrap
 from collections.abc import Callable
-from pathlib import Path
 from types import CodeType, FunctionType, ModuleType
 from typing import Any
 
 import numpy as np
 
 from sim import model
+from sim.cache import cache_dir
 from sim.model import Dynamics, SegmentConstants
 from sim.params import Params
 
@@ -175,21 +174,12 @@ def kernel_source() -> str:
     return "\n\n\n".join(parts) + _KERNEL.format(**branches)
 
 
-def _cache_dir() -> Path:
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "flyingball"
-    try:
-        base.mkdir(parents=True, exist_ok=True)
-        return base
-    except OSError:
-        return Path(tempfile.gettempdir())
-
-
 @functools.cache
 def compiled() -> ModuleType:
     """The generated module, imported (numba compiles or loads its cache on first call)."""
     text = kernel_source()
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = _cache_dir() / f"batch_kernel_{digest}.py"
+    path = cache_dir() / f"batch_kernel_{digest}.py"
     if not path.exists():
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(text)

@@ -149,3 +149,37 @@ def test_bad_arguments_name_the_field():
         RevolveBehaviour(DEFAULT, final_d=0.2)
     with pytest.raises(ValueError, match="end_gap"):
         TurnPlan(DEFAULT, end_gap=(0.02, 0.01))
+
+
+def test_a_solved_plan_is_kept_on_disk_and_a_damaged_one_is_solved_again(tmp_path, monkeypatch):
+    """The 2-60 s solve is paid once per machine: the next start reads the checked file."""
+    import server.control.revolve_plan as rp
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    params = DEFAULT.replace(b2=2.574e-6)  # the identified friction: a 3 s solve
+    first = TurnPlan(params)
+    (cached,) = (tmp_path / "flyingball").glob("revolve_plan_*.npy")
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("solved although the cache held a valid plan")
+
+    monkeypatch.setattr(rp, "minimize", no_solve)
+    again = TurnPlan(params)
+    assert np.array_equal(again.states, first.states) and again.duration == first.duration
+
+    z = np.load(cached)
+    z[1 + 5 * 10 + 2] += 0.01  # node 10's ball 10 mm off: the dynamics no longer hold
+    np.save(cached, z)
+
+    class Solved(Exception):
+        pass
+
+    def solve(*args, **kwargs):
+        raise Solved
+
+    monkeypatch.setattr(rp, "minimize", solve)
+    with pytest.raises(Solved):
+        TurnPlan(params)
+    cached.write_bytes(b"not a numpy file")
+    with pytest.raises(Solved):
+        TurnPlan(params)

@@ -20,8 +20,11 @@ backwards from the bottom face's stationary LQR at the end.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
 import math
+import os
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -29,6 +32,7 @@ from scipy.optimize import minimize
 
 from server.control.trajectory import LOOP_DT, discretize, linearize_at
 from sim import Params
+from sim.cache import cache_dir
 from sim.model import Dynamics, end_accel, end_normal, flat_accel, flat_normal
 
 #: Collocation nodes over the turn.
@@ -57,8 +61,9 @@ class TurnPlan:
     range of its end on the bottom face, m past the corner; ``n_min``: the normal force's
     floor, N; ``torque_max``: N m; ``max_duration``: the longest turn, s (the optimum
     takes all of it: a slower turn needs less torque); ``initial``: a plan to start the
-    solver from (by default a cosine half turn). Solving takes 2-60 s: see
-    :func:`tracker_for`, which caches one plan per parameter set. Raises
+    solver from (by default a cosine half turn). Solving takes 2-60 s, so a solution is
+    kept in :func:`sim.cache.cache_dir` and reused (after checking its constraints) by
+    the next start; :func:`tracker_for` also keeps one plan per parameter set in memory. Raises
     ``RuntimeError`` if the solver finds no plan within the constraints.
     """
 
@@ -218,6 +223,12 @@ class TurnPlan:
         tm = self.torque_max
         node = [(-1.0, 4.0), (-20.0, 20.0), (-0.12, 0.03), (-1.0, 1.0), (-tm, tm)]
         bounds = [(0.35, max_duration)] + node * (NODES + 1)
+        key = repr((dataclasses.astuple(self.params), self.start_gap, self.end_gap,
+                    self.n_min, tm, max_duration, NODES))  # fmt: skip
+        path = cache_dir() / f"revolve_plan_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npy"
+        cached = self._load(path, bounds)
+        if cached is not None:
+            return cached
         if initial is None:
             z0 = self._initial(max_duration)
         else:  # continuation from another parameter set's plan
@@ -237,7 +248,32 @@ class TurnPlan:
         )
         if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
             raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
+        try:  # a cache that cannot be written only costs the next start its solve
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+            np.save(tmp, res.x)
+            os.replace(tmp, path)
+        except OSError:
+            pass
         return res.x
+
+    def _load(self, path, bounds) -> np.ndarray | None:
+        """A solution cached by an earlier solve, if it still meets every constraint.
+
+        Checked rather than trusted: a file from older code, or a damaged one, that
+        breaks a constraint of the problem as it is now is solved again.
+        """
+        try:
+            z = np.load(path)
+        except (OSError, ValueError):
+            return None
+        low, high = np.array(bounds).T
+        if z.shape != low.shape or not np.all(np.isfinite(z)):
+            return None
+        if np.any(z < low - 1e-9) or np.any(z > high + 1e-9):
+            return None
+        if np.abs(self._eq(z)).max() > 1e-6 or self._ineq(z).min() < -1e-6:
+            return None
+        return z
 
 
 class TurnTracker:
