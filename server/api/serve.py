@@ -7,6 +7,7 @@ process, which puts the rig in its safe state first.
 from __future__ import annotations
 
 import argparse
+import signal
 import socket
 import sys
 from pathlib import Path
@@ -61,8 +62,15 @@ def serve(args: argparse.Namespace) -> int:
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
         return 2
     server = uvicorn.Server(uvicorn_config(app, args.host, args.port))
+    # uvicorn re-raises SIGTERM and Ctrl-C after its graceful shutdown; SIGTERM's default
+    # action would end the process before Python's finalizers release the loop's queues.
+    signal.signal(signal.SIGTERM, _exit_cleanly)
     try:
         server.run()
-    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
+    except (KeyboardInterrupt, SystemExit):
         print("flyingball serve: stopped", file=sys.stderr)
     return 0 if server.started else 1
+
+
+def _exit_cleanly(signum: int, frame: object) -> None:
+    raise SystemExit(0)
