@@ -99,6 +99,12 @@ def trial(seed: int, duration: float | None = None) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def _finite(results: list[dict], key: str) -> np.ndarray:
+    """``key`` of every trial that has a finite value for it (nan: the event never came)."""
+    values = np.array([r[key] for r in results], dtype=float)
+    return values[np.isfinite(values)]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=100)
@@ -114,28 +120,25 @@ def main(argv: list[str] | None = None) -> int:
     for key in ("landed", "caught"):
         print(f"{key}: {sum(r[key] for r in results) / n:.0%}", end=", ")
     print(f"lost: {sum(r['lost'] for r in results) / n:.0%}")
-    errors = [r["error"] for r in results if np.isfinite(r["error"])]
-    if errors:
+    errors = _finite(results, "error")
+    if len(errors):
         print(
             f"error over the last {SETTLED:g} s: median {np.median(errors) * 1e3:.2f} mm, "
-            f"max {max(errors) * 1e3:.2f} mm (tolerance {TOL * 1e3:g} mm)"
+            f"max {errors.max() * 1e3:.2f} mm (tolerance {TOL * 1e3:g} mm)"
         )
-    landing = np.array([r["landing"] for r in results])
-    landing = landing[np.isfinite(landing)]
+    landing = _finite(results, "landing")
     if len(landing):
         print(
             f"first touch-down from the target: median {np.median(landing) * 1e3:+.1f} mm, "
             f"range {landing.min() * 1e3:+.1f} to {landing.max() * 1e3:+.1f} mm"
         )
-    furthest = np.array([r["furthest"] for r in results])
-    furthest = furthest[np.isfinite(furthest)]
+    furthest = _finite(results, "furthest")
     if len(furthest):
         print(
             f"furthest roll on the face after touch-down: median {np.median(furthest) * 1e3:.1f} "
             f"mm, max {furthest.max() * 1e3:.1f} mm (the rounded end starts near 85 mm)"
         )
-    done = np.array([r["finished"] for r in results])
-    done = done[np.isfinite(done)]
+    done = _finite(results, "finished")
     if len(done):
         print(
             f"throw finished (0.5 s within 3 mm) at t = {np.median(done):.2f} s median, "

@@ -90,20 +90,26 @@ def rig_params(rig: str) -> Params:
 
 
 def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any]:
-    """The throws of a preset's program, planned ahead (keyed by release and target).
-
-    A preset with the revolve also gets its turn planned here (2-60 s, kept in
-    :func:`~server.control.revolve_plan.tracker_for`'s cache), not in a tick.
-    """
-    from server.control.revolve_plan import tracker_for
+    """The throws of a preset's program, planned ahead (keyed by release and target)."""
     from server.control.throw import ThrowPlanner
-
-    if "revolve" in preset.modes:
-        tracker_for(params)
 
     planner = ThrowPlanner(params)
     keys = {throw_key(e.release, e.target) for e in preset.program if e.mode == "throw"}
     return {key: planner.plan(*key) for key in keys}
+
+
+def warm_revolve(preset: Preset, params: Params) -> None:
+    """Plan a revolve preset's turn now rather than when the revolve is requested.
+
+    :func:`~server.control.revolve_plan.tracker_for` keeps the tracker in this process
+    and the solved plan on disk: the web side pays the 2-60 s solve at preset load, the
+    loop process then reads the file and builds its tracker (about 30 ms) while it
+    configures the preset, not in the tick that starts the revolve.
+    """
+    if "revolve" in preset.modes:
+        from server.control.revolve_plan import tracker_for
+
+        tracker_for(params)
 
 
 def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
@@ -123,6 +129,7 @@ def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
             raise CommandError(field, str(exc)) from exc
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
+        warm_revolve(preset, params)
         return {**command, "plans": throw_plans(preset, params)}
     return command
 
@@ -177,6 +184,7 @@ class LabCore:
             self.safety = {"ok": True, "reason": ""}
         self.preset = preset
         self.plans = throw_plans(preset, self.params) if plans is None else plans
+        warm_revolve(preset, self.params)
         self.program = list(preset.program)
         self._program_start = self.t
         self.supervisor = Supervisor(

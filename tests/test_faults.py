@@ -136,14 +136,20 @@ def _restart(lab: LabServer, http: httpx.Client, auth: dict) -> None:
     assert lab.wait_for(lambda s: s["mode"] == "balance")["mode"] == "balance"
 
 
+def _record_then_inject(lab: LabServer, http: httpx.Client, auth: dict, fault: str) -> str:
+    """A fresh balancing run recorded for 0.5 s, then ``fault`` injected; the recording id."""
+    _restart(lab, http, auth)
+    rec = http.post("/api/recordings", json={"name": fault}, headers=auth).json()["id"]
+    time.sleep(0.5)
+    _inject(lab, fault=fault)
+    return rec
+
+
 @pytest.mark.parametrize("fault", ["camera_stall", "no_ball"])
 def test_a_camera_stall_or_a_lost_ball_levels_the_beam_and_the_recording_goes_on(sim_lab, fault):
     with sim_lab.client() as http:
         auth = _drive(http)
-        _restart(sim_lab, http, auth)
-        rec = http.post("/api/recordings", json={"name": fault}, headers=auth).json()["id"]
-        time.sleep(0.5)
-        _inject(sim_lab, fault=fault)
+        rec = _record_then_inject(sim_lab, http, auth, fault)
         state = sim_lab.wait_for(lambda s: s["mode"] == "hold", timeout=5.0)
         time.sleep(1.0)
         state = sim_lab.state()
@@ -253,10 +259,7 @@ def test_motor_and_can_faults_on_the_emulated_rig_stop_it(emulated_lab, fault, r
     lab = emulated_lab.app.state.lab
     with emulated_lab.client() as http:
         auth = _drive(http)
-        _restart(emulated_lab, http, auth)
-        rec = http.post("/api/recordings", json={"name": fault}, headers=auth).json()["id"]
-        time.sleep(0.5)
-        _inject(emulated_lab, fault=fault)
+        rec = _record_then_inject(emulated_lab, http, auth, fault)
         state = emulated_lab.wait_for(lambda s: s["mode"] == "stop", timeout=10.0)
         if fault == "can_silent":
             _inject(emulated_lab, fault=fault, on=False)

@@ -183,3 +183,15 @@ def test_a_solved_plan_is_kept_on_disk_and_a_damaged_one_is_solved_again(tmp_pat
     cached.write_bytes(b"not a numpy file")
     with pytest.raises(Solved):
         TurnPlan(params)
+
+
+def test_the_loop_builds_the_tracker_when_a_revolve_preset_arrives_not_at_the_request():
+    """The web side sends the preset with its throws planned; the loop process warms the
+    revolve while configuring, so the tick that starts the revolve finds it ready."""
+    core = LabCore(find_preset("thesis-pid"))
+    tracker_for.cache_clear()
+    core.configure(find_preset("revolve"), plans={})  # as the web side's prepare() sends it
+    assert tracker_for.cache_info().currsize == 1
+    hits = tracker_for.cache_info().hits
+    core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
+    assert tracker_for.cache_info().hits == hits + 1  # the request reused it

@@ -203,6 +203,17 @@ class DelayedKalman:
         return x, IKH @ P @ IKH.T + K @ self.R @ K.T  # Joseph form
 
 
+def ball_beam_model(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of a 4-state, 1-input linearization as float arrays (B flattened).
+
+    Raises ValueError naming both when the shapes are not (4, 4) and (4, 1).
+    """
+    A, B = np.asarray(A, float), np.asarray(B, float).reshape(-1)
+    if A.shape != (4, 4) or B.shape != (4,):
+        raise ValueError(f"A, B: need shapes (4, 4) and (4, 1), got {A.shape}, {B.shape}")
+    return A, B
+
+
 class BallKalman:
     """The ball's ``(d, d_dot)`` from delayed camera ``d`` and the encoder, on the linear model.
 
@@ -219,9 +230,7 @@ class BallKalman:
         history: float = 0.25,
         ball_index: int = 2,
     ) -> None:
-        A, B = np.asarray(A, float), np.asarray(B, float).reshape(-1)
-        if A.shape != (4, 4) or B.shape != (4,):
-            raise ValueError(f"A, B: need shapes (4, 4) and (4, 1), got {A.shape}, {B.shape}")
+        A, B = ball_beam_model(A, B)
         if not camera_noise > 0 or not accel_noise > 0:
             raise ValueError(
                 f"camera_noise, accel_noise: must be > 0, got {camera_noise!r}, {accel_noise!r}"

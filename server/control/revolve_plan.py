@@ -326,7 +326,7 @@ def tracker_for(params: Params) -> TurnTracker:
     """The plan and its tracker for one parameter set, computed once and kept.
 
     Planning takes 2-60 s, far longer than a 5 ms tick: call this when a preset with
-    the revolve is loaded (``server.lab.throw_plans`` does), so the request finds it
+    the revolve is loaded (``server.lab.warm_revolve`` does), so the request finds it
     ready. If the solver fails from the cosine guess, it starts again from the default
     parameters' plan, and then with the normal force's floor lowered to
     :data:`FALLBACK_N_MIN` (a set with more ball friction than the default has no turn

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.control.kalman import ball_beam_model
 from server.control.lqr import discretize
 from server.control.pid import check_dt
 
@@ -52,9 +53,7 @@ class TipKalman:
         accel_noise: float = 1.0,
         history: int = 64,
     ) -> None:
-        A, B = np.asarray(A, float), np.asarray(B, float).reshape(-1)
-        if A.shape != (4, 4) or B.shape != (4,):
-            raise ValueError(f"A, B: need shapes (4, 4) and (4, 1), got {A.shape}, {B.shape}")
+        A, B = ball_beam_model(A, B)
         for name, value in (
             ("camera_noise", camera_noise),
             ("torque_noise", torque_noise),
