@@ -87,7 +87,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from server.rig.base import RigFault
     from server.rig.config import RigConfig
     from server.rig.identify import DEFAULT_LEVELS, MoteusIO, PlantIO, run_identification
-    from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+    from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
     from server.rig.motor import MotorConfig, SyncMoteusMotor
     from sim import Params
 
@@ -102,7 +102,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             emu = stack.enter_context(
                 EmulatedMoteus(f"flyingball-identify-{uuid.uuid4().hex}", lost_beam_plant(params))
             )
-            config = MotorConfig(velocity_limit=500.0, reply_timeout=0.5, **free_spin)
+            config = MotorConfig(velocity_limit=500.0, reply_timeout=REPLY_TIMEOUT, **free_spin)
             motor = stack.enter_context(SyncMoteusMotor(config, emu.make_transport))
             motor_io = MoteusIO(motor, dt, emu.advance)
         else:

@@ -21,7 +21,7 @@ from server.rig.camera import RenderedCameraSource
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig
 from server.rig.hardware import HardwareRig
-from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import MotorConfig, SyncMoteusMotor
 from server.rig.simrig import SimRig
 from sim.camera import CameraModel
@@ -238,7 +238,7 @@ def test_a_camera_stall_levels_the_beam(rigs):
 
 def test_the_threaded_camera_maps_capture_times_onto_the_loop_clock(closer):
     emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", lost_beam_plant())
-    motor = SyncMoteusMotor(MotorConfig(), emu.make_transport)
+    motor = SyncMoteusMotor(MotorConfig(reply_timeout=REPLY_TIMEOUT), emu.make_transport)
     shots = [(time.monotonic() - 0.01, 0.0, (0.02, 0.015))] * 3
     end_stream = threading.Event()
 

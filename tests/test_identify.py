@@ -15,7 +15,7 @@ from server.rig.identify import (
     run_identification,
     simulate_velocity,
 )
-from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import MotorConfig, SyncMoteusMotor
 from server.tomlio import read_table
 from sim import Params
@@ -36,7 +36,9 @@ def test_recovers_the_simulation_parameters(params):
 def test_recovers_the_parameters_through_moteus_and_the_emulator(tmp_path):
     params = Params.identified()
     emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", lost_beam_plant(params))
-    free_spin = MotorConfig(angle_min=-1e4, angle_max=1e4, velocity_limit=500.0)
+    free_spin = MotorConfig(
+        angle_min=-1e4, angle_max=1e4, velocity_limit=500.0, reply_timeout=REPLY_TIMEOUT
+    )
     motor = SyncMoteusMotor(free_spin, emu.make_transport)
     try:
         result = run_identification(MoteusIO(motor, DT, emu.advance), hold=0.6, dt=DT)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from server.rig.base import MotorCommand, RigFault
-from server.rig.moteus_emu import EmulatedMoteus, lost_beam_plant
+from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import (
     MoteusMotor,
     MotorConfig,
@@ -32,7 +32,7 @@ DT = 0.005
 @pytest.fixture
 def pair(request):
     """(emulator, driver) on a fresh virtual channel; ``request.param`` = (config, emu kw)."""
-    cfg, emu_kw = getattr(request, "param", (MotorConfig(), {}))
+    cfg, emu_kw = getattr(request, "param", (MotorConfig(reply_timeout=REPLY_TIMEOUT), {}))
     emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", lost_beam_plant(), **emu_kw)
     motor = SyncMoteusMotor(cfg, emu.make_transport)
     yield emu, motor
@@ -40,7 +40,7 @@ def pair(request):
     emu.close()
 
 
-FREE_SPIN = MotorConfig(angle_min=-1e4, angle_max=1e4)
+FREE_SPIN = MotorConfig(angle_min=-1e4, angle_max=1e4, reply_timeout=REPLY_TIMEOUT)
 
 
 @pytest.mark.parametrize("pair", [(FREE_SPIN, {})], indirect=True)
@@ -193,7 +193,7 @@ def test_angle_limit_trips_a_stop(pair):
 
 def test_zero_and_direction_calibration_through_the_emulator(tmp_path):
     emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}", direction=-1, zero_offset=1.234)
-    motor = SyncMoteusMotor(MotorConfig(), emu.make_transport)
+    motor = SyncMoteusMotor(MotorConfig(reply_timeout=REPLY_TIMEOUT), emu.make_transport)
     try:
         level = [motor.stop().raw_position for _ in range(3)]
         emu.plant.reset({"contact": "lost", "theta": 0.6, "theta_dot": 0.0})

@@ -22,7 +22,7 @@ from server.rig.base import MotorCommand, RigReading
 from server.rig.camera import Frame, RenderedCameraSource
 from server.rig.detect import BallDetector
 from server.rig.hardware import HardwareRig
-from server.rig.moteus_emu import EmulatedMoteus
+from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus
 from server.rig.motor import MotorConfig, SyncMoteusMotor
 from sim.camera import CameraModel
 from sim.params import Params
@@ -171,7 +171,9 @@ def build_emulated_rig(
         raise ValueError(f"latency: must be within [0, 1] s, got {latency!r}")
     if not (math.isfinite(pixel_noise) and 0.0 <= pixel_noise <= 100.0):
         raise ValueError(f"pixel_noise: must be within [0, 100] grey levels, got {pixel_noise!r}")
-    config = motor_config or MotorConfig(torque_limit=params.torque_limit, reply_timeout=0.5)
+    config = motor_config or MotorConfig(
+        torque_limit=params.torque_limit, reply_timeout=REPLY_TIMEOUT
+    )
     plant = Plant(params, x0=x0, max_step=substep)
     emulator = EmulatedMoteus(
         f"flyingball-emu-{uuid.uuid4().hex}",

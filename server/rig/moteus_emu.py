@@ -46,6 +46,9 @@ from moteus.protocol import Writer
 from sim import Params, Plant
 
 TWO_PI = 2.0 * math.pi
+#: the driver's reply timeout against this emulator, s: it answers from a Python thread
+#: that a loaded machine can hold up for tens of ms (a real controller answers in < 1 ms)
+REPLY_TIMEOUT = 0.5
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _HOST_MASK = 0x7F
 R = moteus.Register
