@@ -21,6 +21,7 @@ STEPS = 3  # steps 1-2 at 0 deg, step 3 turns the beam to 60 deg
 
 
 def test_teacher_calibrates_on_the_page(emulated_server):
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -46,12 +47,16 @@ def test_teacher_calibrates_on_the_page(emulated_server):
         page.wait_for_function("document.getElementById('threshold-value').textContent === '80'")
         for step in range(1, STEPS + 1):
             page.click("#next-btn")
-            page.wait_for_function(
-                f"(() => {{ const td = document.querySelector("
-                f"'#steps-table tr[data-step=\"{step}\"] td.pixel');"
-                f" return td && td.textContent !== '-'; }})()",
-                timeout=30_000,
-            )
+            try:
+                page.wait_for_function(
+                    f"(() => {{ const td = document.querySelector("
+                    f"'#steps-table tr[data-step=\"{step}\"] td.pixel');"
+                    f" return td && td.textContent !== '-'; }})()",
+                    timeout=30_000,
+                )
+            except PlaywrightTimeout:  # say what the page said (a refused or failed capture)
+                said = page.inner_text("#cal-message"), page.inner_text("#messages")
+                raise AssertionError(f"step {step} captured nothing: {said}") from None
         assert page.inner_text("#step-error") == ""
         page.wait_for_function(
             "document.getElementById('detection').textContent.startsWith('found')"
