@@ -4,14 +4,24 @@ Each seed runs the ``revolve`` preset (the LQR pipeline balances the ball at 70 
 2 s, then the program requests the revolve with target 50 mm) in :class:`LabCore` on a
 :class:`SimRig` with the full sensor model (30 ms frames, 30 ms latency, 0.25 mm noise,
 0.1 px quantization, encoder counts, 0.5 ms command latency). Only the plant is
-perturbed: m2, r2, I1, b1, b2, d1, r1 by U(+-5 %) (as ``benchmarks/throw_success.py``;
-``--perturb dynamics``: m2, I1, b1, b2 only); the supervisor and the plan keep the
-nominal set. Complete: the supervisor logs "revolve finished" (the ball within 3 mm of
-50 mm on the other face for 0.5 s). Two nominal sets: the default parameters (the
-thesis's tuned frictions, what the lab runs) and the same with the ball friction b2 as
-identified (eq. 4.1). Target: at least 80 % complete (on the default set).
+perturbed, each parameter by U(+-tolerance); the supervisor and the plans keep the
+nominal set (the revolve fits the ball friction on its approach). The sets:
 
-    .venv/bin/python benchmarks/revolve_success.py [--seeds N] [--perturb all|dynamics]
+- ``measured`` (the default): the dynamics m2, I1, b1, b2 by 5 %, the geometry d1, r1,
+  r2 by 1 % (1.7 mm of beam length, 0.17 mm of end radius, 0.1 mm of ball radius: a
+  ruler and calipers do better; Table 2.1 gives them to 0.1 mm). The geometry is not
+  observable before the turn (the ball's motion on a face does not depend on where the
+  face ends), so the rig's config must hold the measured beam and ball;
+- ``all``: all seven by 5 %, as ``benchmarks/throw_success.py`` (a beam length 8.5 mm
+  off moves the end's corner by 4.3 mm, more than the turn tolerates);
+- ``dynamics``: m2, I1, b1, b2 by 5 %, the geometry exact.
+
+Complete: the supervisor logs "revolve finished" (the ball within 3 mm of 50 mm on the
+other face for 0.5 s). Two nominal sets: the default parameters (the thesis's tuned
+frictions, what the lab runs) and the same with the ball friction b2 as identified
+(eq. 4.1). Target: at least 80 % complete on the default set.
+
+    .venv/bin/python benchmarks/revolve_success.py [--seeds N] [--perturb measured|all|dynamics]
 """
 
 from __future__ import annotations
@@ -32,9 +42,14 @@ from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings
 
 TARGET = 0.8
+#: The revolve's event with the fitted friction scale.
+FITTED = "revolve: ball friction fitted at "
+DYNAMICS = {"m2": 0.05, "I1": 0.05, "b1": 0.05, "b2": 0.05}
+#: Relative tolerance per parameter of each perturbation set.
 PERTURBED = {
-    "all": ("m2", "r2", "I1", "b1", "b2", "d1", "r1"),
-    "dynamics": ("m2", "I1", "b1", "b2"),
+    "measured": {**DYNAMICS, "r2": 0.01, "d1": 0.01, "r1": 0.01},
+    "all": {k: 0.05 for k in ("m2", "r2", "I1", "b1", "b2", "d1", "r1")},
+    "dynamics": DYNAMICS,
 }
 NOMINAL = {
     "default": Params.thesis(),
@@ -42,23 +57,32 @@ NOMINAL = {
 }
 
 
-def perturbed(base: Params, seed: int, keys: tuple[str, ...]) -> Params:
+def perturbed(base: Params, seed: int, tolerances: dict[str, float]) -> Params:
+    """``base`` with each named parameter scaled by 1 + U(-tol, tol), drawn in order."""
     rng = np.random.default_rng(seed)
-    return base.replace(**{k: getattr(base, k) * (1 + rng.uniform(-0.05, 0.05)) for k in keys})
+    return base.replace(
+        **{k: getattr(base, k) * (1 + tol * rng.uniform(-1, 1)) for k, tol in tolerances.items()}
+    )
 
 
-def trial(preset: Preset, nominal: Params, seed: int, keys: tuple[str, ...]):
-    """``(complete, min normal force in the turn (N), outcome)`` of one lab run."""
+def trial(preset: Preset, nominal: Params, seed: int, keys: dict[str, float]):
+    """``(complete, min normal force in the turn (N), outcome, friction fit error)`` of one
+    lab run; the fit's error is relative to the plant's b2 / (m2 r2^2) (NaN: no fit)."""
     settings = SensorSettings(torque_limit=nominal.torque_limit, **preset.sensor)
-    rig = SimRig(perturbed(nominal, seed, keys), settings, seed, x0=initial_state(preset))
+    plant = perturbed(nominal, seed, keys)
+    rig = SimRig(plant, settings, seed, x0=initial_state(preset))
     core = LabCore(preset, rig=rig, params=nominal)
-    n_turn, outcome = [], "timed out"
+    truth = (plant.b2 / plant.m2 / plant.rr**2) / (nominal.b2 / nominal.m2 / nominal.rr**2)
+    n_turn, outcome, fit_error = [], "timed out", float("nan")
     try:
         for k in range(round(preset.length / core.period)):
             sample = core.tick(k * core.period)
             if sample["phase"] == "turn":
                 n_turn.append(sample["normal_force"])
             messages = [e["message"] for e in core.drain_events() if e["kind"] != "physics"]
+            for m in messages:
+                if m.startswith(FITTED):
+                    fit_error = float(m[len(FITTED) :].split()[0]) / truth - 1
             if any("revolve finished" in m for m in messages):
                 outcome = "done"
                 break
@@ -68,19 +92,21 @@ def trial(preset: Preset, nominal: Params, seed: int, keys: tuple[str, ...]):
                 break
     finally:
         core.close()
-    return outcome == "done", min(n_turn) if n_turn else float("nan"), outcome
+    return outcome == "done", min(n_turn) if n_turn else float("nan"), outcome, fit_error
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument(
-        "--perturb", choices=sorted(PERTURBED), default="all",
-        help="all: the throw benchmark's seven parameters; dynamics: m2, I1, b1, b2 only",
+        "--perturb", choices=sorted(PERTURBED), default="measured",
+        help="measured: dynamics 5 %%, geometry 1 %%; all: the seven by 5 %%; dynamics: m2, "
+        "I1, b1, b2 by 5 %%",
     )  # fmt: skip
     args = ap.parse_args()
     keys = PERTURBED[args.perturb]
-    print(f"perturbed by U(+-5 %): {', '.join(keys)}")
+    print(f"perturbed by U(+-tol) ({args.perturb}): "
+          + ", ".join(f"{k} {tol:.0%}" for k, tol in keys.items()))  # fmt: skip
     t0 = time.perf_counter()
     rates = {}
     preset = find_preset("revolve")
@@ -91,6 +117,7 @@ def main() -> int:
         n_all = [r[1] for r in results if r[1] == r[1]]
         outcomes = collections.Counter(r[2] for r in results)
         rates[name] = rate
+        errors = np.abs([r[3] for r in results if r[3] == r[3]])
         print(f"{name}: complete {rate:.0%} of {args.seeds} seeds; outcomes {dict(outcomes)}")
         if n_all:
             print(
@@ -98,10 +125,15 @@ def main() -> int:
                 + (f", {min(n_done):.3f} N over completed runs" if n_done else "")
                 + f" (m2 g = {nominal.m2 * nominal.g:.3f} N)"
             )
+        if len(errors):
+            print(
+                f"  friction fit on the approach: {len(errors)} of {args.seeds} runs, error "
+                f"against the plant's b2/(m2 r2^2) mean {errors.mean():.1%}, max {errors.max():.1%}"
+            )
     ok = rates["default"] >= TARGET
     print(f"({time.perf_counter() - t0:.0f} s)")
     print(
-        f"revolve: default parameters {rates['default']:.0%}, identified b2 "
+        f"revolve ({args.perturb}): default parameters {rates['default']:.0%}, identified b2 "
         f"{rates['identified b2']:.0%} complete (target >= {TARGET:.0%} on the default): "
         + ("PASS" if ok else "FAIL")
     )

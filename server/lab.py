@@ -101,15 +101,16 @@ def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any
 def warm_revolve(preset: Preset, params: Params) -> None:
     """Plan a revolve preset's turn now rather than when the revolve is requested.
 
-    :func:`~server.control.revolve_plan.tracker_for` keeps the tracker in this process
-    and the solved plan on disk: the web side pays the 2-60 s solve at preset load, the
-    loop process then reads the file and builds its tracker (about 30 ms) while it
-    configures the preset, not in the tick that starts the revolve.
+    :func:`~server.control.revolve_plan.family_for` keeps the trackers (one per ball
+    friction the approach may fit) in this process and the solved plans on disk: the web
+    side pays the solves at preset load, the loop process then reads the files and
+    builds its trackers (about 30 ms each) while it configures the preset, not in the
+    tick that starts the revolve.
     """
     if "revolve" in preset.modes:
-        from server.control.revolve_plan import tracker_for
+        from server.control.revolve_plan import family_for
 
-        tracker_for(params)
+        family_for(params)
 
 
 def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:

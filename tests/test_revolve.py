@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
-from server.control.revolve_plan import END_RATE, TurnPlan, plan_segment, tracker_for
+from server.control.revolve_plan import (
+    END_RATE,
+    FRICTION_SCALES,
+    TurnPlan,
+    family_for,
+    plan_segment,
+    tracker_for,
+)
 from server.control.trajectory import run_behaviour
 from server.headless import find_preset
 from server.lab import LabCore
@@ -79,13 +86,13 @@ def test_torque_bounds_hold_the_normal_force_margin(tracker):
     assert n == pytest.approx(N_MARGIN, abs=1e-9)
 
 
-def _run(params: Params, seed: int):
+def _run(params: Params, seed: int, behaviour: RevolveBehaviour | None = None):
     plant = Plant(
         params, x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0}
     )
     return run_behaviour(
-        RevolveBehaviour(DEFAULT), plant, 6.0, sensors=SensorSettings(), seed=seed,
-        estimator="raw", stop_when_done=True, model_params=DEFAULT,
+        behaviour or RevolveBehaviour(DEFAULT), plant, 6.0, sensors=SensorSettings(),
+        seed=seed, estimator="raw", stop_when_done=True, model_params=DEFAULT,
     )  # fmt: skip
 
 
@@ -100,6 +107,30 @@ def test_revolve_carries_the_ball_to_the_other_face_with_the_camera(tracker, see
     turn = [n for n, ph in zip(run.normal_force, run.phase, strict=True) if ph == "turn"]
     assert min(turn) > N_MARGIN - 0.005  # the clip's margin, less the model's error
     assert all(e.kind == "edge" for e in run.events)  # never left the surface
+
+
+@pytest.mark.parametrize("scale", [0.9, 1.1])
+def test_revolve_fits_the_ball_friction_on_its_approach_and_turns_with_it(scale):
+    """10 % more or less ball friction than the model: the nominal plan alone lost the
+    ball from +5 % (docs/manoeuvres.md); the approach fits the friction within 4 % and the
+    turn takes the family's plan for it."""
+    behaviour = RevolveBehaviour(DEFAULT)
+    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * scale), 0, behaviour)
+    assert behaviour.friction_scale == pytest.approx(scale, abs=0.04)
+    assert not run.failed and run.done
+    assert run.final.face == "bottom" and abs(run.final.d - 0.05) < 0.003
+
+
+def test_the_family_blends_its_two_nearest_plans_and_clamps_at_its_ends():
+    family = family_for(DEFAULT)
+    assert family.scales == sorted(FRICTION_SCALES)
+    a, b = family.trackers[1.0], family.trackers[1.05]
+    mid = family.at(1.025)
+    assert mid.ref == pytest.approx(0.5 * (a.ref + b.ref))
+    assert mid.gains[10] == pytest.approx(0.5 * (a.gains[10] + b.gains[10]))
+    assert family.at(1.0) is a
+    assert family.at(2.0) is family.trackers[max(FRICTION_SCALES)]
+    assert family.at(0.1) is family.trackers[min(FRICTION_SCALES)]
 
 
 def _lab_run(seed: int) -> dict:
@@ -189,9 +220,9 @@ def test_the_loop_builds_the_tracker_when_a_revolve_preset_arrives_not_at_the_re
     """The web side sends the preset with its throws planned; the loop process warms the
     revolve while configuring, so the tick that starts the revolve finds it ready."""
     core = LabCore(find_preset("thesis-pid"))
-    tracker_for.cache_clear()
+    family_for.cache_clear()
     core.configure(find_preset("revolve"), plans={})  # as the web side's prepare() sends it
-    assert tracker_for.cache_info().currsize == 1
-    hits = tracker_for.cache_info().hits
+    assert family_for.cache_info().currsize == 1
+    hits = family_for.cache_info().hits
     core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
-    assert tracker_for.cache_info().hits == hits + 1  # the request reused it
+    assert family_for.cache_info().hits == hits + 1  # the request reused it

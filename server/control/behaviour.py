@@ -50,6 +50,7 @@ class Action:
     phase: str = ""  # sub-step shown to users, e.g. "wind-up", "flight"
     done: bool = False  # the manoeuvre finished; the supervisor moves on
     failed: str = ""  # non-empty: the manoeuvre failed, with the reason
+    note: str = ""  # non-empty: a finding for the event log (e.g. a fitted friction)
 
 
 class Behaviour(Protocol):

@@ -20,7 +20,8 @@ import math
 import numpy as np
 
 from server.control.behaviour import Action, Estimate
-from server.control.revolve_plan import START_GAP, TurnTracker, tracker_for
+from server.control.friction_fit import FrictionFit
+from server.control.revolve_plan import START_GAP, TrackerFamily, family_for
 from server.control.trajectory import FaceBalancer, ModelPredictor
 from sim import Params
 from sim.model import Dynamics
@@ -80,19 +81,22 @@ class RevolveBehaviour:
         self,
         params: Params | None = None,
         final_d: float = 0.05,
-        tracker: TurnTracker | None = None,
+        family: TrackerFamily | None = None,
     ) -> None:
         self.params = p = params or Params.thesis()
         half = 0.5 * p.d1
         if not (math.isfinite(final_d) and abs(final_d) < half):
             raise ValueError(f"final_d: must be within (-{half:g}, {half:g}) m, got {final_d!r}")
-        self.tracker = tracker or tracker_for(p)
+        self.family = family or family_for(p)
+        self.tracker = self.family.at(1.0)  # until the approach has fitted the friction
         self.dyn = self.tracker.plan.dyn
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
         # the set point's rate ramps: a step in it would kick the ball over the corner
         self.top = FaceBalancer(p, "top", ref_accel=APPROACH_ACCEL)
         self.bottom = FaceBalancer(p, "bottom", ref_accel=0.5)
         self.predictor = ModelPredictor(p)
+        self.fit = FrictionFit(self.dyn)
+        self.friction_scale: float | None = None  # the fitted b2 / the model's
         self.tau = 0.0
         self.phase = "approach"
         self.since = 0.0
@@ -120,6 +124,7 @@ class RevolveBehaviour:
             near = abs(d - self.start_d) < 0.002  # no ramp (and no set-point kick) if close
             self.top.set_reference(self.start_d, ramp_from=None if near else d)
             self.top.reset()
+            self.fit.start(est.t, est.theta, est.theta_dot)
             self._enter("approach", est.t)
         elif est.t - self.since > self.APPROACH_TIMEOUT:
             return Action(torque=0.0, phase="approach", failed="no camera frame with the ball")
@@ -161,6 +166,11 @@ class RevolveBehaviour:
             self.tau = action.torque or 0.0
             if self.phase == "wait":
                 return action
+        if self.phase == "approach":
+            self.fit.tick(est.t, est.theta, est.theta_dot)
+            if est.ball_found and est.frame_seq != self._frame[0]:
+                self._frame = (est.frame_seq, est.t_capture, est.d_measured)
+                self.fit.frame(est.t_capture, est.d_measured)
         e = self._predict(est)
         action = getattr(self, "_" + self.phase.replace("-", "_"))(e, dt)
         tau = (action.torque or 0.0) + action.torque_ff
@@ -176,10 +186,18 @@ class RevolveBehaviour:
         elif math.isnan(self.good_since):
             self.good_since = e.t
         if near and e.t - self.good_since >= 0.2:
+            self.friction_scale = self.fit.scale()
+            self.tracker = self.family.at(self.friction_scale or 1.0)
             self._enter("turn", e.t)
+            return Action(torque=tau, d_ref=self.start_d, phase="approach", note=self._fitted())
         elif e.t - self.since > self.APPROACH_TIMEOUT:
             return Action(torque=tau, phase="approach", failed="approach timed out")
         return Action(torque=tau, d_ref=self.start_d, phase="approach")
+
+    def _fitted(self) -> str:
+        if self.friction_scale is None:
+            return "revolve: the approach could not tell the ball friction; turning on the model's"
+        return f"revolve: ball friction fitted at {self.friction_scale:.3f} of the model's b2/m2"
 
     def _turn(self, e: Estimate, dt: float) -> Action:
         action = self._track(e)

@@ -307,6 +307,16 @@ class TurnTracker:
             P = Q + Ad.T @ P @ (Ad - Bd @ K)
             P = 0.5 * (P + P.T)
 
+    def blended(self, other: TurnTracker, w: float) -> TurnTracker:
+        """``(1 - w)`` of this tracker plus ``w`` of ``other`` (same length): references,
+        feed-forward and gains; the plan (duration, model) is the nearer one's."""
+        out = object.__new__(TurnTracker)
+        out.plan = self.plan if w <= 0.5 else other.plan
+        out.times = self.times
+        out.ref = (1 - w) * self.ref + w * other.ref
+        out.gains = [(1 - w) * k + w * j for k, j in zip(self.gains, other.gains, strict=True)]
+        return out
+
     def at(self, t: float) -> tuple[np.ndarray, float, np.ndarray]:
         """``(reference state, torque feed-forward, gain)`` at ``t`` s into the turn."""
         k = min(max(round(t / LOOP_DT), 0), len(self.times) - 1)
@@ -321,16 +331,33 @@ def plan_segment(plan: TurnPlan, u: float) -> tuple[int, float]:
     return plan.path.segment_of(s), s
 
 
-@functools.lru_cache(maxsize=4)
+#: The ball frictions the revolve has a plan for, as multiples of the model's b2: the
+#: turn tolerates about 12 % of error in b2/m2, and the approach fits it within 1-3 %
+#: (:mod:`server.control.friction_fit`). With the default set, 1.2 has no plan.
+FRICTION_SCALES = (0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
+
+
+def _solve_tracker(params: Params, initial: TurnPlan | None) -> TurnTracker:
+    """A plan from ``initial`` (or the cosine guess), then with the lower normal-force floor.
+
+    A set with more ball friction than the default has no 0.7 s turn with 0.12 N; when
+    ``initial`` already needed the lower floor, the solve starts there.
+    """
+    if initial is None or initial.n_min > FALLBACK_N_MIN:
+        try:
+            return TurnTracker(TurnPlan(params, initial=initial))
+        except RuntimeError:
+            pass
+    return TurnTracker(TurnPlan(params, n_min=FALLBACK_N_MIN, initial=initial))
+
+
+@functools.lru_cache(maxsize=16)
 def tracker_for(params: Params) -> TurnTracker:
     """The plan and its tracker for one parameter set, computed once and kept.
 
-    Planning takes 2-60 s, far longer than a 5 ms tick: call this when a preset with
-    the revolve is loaded (``server.lab.warm_revolve`` does), so the request finds it
-    ready. If the solver fails from the cosine guess, it starts again from the default
-    parameters' plan, and then with the normal force's floor lowered to
-    :data:`FALLBACK_N_MIN` (a set with more ball friction than the default has no turn
-    of 0.7 s with 0.12 N).
+    If the solver fails from the cosine guess, it starts again from the default
+    parameters' plan, then with the normal force's floor lowered to
+    :data:`FALLBACK_N_MIN`.
     """
     try:
         return TurnTracker(TurnPlan(params))
@@ -338,8 +365,43 @@ def tracker_for(params: Params) -> TurnTracker:
         default = Params.thesis()
         if params == default:
             raise
-    start = tracker_for(default).plan
-    try:
-        return TurnTracker(TurnPlan(params, initial=start))
-    except RuntimeError:  # more friction than the default: less normal-force margin
-        return TurnTracker(TurnPlan(params, n_min=FALLBACK_N_MIN, initial=start))
+    return _solve_tracker(params, tracker_for(Params.thesis()).plan)
+
+
+class TrackerFamily:
+    """Trackers of one parameter set's turn over :data:`FRICTION_SCALES` of its b2.
+
+    Planning takes 2-60 s per set, far longer than a 5 ms tick: build the family when a
+    preset with the revolve is loaded (``server.lab.warm_revolve`` does, through
+    :func:`family_for`); :meth:`at` then blends two neighbours in microseconds.
+    """
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+        self.trackers = {1.0: tracker_for(params)}
+        for side in (sorted(f for f in FRICTION_SCALES if f > 1), sorted(
+            (f for f in FRICTION_SCALES if f < 1), reverse=True)):  # fmt: skip
+            previous = self.trackers[1.0].plan  # each solve starts from its neighbour
+            for f in side:
+                tracker = _solve_tracker(params.replace(b2=params.b2 * f), previous)
+                self.trackers[f] = tracker
+                previous = tracker.plan
+        self.scales = sorted(self.trackers)
+
+    def at(self, scale: float) -> TurnTracker:
+        """The tracker for ``scale`` times the model's b2: the two nearest plans blended
+        linearly (states, torques and gains), clamped to the family's range."""
+        f = min(max(scale, self.scales[0]), self.scales[-1])
+        hi = next(x for x in self.scales if x >= f)
+        lo = max(x for x in self.scales if x <= f)
+        a, b = self.trackers[lo], self.trackers[hi]
+        if hi == lo or len(a.times) != len(b.times):
+            return a if f - lo <= hi - f else b
+        w = (f - lo) / (hi - lo)
+        return a.blended(b, w)
+
+
+@functools.lru_cache(maxsize=4)
+def family_for(params: Params) -> TrackerFamily:
+    """The :class:`TrackerFamily` of one parameter set, computed once and kept."""
+    return TrackerFamily(params)

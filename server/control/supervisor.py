@@ -195,6 +195,8 @@ class Supervisor:
             self.behaviour.start(est)
             self._pending_start = False
         action = self.behaviour.update(est, self.period)
+        if action.note:
+            self.events.append({"kind": "control", "t": r.t, "message": action.note})
         if action.failed:
             self.request_mode("hold", r.t, f"{mode.value} failed: {action.failed}")
             self.events.append({"kind": "safety", "t": r.t, "message": action.failed})
