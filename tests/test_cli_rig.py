@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import math
 import re
 import time as time_module
 import tomllib
@@ -151,6 +153,8 @@ def test_the_shipped_example_config_is_valid():
     assert rig.transport.kind == "fdcanusb" and rig.transport.path == "/dev/fdcanusb"
     assert (rig.motor.torque_limit, rig.motor.velocity_limit) == (1.0, 50.0)
     assert rig.camera_source.kind == "picamera2" and rig.calibration is None
+    assert rig.model == {"d1": 0.1705, "r1": 0.0173, "r2": 0.010, "m2": 0.0327}
+    assert rig.params() == Params.thesis()  # Table 2.1's values, I2 = 2/5 m2 r2^2 included
     with pytest.raises(ValueError, match=r"camera: .* no \[camera\] calibration"):
         build_hardware_rig(rig)
 
@@ -173,6 +177,13 @@ def test_the_shipped_example_config_is_valid():
         ("[camera]\ndate = '2026-01-01'\n", r"camera\.H: missing"),
         ("[identification]\nI1 = -1.0\nb1 = 0.001\n", r"identification\.I1: must be > 0"),
         ("[identification]\nb1 = 0.001\n", r"identification\.I1: missing"),
+        ("[model]\nd1 = -1.0\n", r"model\.d1: must be > 0 and <= inf, got -1\.0"),
+        ("[model]\nrestitution = 1.5\n", r"model\.restitution: must be >= 0 and <= 1, got 1\.5"),
+        ("[model]\nr2 = '10 mm'\n", r"model\.r2: expected a number, got '10 mm'"),
+        ("[model]\nr2 = 1e300\n", r"model\.I2: must be finite, got inf \(I2 = 2/5 m2 r2\^2"),
+        ("[model]\nI1 = 0.001\n", r"model\.I1: set by \[identification\] \(flyingball identify"),
+        ("[model]\nb1 = 0.001\n", r"model\.b1: set by \[identification\]"),
+        ("[model]\ntorque_limit = 0.5\n", r"model\.torque_limit: set by \[limits\] \(torque\)"),
         ("[motr]\nx = 1\n", r"unknown table\(s\) \['motr'\]"),
         ("limits = 3\n", r"limits: must be a table"),
         ("[motor\n", r"not valid TOML"),
@@ -183,6 +194,60 @@ def test_bad_config_values_name_the_table_field_and_range(tmp_path, text, messag
     config.write_text(text)
     with pytest.raises(ValueError, match=message):
         RigConfig.load(config)
+
+
+MODEL = "[model]\nd1 = 0.172\nr1 = 0.0171\nr2 = 0.0095\nm2 = 0.0301\nb2 = 8.0e-5\n"
+
+
+def test_the_model_table_is_applied_then_identification_and_the_torque_limit(tmp_path):
+    config = tmp_path / "rig.toml"
+    ident = "[identification]\nI1 = 9.1e-4\nb1 = 4.2e-4\n"
+    config.write_text(MODEL + ident + "[limits]\ntorque = 0.5\n")
+    rig = RigConfig.load(config)
+    assert rig.model == {"d1": 0.172, "r1": 0.0171, "r2": 0.0095, "m2": 0.0301, "b2": 8.0e-5}
+    params, thesis = rig.params(), Params.thesis()
+    assert (params.d1, params.r1, params.r2, params.m2, params.b2) == (
+        0.172, 0.0171, 0.0095, 0.0301, 8.0e-5,
+    )  # fmt: skip
+    assert math.isclose(params.I2, 0.4 * 0.0301 * 0.0095**2, rel_tol=1e-12)  # this ball's
+    assert (params.I1, params.b1, params.torque_limit) == (9.1e-4, 4.2e-4, 0.5)
+    assert (params.l1, params.h12) == (thesis.l1, thesis.h12)  # the rest: Table 2.1's
+    config.write_text(MODEL + "I2 = 1.0e-6\n")  # a hollow ball: its own I2
+    assert RigConfig.load(config).params().I2 == 1.0e-6
+    config.write_text("[model]\nd1 = 0.172\n")  # no ball measured: the thesis's I2 stays
+    assert RigConfig.load(config).params().I2 == thesis.I2
+    config.write_text(MOTOR)
+    assert RigConfig.load(config).model == {}
+
+
+def test_an_unknown_model_key_lists_the_valid_ones(tmp_path):
+    config = tmp_path / "rig.toml"
+    config.write_text("[model]\nd2 = 0.17\nradius = 0.01\n")
+    with pytest.raises(ValueError) as exc:
+        RigConfig.load(config)
+    message = str(exc.value)
+    assert "model: unknown key(s) ['d2', 'radius']; known: [" in message
+    known = ast.literal_eval(message[message.index("known: ") + 7 :])  # the printed list
+    assert set(known) == set(Params.thesis().to_dict()) - {"I1", "b1", "torque_limit"}
+
+
+def test_the_model_table_survives_the_tools_rewrites(tmp_path, monkeypatch):
+    """calibrate, identify --save and MotorConfig.save rewrite the file from its content."""
+    from server.rig.identify import IdentificationResult
+
+    config = tmp_path / "rig.toml"
+    config.write_text(MOTOR + MODEL)
+    before = RigConfig.load(config).params()
+    monkeypatch.setattr("builtins.input", lambda p: "")
+    argv = ["calibrate", "--config", str(config), "--camera", "sim", "--samples", "5"]
+    assert main(argv) == 0
+    RigConfig.load(config).motor.replace(zero_offset=0.5).save(config)
+    t = np.array([0.0, 1.0])
+    IdentificationResult(9.1e-4, 4.2e-4, 0.01, 0.999, t, t, t, t).save(config, "test")
+    rig = RigConfig.load(config)
+    assert rig.calibration is not None and rig.motor.zero_offset == 0.5
+    assert rig.model == tomllib.loads(MODEL)["model"]
+    assert rig.params() == before.replace(I1=9.1e-4, b1=4.2e-4)
 
 
 def test_cli_reports_a_bad_or_missing_config(tmp_path, capsys):
@@ -196,7 +261,6 @@ def test_cli_reports_a_bad_or_missing_config(tmp_path, capsys):
 
 def test_build_hardware_rig_wires_motor_camera_detector_and_homography(tmp_path, monkeypatch):
     """The configured rig against the emulated controller and a replayed video of the ball."""
-    import math
     import uuid
 
     import cv2

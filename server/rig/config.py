@@ -16,6 +16,10 @@ Tables (all optional except where a command needs one; unknown tables are refuse
 - ``[camera]``: the homography (:class:`server.rig.calibration.Calibration`), written by
   ``flyingball calibrate``;
 - ``[detector]``: :class:`server.rig.detect.DetectorConfig`;
+- ``[model]``: the measured model parameters (any field of :class:`sim.params.Params`,
+  typically ``d1``, ``r1``, ``r2`` in m and ``m2`` in kg; the thesis's Table 2.1
+  otherwise) except I1 and b1 (``[identification]``) and the torque limit (``[limits]``);
+  given ``m2`` or ``r2`` without ``I2``, I2 is a solid ball's 2/5 m2 r2^2;
 - ``[identification]``: I1 and b1 with the fit quality, written by
   ``flyingball identify --save``.
 
@@ -42,7 +46,8 @@ from server.rig.motor import MotorConfig, SyncMoteusMotor, make_transport
 from sim.params import Params
 
 TABLES = (
-    "transport", "motor", "limits", "camera_source", "camera", "detector", "identification",
+    "transport", "motor", "limits", "camera_source", "camera", "detector", "model",
+    "identification",
 )  # fmt: skip
 #: [limits] key -> the MotorConfig field it sets.
 LIMIT_FIELDS = {
@@ -50,6 +55,12 @@ LIMIT_FIELDS = {
     "angle_min": "angle_min",
     "angle_max": "angle_max",
     "velocity": "velocity_limit",
+}
+#: Params fields another table sets -> that table ([model] refuses them).
+MODEL_OWNED = {
+    "I1": "[identification] (flyingball identify --save)",
+    "b1": "[identification] (flyingball identify --save)",
+    "torque_limit": "[limits] (torque)",
 }
 CAMERA_KINDS = ("picamera2", "opencv", "video")
 #: per camera kind: key -> (low, high, integer?)
@@ -164,6 +175,7 @@ class RigConfig:
     camera_source: CameraSourceConfig
     calibration: Calibration | None  # None: not calibrated yet
     detector: DetectorConfig
+    model: Mapping[str, float | bool]  # measured Params fields (empty: Table 2.1's)
     identification: Mapping[str, Any] | None  # None: not identified yet
 
     @classmethod
@@ -192,14 +204,17 @@ class RigConfig:
                 camera_source=_camera_source(data.get("camera_source", {})),
                 calibration=Calibration.from_table(data["camera"]) if "camera" in data else None,
                 detector=_build("detector", DetectorConfig, data.get("detector", {})),
+                model=_model(data.get("model", {})),
                 identification=_identification(data.get("identification")),
             )
         except ValueError as exc:
             raise ValueError(f"rig config {str(path)!r}: {exc}") from None
 
     def params(self, base: Params | None = None) -> Params:
-        """The model parameters for this rig: identified I1, b1 and the torque limit."""
+        """The model parameters for this rig: ``base`` (the thesis's) with the measured
+        [model], then the identified I1, b1 and the torque limit."""
         base = base or Params.thesis()
+        base = base.replace(**_with_ball_inertia(self.model, base))
         changes: dict[str, float] = {"torque_limit": self.motor.torque_limit}
         if self.identification:
             changes.update(I1=self.identification["I1"], b1=self.identification["b1"])
@@ -296,3 +311,33 @@ def _identification(table: Mapping[str, Any] | None) -> Mapping[str, Any] | None
     except ValueError as exc:
         raise ValueError(str(exc).replace("Params.", "identification.", 1)) from None
     return dict(table)
+
+
+def _model(table: Mapping[str, Any]) -> Mapping[str, float | bool]:
+    """Measured Params fields, checked as model parameters (errors name ``model.field``)."""
+    for name, owner in MODEL_OWNED.items():
+        if name in table:
+            raise ValueError(f"model.{name}: set by {owner}, not by [model]")
+    known = sorted(f.name for f in dataclasses.fields(Params) if f.name not in MODEL_OWNED)
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ValueError(f"model: unknown key(s) {unknown}; known: {known}")
+    try:
+        Params.thesis().replace(**_with_ball_inertia(table, Params.thesis()))
+    except ValueError as exc:
+        message = str(exc).replace("Params.", "model.", 1)
+        if message.startswith("model.I2") and "I2" not in table:
+            message += " (I2 = 2/5 m2 r2^2 of the measured ball: check model.m2 and model.r2)"
+        raise ValueError(message) from None
+    return dict(table)
+
+
+def _with_ball_inertia(model: Mapping[str, Any], base: Params) -> dict[str, Any]:
+    """``model`` plus I2 = 2/5 m2 r2^2 (a solid ball, as Table 2.1's) when it measures the
+    ball's m2 or r2 without I2: ``base``'s I2 belongs to ``base``'s ball."""
+    changes = dict(model)
+    if ("m2" in changes or "r2" in changes) and "I2" not in changes:
+        m2, r2 = changes.get("m2", base.m2), changes.get("r2", base.r2)
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in (m2, r2)):
+            changes["I2"] = 0.4 * m2 * (r2 * r2)  # not r2**2: it raises on a huge r2
+    return changes
