@@ -98,19 +98,20 @@ def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any
     return {key: planner.plan(*key) for key in keys}
 
 
-def warm_revolve(preset: Preset, params: Params) -> None:
+def warm_revolve(preset: Preset, params: Params) -> Any:
     """Plan a revolve preset's turn now rather than when the revolve is requested.
 
-    :func:`~server.control.revolve_plan.family_for` keeps the trackers (one per ball
-    friction the approach may fit) in this process and the solved plans on disk: the web
-    side pays the solves at preset load, the loop process then reads the files and
-    builds its trackers (about 30 ms each) while it configures the preset, not in the
-    tick that starts the revolve.
+    Returns the preset's :class:`~server.control.revolve_plan.TrackerFamily` (one
+    tracker per ball friction the approach may fit), kept in this process by
+    ``family_for`` and its plans on disk; None for a preset without the revolve. The web
+    side pays the solves at preset load and sends the family with the preset, so the
+    loop process adopts it instead of building trackers (0.1 s) between two ticks.
     """
-    if "revolve" in preset.modes:
-        from server.control.revolve_plan import family_for
+    if "revolve" not in preset.modes:
+        return None
+    from server.control.revolve_plan import family_for
 
-        family_for(params)
+    return family_for(params)
 
 
 def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
@@ -130,8 +131,8 @@ def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
             raise CommandError(field, str(exc)) from exc
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
-        warm_revolve(preset, params)
-        return {**command, "plans": throw_plans(preset, params)}
+        revolve = warm_revolve(preset, params)
+        return {**command, "plans": throw_plans(preset, params), "revolve": revolve}
     return command
 
 
@@ -173,8 +174,11 @@ class LabCore:
         self.configure(preset)
 
     # -- configuration ----------------------------------------------------------------------
-    def configure(self, preset: Preset, plans: dict | None = None) -> None:
+    def configure(self, preset: Preset, plans: dict | None = None, revolve: Any = None) -> None:
         """(Re)build the supervisor for ``preset`` and restart its program.
+
+        ``plans`` (the throws) and ``revolve`` (the revolve's trackers) come from the web
+        side's :func:`prepare`; without them they are computed here.
 
         On the simulated rig the preset's sensor settings apply and the ball is put
         back where the exercise starts it (so activating an exercise starts it afresh).
@@ -185,7 +189,12 @@ class LabCore:
             self.safety = {"ok": True, "reason": ""}
         self.preset = preset
         self.plans = throw_plans(preset, self.params) if plans is None else plans
-        warm_revolve(preset, self.params)
+        if revolve is None:
+            warm_revolve(preset, self.params)
+        else:
+            from server.control.revolve_plan import adopt
+
+            adopt(revolve)
         self.program = list(preset.program)
         self._program_start = self.t
         self.supervisor = Supervisor(
@@ -444,7 +453,7 @@ class LabCore:
         preset = c.get("preset")
         if not isinstance(preset, Preset):
             preset = Preset.from_dict(preset or {})
-        self.configure(preset, c.get("plans"))
+        self.configure(preset, c.get("plans"), c.get("revolve"))
         return {"preset": preset.name}
 
     # -- views ------------------------------------------------------------------------------

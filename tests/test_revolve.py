@@ -3,11 +3,15 @@ path (the ``revolve`` preset in LabCore on SimRig, as benchmarks/revolve_success
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from server.control import revolve_plan
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
 from server.control.revolve_plan import (
     END_RATE,
@@ -19,7 +23,7 @@ from server.control.revolve_plan import (
 )
 from server.control.trajectory import run_behaviour
 from server.headless import find_preset
-from server.lab import LabCore
+from server.lab import LabCore, prepare
 from sim import Params, Plant
 from sim.sensors import SensorSettings
 
@@ -171,6 +175,24 @@ def test_revolve_through_the_lab_on_the_default_parameters(tracker):
         assert min(s["normal_force"] for s in run["turn"]) > N_MARGIN - 0.005
 
 
+def _benchmark():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "revolve_success.py"
+    spec = importlib.util.spec_from_file_location("revolve_success", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_revolve_through_the_lab_on_perturbed_plants():
+    """A small version of benchmarks/revolve_success.py (its default set: the dynamics
+    5 % off, the geometry 1 %): seeds 0-5, where the benchmark's 50 complete 94 %."""
+    bench = _benchmark()
+    preset, keys = find_preset("revolve"), bench.PERTURBED["measured"]
+    results = [bench.trial(preset, DEFAULT, seed, keys) for seed in range(6)]
+    assert sum(done for done, *_ in results) >= 5
+    assert max(abs(err) for *_, err in results) < 0.04  # the friction fit, every run
+
+
 def test_bad_arguments_name_the_field():
     with pytest.raises(ValueError, match="n_min"):
         TurnPlan(DEFAULT, n_min=0.5)
@@ -216,13 +238,32 @@ def test_a_solved_plan_is_kept_on_disk_and_a_damaged_one_is_solved_again(tmp_pat
         TurnPlan(params)
 
 
-def test_the_loop_builds_the_tracker_when_a_revolve_preset_arrives_not_at_the_request():
-    """The web side sends the preset with its throws planned; the loop process warms the
-    revolve while configuring, so the tick that starts the revolve finds it ready."""
-    core = LabCore(find_preset("thesis-pid"))
-    family_for.cache_clear()
-    core.configure(find_preset("revolve"), plans={})  # as the web side's prepare() sends it
-    assert family_for.cache_info().currsize == 1
-    hits = family_for.cache_info().hits
+def test_the_loop_adopts_the_trackers_the_web_side_sent_with_the_preset(monkeypatch):
+    """The web side's prepare() builds the revolve's trackers at preset load and sends
+    them through the queue (a pickle); the loop process adopts them: it builds none
+    between two ticks, and the tick that starts the revolve finds them ready."""
+    cmd = pickle.loads(
+        pickle.dumps(
+            prepare({"type": "preset", "preset": find_preset("revolve").to_dict()}, DEFAULT)
+        )
+    )
+    sent = cmd["revolve"]
+    assert sent.trackers[1.0].plan is None  # pickled without the plan's model functions
+    core = LabCore(find_preset("thesis-pid"), params=DEFAULT)
+
+    def build(*_):
+        raise AssertionError("the loop built a tracker")
+
+    monkeypatch.setattr(revolve_plan, "_families", {})  # a fresh loop process
+    monkeypatch.setattr(revolve_plan.TurnTracker, "__init__", build)
+    core.apply(cmd)
+    assert family_for(DEFAULT) is sent
     core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
-    assert family_for.cache_info().hits == hits + 1  # the request reused it
+    assert core.supervisor.behaviour.family is sent
+
+
+def test_without_the_web_side_the_loop_builds_the_trackers_at_configure(monkeypatch):
+    monkeypatch.setattr(revolve_plan, "_families", {})
+    core = LabCore(find_preset("thesis-pid"), params=DEFAULT)
+    core.configure(find_preset("revolve"), plans={})  # a headless run: no web side
+    assert family_for(DEFAULT).trackers[1.0].plan is not None

@@ -89,7 +89,7 @@ class RevolveBehaviour:
             raise ValueError(f"final_d: must be within (-{half:g}, {half:g}) m, got {final_d!r}")
         self.family = family or family_for(p)
         self.tracker = self.family.at(1.0)  # until the approach has fitted the friction
-        self.dyn = self.tracker.plan.dyn
+        self.dyn = Dynamics(p)
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
         # the set point's rate ramps: a step in it would kick the ball over the corner
         self.top = FaceBalancer(p, "top", ref_accel=APPROACH_ACCEL)
@@ -188,6 +188,9 @@ class RevolveBehaviour:
         if near and e.t - self.good_since >= 0.2:
             self.friction_scale = self.fit.scale()
             self.tracker = self.family.at(self.friction_scale or 1.0)
+            if self.friction_scale is not None:
+                p = self.params
+                self.predictor.use_params(p.replace(b2=p.b2 * self.friction_scale))
             self._enter("turn", e.t)
             return Action(torque=tau, d_ref=self.start_d, phase="approach", note=self._fitted())
         elif e.t - self.since > self.APPROACH_TIMEOUT:
@@ -201,7 +204,7 @@ class RevolveBehaviour:
 
     def _turn(self, e: Estimate, dt: float) -> Action:
         action = self._track(e)
-        if not action.failed and e.t - self.since >= self.tracker.plan.duration:
+        if not action.failed and e.t - self.since >= self.tracker.duration:
             half = 0.5 * self.params.d1
             d = e.d if math.isfinite(e.d) else half
             self.bottom.set_reference(self.final_d, ramp_from=d)

@@ -13,13 +13,15 @@ the ball past the bottom face's corner, at rest or rolling inwards; the normal f
 stays above ``n_min`` at every node; the torque within ``torque_max``. The cost is the
 torque's energy and smoothness plus the ball's relative rolling speed (the friction).
 
-The plan is tracked with a time-varying LQR: :func:`~server.control.trajectory.
-linearize_at` along the plan at the loop rate, the discrete Riccati recursion run
-backwards from the bottom face's stationary LQR at the end.
+The plan is tracked with a time-varying LQR: the model linearized along the plan at the
+loop rate, the discrete Riccati recursion run backwards from the bottom face's
+stationary LQR at the end. :class:`TrackerFamily` keeps one tracker per ball friction
+in :data:`FRICTION_SCALES`, for the friction the revolve's approach fits.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -27,10 +29,10 @@ import math
 import os
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
+from scipy.linalg import expm, solve_discrete_are
 from scipy.optimize import minimize
 
-from server.control.trajectory import LOOP_DT, discretize, linearize_at
+from server.control.trajectory import LOOP_DT
 from sim import Params
 from sim.cache import cache_dir
 from sim.model import Dynamics, end_accel, end_normal, flat_accel, flat_normal
@@ -63,8 +65,10 @@ class TurnPlan:
     takes all of it: a slower turn needs less torque); ``initial``: a plan to start the
     solver from (by default a cosine half turn). Solving takes 2-60 s, so a solution is
     kept in :func:`sim.cache.cache_dir` and reused (after checking its constraints) by
-    the next start; :func:`tracker_for` also keeps one plan per parameter set in memory. Raises
-    ``RuntimeError`` if the solver finds no plan within the constraints.
+    the next start, and so is a failure (a ``.infeasible`` file: delete the folder after
+    changing the problem's code); :func:`tracker_for` also keeps one plan per parameter
+    set in memory. Raises ``RuntimeError`` if the solver finds no plan within the
+    constraints.
     """
 
     def __init__(
@@ -229,6 +233,9 @@ class TurnPlan:
         cached = self._load(path, bounds)
         if cached is not None:
             return cached
+        failed = path.with_suffix(".infeasible")
+        if failed.exists():  # an earlier solve of this very problem found no plan
+            raise RuntimeError(f"revolve plan: no plan within the constraints ({failed})")
         if initial is None:
             z0 = self._initial(max_duration)
         else:  # continuation from another parameter set's plan
@@ -247,6 +254,8 @@ class TurnPlan:
             options={"maxiter": 500, "ftol": 1e-9},
         )
         if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
+            with contextlib.suppress(OSError):  # the next start goes straight to the fallback
+                failed.write_text(f"{res.message}\n")
             raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
         try:  # a cache that cannot be written only costs the next start its solve
             tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
@@ -285,37 +294,58 @@ class TurnTracker:
         q_max: tuple[float, float, float, float] = (0.1, 0.2, 0.003, 0.003),
         r_max: float = 0.3,
     ) -> None:
-        self.plan = plan
-        dyn = plan.dyn
+        self.plan: TurnPlan | None = plan
+        self.duration = plan.duration
         n = math.ceil(plan.duration / LOOP_DT)
         self.times = np.arange(n + 1) * LOOP_DT
         cols = np.column_stack([plan.states, plan.torques])
         self.ref = np.column_stack([np.interp(self.times, plan.times, c) for c in cols.T])
         Q = np.diag([1 / m**2 for m in q_max])
         R = np.array([[1 / r_max**2]])
-        models = []
-        for th, thd, u, ud, tau in self.ref:
-            seg, s = plan_segment(plan, u)
-            models.append(discretize(*linearize_at(dyn, seg, (th, thd, s, ud), tau), LOOP_DT))
-        Ad, Bd = models[-1]
-        P = solve_discrete_are(Ad, Bd, Q, R)
-        self.gains = [np.zeros((1, 4))] * (n + 1)
+        Ad, Bd = self._models(plan)
+        P = solve_discrete_are(Ad[-1], Bd[-1], Q, R)
+        self.gains = [np.zeros(4)] * (n + 1)
         for k in range(n, -1, -1):
-            Ad, Bd = models[k]
-            K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+            a, b = Ad[k], Bd[k]
+            K = np.linalg.solve(R + b.T @ P @ b, b.T @ P @ a)
             self.gains[k] = K[0]
-            P = Q + Ad.T @ P @ (Ad - Bd @ K)
+            P = Q + a.T @ P @ (a - b @ K)
             P = 0.5 * (P + P.T)
+
+    def _models(self, plan: TurnPlan, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """Zero-order-hold ``(Ad, Bd)`` at every tick of the reference, all at once: central
+        differences of the plan's vectorized model, one stacked matrix exponential."""
+
+        def rates(X: np.ndarray) -> np.ndarray:
+            th, thd, u, ud, tau = X.T
+            a, b, _ = plan._f(th, thd, u, ud, tau)
+            return np.stack([thd, a, ud, b], 1)
+
+        cols = []
+        for c in range(5):
+            step = np.zeros(5)
+            step[c] = eps
+            cols.append((rates(self.ref + step) - rates(self.ref - step)) / (2 * eps))
+        big = np.zeros((len(self.ref), 5, 5))
+        big[:, :4, :] = np.stack(cols, 2) * LOOP_DT
+        e = expm(big)
+        return e[:, :4, :4], e[:, :4, 4:]
 
     def blended(self, other: TurnTracker, w: float) -> TurnTracker:
         """``(1 - w)`` of this tracker plus ``w`` of ``other`` (same length): references,
-        feed-forward and gains; the plan (duration, model) is the nearer one's."""
+        feed-forward and gains; the plan is the nearer one's."""
         out = object.__new__(TurnTracker)
         out.plan = self.plan if w <= 0.5 else other.plan
+        out.duration = self.duration
         out.times = self.times
         out.ref = (1 - w) * self.ref + w * other.ref
         out.gains = [(1 - w) * k + w * j for k, j in zip(self.gains, other.gains, strict=True)]
         return out
+
+    def __getstate__(self) -> dict:
+        """Pickled without the plan (its model's functions do not pickle): the web side
+        sends the trackers to the loop process, which needs only the arrays."""
+        return {**self.__dict__, "plan": None}
 
     def at(self, t: float) -> tuple[np.ndarray, float, np.ndarray]:
         """``(reference state, torque feed-forward, gain)`` at ``t`` s into the turn."""
@@ -371,9 +401,11 @@ def tracker_for(params: Params) -> TurnTracker:
 class TrackerFamily:
     """Trackers of one parameter set's turn over :data:`FRICTION_SCALES` of its b2.
 
-    Planning takes 2-60 s per set, far longer than a 5 ms tick: build the family when a
-    preset with the revolve is loaded (``server.lab.warm_revolve`` does, through
-    :func:`family_for`); :meth:`at` then blends two neighbours in microseconds.
+    Planning takes 2-60 s per set and building the trackers 0.1 s, far longer than a
+    5 ms tick: build the family when a preset with the revolve is loaded
+    (``server.lab.warm_revolve`` does, through :func:`family_for`); :meth:`at` then
+    blends two neighbours in microseconds. It pickles (without the plans), so the web
+    side builds it and the loop process :func:`adopt` s it.
     """
 
     def __init__(self, params: Params) -> None:
@@ -401,7 +433,23 @@ class TrackerFamily:
         return a.blended(b, w)
 
 
-@functools.lru_cache(maxsize=4)
+#: The families of this process, newest last (a few parameter sets at most).
+_families: dict[Params, TrackerFamily] = {}
+KEEP_FAMILIES = 4
+
+
 def family_for(params: Params) -> TrackerFamily:
     """The :class:`TrackerFamily` of one parameter set, computed once and kept."""
-    return TrackerFamily(params)
+    family = _families.get(params)
+    if family is None:
+        family = TrackerFamily(params)
+        adopt(family)
+    return family
+
+
+def adopt(family: TrackerFamily) -> None:
+    """Keep ``family`` (built here or in another process) for :func:`family_for`."""
+    _families.pop(family.params, None)
+    _families[family.params] = family
+    while len(_families) > KEEP_FAMILIES:
+        del _families[next(iter(_families))]

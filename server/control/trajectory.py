@@ -304,6 +304,13 @@ class ModelPredictor:
         found = self.frame is not None and self.frame.found
         return Estimate(**{**est.__dict__, "ball_found": found, "ball_age": age})
 
+    def use_params(self, params: Params) -> None:
+        """Predict with ``params`` from now on (a fitted friction; the same geometry),
+        keeping the estimate and the history."""
+        old = self.plant
+        self.plant = Plant(params, max_step=LOOP_DT)
+        self.plant.reset(old.state, old.t)
+
     def applied(self, tau: float) -> None:
         """Record the torque commanded at the newest tick."""
         t, th, thd, _ = self.history[-1]
