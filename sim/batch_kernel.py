@@ -192,6 +192,22 @@ def compiled() -> ModuleType:
     return module
 
 
+def scalar_steps(dyn: Dynamics) -> tuple[list[Callable], list[Callable]]:
+    """Per segment of one parameter set, the compiled ``rk4(th, thd, s, sd, tau, h)`` and
+    ``normal(th, thd, s, sd, tau)``: a single :class:`sim.Plant`'s step in contact,
+    three times faster than the closures it is generated from (same results)."""
+    module = compiled()
+    rk4s, normals = [], []
+    for seg in range(4):
+        kind = "flat" if seg in KINDS["flat"][2] else "end"
+        acc, normal = dyn.seg_accel[seg], dyn.seg_normal[seg]
+        q = tuple(float(free_vars(acc)[v]) for v in constant_names(acc))
+        qn = tuple(float(free_vars(normal)[v]) for v in constant_names(normal))
+        rk4s.append(functools.partial(getattr(module, f"{kind}_rk4"), q))
+        normals.append(functools.partial(getattr(module, f"{kind}_normal"), qn, q))
+    return rk4s, normals
+
+
 def _constants(fn: FunctionType, n: int) -> np.ndarray:
     """The numeric free variables of a closure built on arrays, as ``(n, count)``."""
     values = free_vars(fn)

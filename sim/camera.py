@@ -107,6 +107,10 @@ class CameraModel:
 
 
 def _apply(M: np.ndarray, a: ArrayLike, b: ArrayLike) -> tuple[Any, Any]:
+    if isinstance(a, float | int) and isinstance(b, float | int):  # one point: no arrays
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = M.tolist()
+        w = m20 * a + m21 * b + m22
+        return (m00 * a + m01 * b + m02) / w, (m10 * a + m11 * b + m12) / w
     a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
     w = M[2, 0] * a + M[2, 1] * b + M[2, 2]
     p = (M[0, 0] * a + M[0, 1] * b + M[0, 2]) / w

@@ -17,6 +17,7 @@ closed-form first-order rotor for the beam). Events are located inside a sub-ste
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -27,6 +28,10 @@ from sim.geometry import FLAT_SEGMENTS, SEGMENT_NAMES
 from sim.model import Dynamics, rk4
 from sim.params import Params
 from sim.state import NAN, Event, State, make_state
+
+#: How a step in contact runs: the closures of sim.model, or the same formulas compiled
+#: with numba (sim.batch_kernel; three times faster, for the lab's simulated rig).
+KERNELS = ("python", "numba")
 
 _MAX_EVENTS_PER_STEP = 64
 _FACE_SEG = {"top": 0, "bottom": 2}
@@ -42,15 +47,24 @@ class Plant:
         model: str = "exact",
         x0: State | Mapping[str, Any] | None = None,
         max_step: float = 1e-3,
+        kernel: str = "python",
     ) -> None:
         if not (max_step > 0 and math.isfinite(max_step)):
             raise ValueError(f"max_step: must be a positive number of seconds, got {max_step!r}")
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel: must be one of {', '.join(KERNELS)}, got {kernel!r}")
         self.params = params or Params.thesis()
         self.dyn = Dynamics(self.params, model)
         self.path = self.dyn.path
         self.max_step = max_step
         self._bounds = self.path.bounds
-        self._accel, self._normals = self.dyn.seg_accel, self.dyn.seg_normal
+        if kernel == "numba":  # numba is imported here, not with sim
+            from sim.batch_kernel import scalar_steps
+
+            self._rk4s, self._normals = scalar_steps(self.dyn)
+        else:
+            self._rk4s = [functools.partial(rk4, acc) for acc in self.dyn.seg_accel]
+            self._normals = list(self.dyn.seg_normal)
         self._torque_limit = self.params.torque_limit
         self._bilateral = self.params.bilateral
         self.events: list[Event] = []
@@ -153,6 +167,12 @@ class Plant:
     # -- stepping -------------------------------------------------------------------------
     def step(self, tau: float, dt: float) -> State:
         """Advance exactly ``dt`` seconds with motor torque ``tau`` (clipped to the limit)."""
+        self.advance(tau, dt)
+        return self.state
+
+    def advance(self, tau: float, dt: float) -> None:
+        """:meth:`step` without building the state it returns (the simulated rig's hot
+        path reads the beam every tick and the ball only at camera frames)."""
         if not 0.0 < dt < math.inf:
             raise ValueError(f"dt: must be a positive number of seconds, got {dt!r}")
         if not -math.inf < tau < math.inf:
@@ -166,7 +186,7 @@ class Plant:
             done = self._advance_contact(tau, dt, True)
             if done == dt:
                 self.t = t_end
-                return self.state
+                return
             self.t += done
             remaining, events = dt - done, 1
         else:
@@ -185,19 +205,18 @@ class Plant:
             remaining -= done
             self.t += done
         self.t = t_end
-        return self.state
 
     def _rk4(self, seg: int, y: tuple[float, float, float, float], tau: float, h: float):
-        return rk4(self.dyn.seg_accel[seg], *y, tau, h)
+        return self._rk4s[seg](*y, tau, h)
 
     def _normal(self, seg: int, y: tuple[float, float, float, float], tau: float) -> float:
-        return self.dyn.seg_normal[seg](*y, tau)
+        return self._normals[seg](*y, tau)
 
     def _advance_contact(self, tau: float, h: float, events_allowed: bool) -> float:
         """Integrate up to ``h`` on the current segment; stop at the first event."""
         seg = self.seg
         y0 = (self.th, self.thd, self.s, self.sd)
-        y1 = rk4(self._accel[seg], *y0, tau, h)
+        y1 = self._rk4s[seg](*y0, tau, h)
         lo, hi = self._bounds[seg], self._bounds[seg + 1]
         s1 = y1[2]
         if not events_allowed or (

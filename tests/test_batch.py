@@ -175,3 +175,30 @@ def test_import_sim_does_not_import_numba() -> None:
 def test_unknown_kernel_is_refused() -> None:
     with pytest.raises(ValueError, match="kernel: must be one of numba, numpy"):
         BatchPlant(X0S[:1], kernel="cuda")
+
+
+@pytest.mark.parametrize("model", ["exact", "thesis"])
+def test_a_plant_with_the_compiled_kernel_matches_the_python_one_through_events(model) -> None:
+    """Plant(kernel="numba") (the simulated rig's) steps the same formulas compiled: the
+    same trajectories and events as the closures, edges, lift-off and impacts included."""
+    pairs = [
+        (Plant(p, model, x0), Plant(p, model, x0, kernel="numba"))
+        for p, x0 in zip(PARAMS, X0S, strict=True)
+    ]
+    for k in range(600):
+        for i, (ref, ours) in enumerate(pairs):
+            ref.step(_torque(k * 1e-3, i), 1e-3)
+            ours.advance(_torque(k * 1e-3, i), 1e-3)
+    for ref, ours in pairs:
+        a, b = ours.state, ref.state
+        assert a.contact == b.contact
+        for key in ("theta", "theta_dot", "x", "y", "x_dot", "y_dot"):
+            u, v = getattr(a, key), getattr(b, key)
+            assert (math.isnan(u) and math.isnan(v)) or u == pytest.approx(v, rel=1e-9, abs=1e-12)
+        assert [e.kind for e in ours.events] == [e.kind for e in ref.events]
+        assert [e.t for e in ours.events] == pytest.approx([e.t for e in ref.events], abs=1e-12)
+
+
+def test_a_plant_refuses_an_unknown_kernel() -> None:
+    with pytest.raises(ValueError, match="kernel: must be one of python, numba"):
+        Plant(kernel="fortran")

@@ -99,3 +99,23 @@ def test_camera_frames_sample_the_ball_at_capture_time():
     f = rig.read(0.2).camera
     assert f.t_available == pytest.approx(f.t_capture + 0.03)
     assert f.x == pytest.approx(truth[round(f.t_capture, 6)], abs=1e-12)
+
+
+def test_the_rigs_physics_steps_agree_with_millisecond_steps_in_closed_loop():
+    """SimRig's 2.5 ms RK4 steps (compiled) against 1 ms steps: a thesis-pid run from
+    the lab (noise, latency, the 0 -> 50 mm step) stays within 1e-4 mm and 1e-6 rad."""
+    from server.headless import find_preset
+    from server.lab import LabCore, initial_state
+    from server.loop import run_virtual
+
+    preset = find_preset("thesis-pid")
+    runs = []
+    for step in (1e-3, 2.5e-3):
+        rig = SimRig(seed=3, x0=initial_state(preset), physics_step=step)
+        core = LabCore(preset, rig=rig)
+        out: list[tuple[float, float]] = []
+        run_virtual(core, 8.0, on_sample=lambda s, out=out: out.append((s["d"], s["theta"])))
+        runs.append(np.array(out))
+    d_error, theta_error = np.abs(runs[0] - runs[1]).max(axis=0)
+    assert d_error < 1e-7 and theta_error < 1e-6
+    assert np.ptp(runs[0][:, 0]) > 0.04  # the ball moved: the step to 50 mm was taken

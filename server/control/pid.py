@@ -23,6 +23,8 @@ def _check_gain(name: str, value: float) -> float:
 
 def check_dt(dt: float) -> float:
     """``dt`` as a float, or a ValueError if it is not a positive finite time step (s)."""
+    if type(dt) is float and 0.0 < dt < math.inf:  # the loop's period, every tick
+        return dt
     if (
         isinstance(dt, bool)
         or not isinstance(dt, int | float)

@@ -5,7 +5,10 @@ it to ``t``, cutting the interval at every camera exposure and every time a dela
 command takes effect, so each frame samples the ball exactly at its capture time and
 each command acts exactly from its arrival (see the timing contract in
 :mod:`server.rig.base`). In position mode the controller's law is re-evaluated every
-``substep`` seconds, as the motor controller's own fast loop would.
+``substep`` seconds, as the motor controller's own fast loop would. Otherwise the plant
+takes RK4 steps of up to ``physics_step`` (2.5 ms: a 10 s thesis-pid run and an 8 s
+throw agree with 1 ms steps within 1e-4 mm), compiled with numba (``sim.Plant``'s
+``kernel="numba"``): the physics is most of a simulated tick.
 """
 
 from __future__ import annotations
@@ -37,11 +40,12 @@ class SimRig:
         x0: State | Mapping[str, Any] | None = None,
         model: str = "exact",
         substep: float = 1e-3,
+        physics_step: float = 2.5e-3,
     ) -> None:
         self.params = params or Params.thesis()
         self.settings = settings or SensorSettings(torque_limit=self.params.torque_limit)
         self.rng = np.random.default_rng(seed)
-        self.plant = Plant(self.params, model=model, x0=x0, max_step=substep)
+        self.plant = Plant(self.params, model=model, x0=x0, max_step=physics_step, kernel="numba")
         self.substep = substep
         self.camera = CameraSensor(self.settings, self.rng)
         self.encoder = Encoder(self.settings.encoder_counts)
@@ -73,7 +77,7 @@ class SimRig:
             if t_next <= self.t:  # a due item at this very instant
                 t_next = min(t, self.t + self.substep)
             self.tau = act.torque(self.t, plant.th, plant.thd)
-            plant.step(self.tau, t_next - self.t)
+            plant.advance(self.tau, t_next - self.t)
             self.t = t_next
         if cam.due(self.t):
             cam.capture(self.t, self._ball_xy())
