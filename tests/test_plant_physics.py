@@ -1,11 +1,12 @@
 """The hybrid plant against physics: energy, flight, normal force, lift-off, impact, Fig. 5.6."""
 
+import functools
 import math
 
 import pytest
 
 from sim import Params, Plant
-from sim.model import Dynamics
+from sim.model import Dynamics, rk4
 
 FREE = Params.thesis().replace(b1=0.0, b2=0.0)  # frictionless
 DT = 1e-3
@@ -66,7 +67,8 @@ def test_energy_drift_below_1e_6_over_10_s(name: str) -> None:
 def test_the_drift_check_catches_a_one_percent_error_in_one_term(name: str) -> None:
     params, x0 = SCENARIOS[name]
     plant = Plant(params, x0=x0)
-    plant._accel = Dynamics(params.replace(I2=1.01 * params.I2)).seg_accel  # the broken term
+    broken = Dynamics(params.replace(I2=1.01 * params.I2)).seg_accel  # the broken term
+    plant._rk4s = [functools.partial(rk4, acc) for acc in broken]
     drift, kinetic = _energy_drift(plant, 10.0)
     assert drift / kinetic > 1e-4
 
