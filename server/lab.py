@@ -58,13 +58,16 @@ def initial_state(preset: Preset) -> dict[str, Any]:
             "d_dot": 0.0}  # fmt: skip
 
 
-def make_rig(kind: str, preset: Preset, params: Params, seed: int = 0) -> Rig:
+def make_rig(
+    kind: str, preset: Preset, params: Params, seed: int = 0, compiled: bool = True
+) -> Rig:
     """The simulated rig, the emulated one (real driver code on a virtual CAN bus), or
-    the hardware described by a rig config file."""
+    the hardware described by a rig config file. ``compiled``: the simulated rig's
+    physics compiled with numba (faster on the virtual clock; see :class:`SimRig`)."""
     x0 = initial_state(preset)
     if kind == "sim":
         settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
-        return SimRig(params, settings, seed=seed, x0=x0)
+        return SimRig(params, settings, seed=seed, x0=x0, compiled=compiled)
     if kind == "emulated":
         from server.rig.emulated import build_emulated_rig
 

@@ -43,11 +43,14 @@ class LoopUnavailable(RuntimeError):
 
 def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -> Any:
     """Build the lab's ``LabCore`` inside the loop process (a picklable factory)."""
-    from server.lab import LabCore, rig_params
+    from server.lab import LabCore, make_rig, rig_params
     from server.presets import Preset
 
     params = rig_params(rig)  # on a real rig the controllers use its identified I1, b1
-    return LabCore(Preset.from_dict(preset), rig=rig, seed=seed, rate_hz=rate_hz, params=params)
+    config = Preset.from_dict(preset)
+    # on the wall clock the physics needs 0.1 ms of a 5 ms tick: no numba compiler
+    lab_rig = make_rig(rig, config, params, seed, compiled=False)
+    return LabCore(config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params)
 
 
 def _realtime_priority() -> None:

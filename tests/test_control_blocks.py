@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,18 +28,14 @@ from server.control.transforms import (
     end_angle_to_world,
     signed_distance,
 )
+from tests.conftest import load_benchmark
 
 P = sim.Params.thesis()
 DT = 0.005
 
 
 def _bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "thesis_pid_units.py"
-    spec = importlib.util.spec_from_file_location("thesis_pid_units", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault(spec.name, mod)  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("thesis_pid_units")
 
 
 # -- transforms ---------------------------------------------------------------------------

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,17 +10,13 @@ import pytest
 import sim
 from server.control.kalman import BallKalman, DelayedKalman
 from server.control.lqr import balancing_lqr, discretize, lqr, revolving_lqr
+from tests.conftest import load_benchmark
 
 DT = 0.005
 
 
 def _bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "thesis_pid_units.py"
-    spec = importlib.util.spec_from_file_location("thesis_pid_units", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault(spec.name, mod)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("thesis_pid_units")
 
 
 def _double_integrator(history: float = 0.25) -> DelayedKalman:

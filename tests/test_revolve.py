@@ -3,10 +3,8 @@ path (the ``revolve`` preset in LabCore on SimRig, as benchmarks/revolve_success
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +24,7 @@ from server.headless import find_preset
 from server.lab import LabCore, prepare
 from sim import Params, Plant
 from sim.sensors import SensorSettings
+from tests.conftest import load_benchmark
 
 DEFAULT = Params.thesis()
 
@@ -176,11 +175,7 @@ def test_revolve_through_the_lab_on_the_default_parameters(tracker):
 
 
 def _benchmark():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "revolve_success.py"
-    spec = importlib.util.spec_from_file_location("revolve_success", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("revolve_success")
 
 
 def test_revolve_through_the_lab_on_perturbed_plants():

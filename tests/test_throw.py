@@ -3,9 +3,7 @@ benchmarks/throw_success.py (the throw preset through LabCore on SimRig)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
@@ -13,6 +11,7 @@ from server.control.throw import ThrowPlanner, predict_landing
 from server.control.trajectory import LOOP_DT, ModelPredictor
 from sim import Params, Plant
 from sim.sensors import Frame
+from tests.conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
@@ -57,11 +56,7 @@ def test_predict_landing_matches_free_fall():
 
 
 def _benchmark():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "throw_success.py"
-    spec = importlib.util.spec_from_file_location("throw_success", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("throw_success")
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -6,9 +6,12 @@ command takes effect, so each frame samples the ball exactly at its capture time
 each command acts exactly from its arrival (see the timing contract in
 :mod:`server.rig.base`). In position mode the controller's law is re-evaluated every
 ``substep`` seconds, as the motor controller's own fast loop would. Otherwise the plant
-takes RK4 steps of up to ``physics_step`` (2.5 ms: a 10 s thesis-pid run and an 8 s
-throw agree with 1 ms steps within 1e-4 mm), compiled with numba (``sim.Plant``'s
-``kernel="numba"``): the physics is most of a simulated tick.
+takes RK4 steps of up to ``physics_step`` (2.5 ms: a closed-loop thesis-pid run agrees
+with 1 ms steps within 1e-4 mm), ``compiled`` with numba (``sim.Plant``'s
+``kernel="numba"``), as the physics is most of a tick on the virtual clock (the closed
+loop's speed over the plant alone's: 0.44 without, 0.48-0.53 with), at 0.5 s more
+start-up and 100 MB more memory (numba's compiler): the wall-clock server, which needs
+0.1 ms of a 5 ms tick, turns it off.
 """
 
 from __future__ import annotations
@@ -41,11 +44,13 @@ class SimRig:
         model: str = "exact",
         substep: float = 1e-3,
         physics_step: float = 2.5e-3,
+        compiled: bool = True,
     ) -> None:
         self.params = params or Params.thesis()
         self.settings = settings or SensorSettings(torque_limit=self.params.torque_limit)
         self.rng = np.random.default_rng(seed)
-        self.plant = Plant(self.params, model=model, x0=x0, max_step=physics_step, kernel="numba")
+        kernel = "numba" if compiled else "python"
+        self.plant = Plant(self.params, model=model, x0=x0, max_step=physics_step, kernel=kernel)
         self.substep = substep
         self.camera = CameraSensor(self.settings, self.rng)
         self.encoder = Encoder(self.settings.encoder_counts)
