@@ -180,7 +180,7 @@ def _benchmark():
 
 def test_revolve_through_the_lab_on_perturbed_plants():
     """A small version of benchmarks/revolve_success.py (its default set: the dynamics
-    5 % off, the geometry 1 %): seeds 0-5, where the benchmark's 50 complete 94 %."""
+    5 % off, the geometry 1 %): seeds 0-5, where all 50 of the benchmark complete."""
     bench = _benchmark()
     preset, keys = find_preset("revolve"), bench.PERTURBED["measured"]
     results = [bench.trial(preset, DEFAULT, seed, keys) for seed in range(6)]

@@ -34,6 +34,10 @@ CORNER_GAP = START_GAP
 #: Set-point acceleration of the approach, m/s^2: at 0.5 the face LQR's lag let the
 #: ball overshoot the start point by 3 mm and over the corner (half the lab's seeds).
 APPROACH_ACCEL = 0.1
+#: The plan is taken for this much more friction than the fit: the turn tolerates about
+#: 8 % less ball friction than planned but only 4 % more, so this centres the window on
+#: the fit (its error: mean 0.9 %, max 3.4 % in benchmarks/revolve_success.py).
+PLAN_FRICTION_BIAS = 1.02
 #: Torque limit during the turn, N m (the plan's torque stays within 0.35 N m).
 TURN_TORQUE = 0.5
 #: The turn's torque keeps the model's normal force above this, N (m2 g = 0.32 N; the
@@ -187,7 +191,7 @@ class RevolveBehaviour:
             self.good_since = e.t
         if near and e.t - self.good_since >= 0.2:
             self.friction_scale = self.fit.scale()
-            self.tracker = self.family.at(self.friction_scale or 1.0)
+            self.tracker = self.family.at((self.friction_scale or 1.0) * PLAN_FRICTION_BIAS)
             if self.friction_scale is not None:
                 p = self.params
                 self.predictor.use_params(p.replace(b2=p.b2 * self.friction_scale))
