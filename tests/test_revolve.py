@@ -136,6 +136,23 @@ def test_the_family_blends_its_two_nearest_plans_and_clamps_at_its_ends():
     assert family.at(0.1) is family.trackers[min(FRICTION_SCALES)]
 
 
+def test_a_friction_without_a_plan_ends_the_family_on_that_side(monkeypatch):
+    """SLSQP finds no plan for 1.15 (from either start): the family stops at 1.1 and a
+    higher fitted friction clamps there, rather than the revolve failing to load."""
+    family_for(DEFAULT)  # the other members' plans are on disk
+    solve = revolve_plan._solve_tracker
+
+    def no_plan_above(params, initial):
+        if params.b2 > 1.12 * DEFAULT.b2:
+            raise RuntimeError("revolve plan: the collocation did not converge (test)")
+        return solve(params, initial)
+
+    monkeypatch.setattr(revolve_plan, "_solve_tracker", no_plan_above)
+    family = revolve_plan.TrackerFamily(DEFAULT)
+    assert family.scales == [0.85, 0.9, 0.95, 1.0, 1.05, 1.1]
+    assert family.at(1.3) is family.trackers[1.1]
+
+
 def _lab_run(seed: int) -> dict:
     """The revolve preset through LabCore on SimRig (full sensor model) until it ends."""
     core = LabCore(find_preset("revolve"), seed=seed, params=DEFAULT)

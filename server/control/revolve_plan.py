@@ -65,10 +65,10 @@ class TurnPlan:
     takes all of it: a slower turn needs less torque); ``initial``: a plan to start the
     solver from (by default a cosine half turn). Solving takes 2-60 s, so a solution is
     kept in :func:`sim.cache.cache_dir` and reused (after checking its constraints) by
-    the next start, and so is a failure (a ``.infeasible`` file: delete the folder after
-    changing the problem's code); :func:`tracker_for` also keeps one plan per parameter
-    set in memory. Raises ``RuntimeError`` if the solver finds no plan within the
-    constraints.
+    the next start, and so is a failure from a given start (a ``.infeasible`` file:
+    delete the folder after changing the problem's code); :func:`tracker_for` also
+    keeps one plan per parameter set in memory. Raises ``RuntimeError`` if the solver
+    finds no plan within the constraints.
     """
 
     def __init__(
@@ -233,14 +233,16 @@ class TurnPlan:
         cached = self._load(path, bounds)
         if cached is not None:
             return cached
-        failed = path.with_suffix(".infeasible")
-        if failed.exists():  # an earlier solve of this very problem found no plan
-            raise RuntimeError(f"revolve plan: no plan within the constraints ({failed})")
         if initial is None:
             z0 = self._initial(max_duration)
         else:  # continuation from another parameter set's plan
             nodes = np.column_stack([initial.states, initial.torques]).ravel()
             z0 = np.concatenate([[min(initial.duration, max_duration)], nodes])
+        # a failure depends on the start as well as the problem
+        start = hashlib.sha256(z0.tobytes()).hexdigest()[:8]
+        failed = path.with_name(f"{path.stem}_{start}.infeasible")
+        if failed.exists():  # an earlier solve of this very problem from here found no plan
+            raise RuntimeError(f"revolve plan: no plan from this start ({failed})")
         res = minimize(
             self._cost,
             z0,
@@ -254,7 +256,7 @@ class TurnPlan:
             options={"maxiter": 500, "ftol": 1e-9},
         )
         if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
-            with contextlib.suppress(OSError):  # the next start goes straight to the fallback
+            with contextlib.suppress(OSError):  # the next start skips this attempt
                 failed.write_text(f"{res.message}\n")
             raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
         try:  # a cache that cannot be written only costs the next start its solve
@@ -410,15 +412,31 @@ class TrackerFamily:
 
     def __init__(self, params: Params) -> None:
         self.params = params
-        self.trackers = {1.0: tracker_for(params)}
+        nominal = tracker_for(params)
+        self.trackers = {1.0: nominal}
         for side in (sorted(f for f in FRICTION_SCALES if f > 1), sorted(
             (f for f in FRICTION_SCALES if f < 1), reverse=True)):  # fmt: skip
-            previous = self.trackers[1.0].plan  # each solve starts from its neighbour
+            previous = nominal.plan  # each solve starts from its neighbour
             for f in side:
-                tracker = _solve_tracker(params.replace(b2=params.b2 * f), previous)
+                tracker = self._solve_member(params.replace(b2=params.b2 * f), previous, nominal)
+                if tracker is None:  # more friction (or less) than this has no plan either
+                    break
                 self.trackers[f] = tracker
                 previous = tracker.plan
         self.scales = sorted(self.trackers)
+
+    @staticmethod
+    def _solve_member(
+        params: Params, neighbour: TurnPlan, nominal: TurnTracker
+    ) -> TurnTracker | None:
+        """A member's tracker from its neighbour's plan, else from the nominal plan (SLSQP
+        can stall from one start and converge from the other); None if neither."""
+        for start in dict.fromkeys((neighbour, nominal.plan)):
+            try:
+                return _solve_tracker(params, start)
+            except RuntimeError:
+                continue
+        return None
 
     def at(self, scale: float) -> TurnTracker:
         """The tracker for ``scale`` times the model's b2: the two nearest plans blended
