@@ -182,9 +182,19 @@ $("login-form").onsubmit = async (ev) => {
 };
 
 $("revoke").onclick = () => api("DELETE", "/api/driver", undefined, app.teacher).catch((e) => say(e.message));
-$("preset-activate").onclick = () =>
-  api("POST", `/api/presets/${encodeURIComponent($("preset-select").value)}/activate`, undefined, app.teacher)
-    .catch((e) => say(e.message));
+$("preset-activate").onclick = async () => {
+  const button = $("preset-activate");
+  const name = $("preset-select").value;
+  button.disabled = true; // planning a revolve preset the first time takes a minute or more
+  say(`activating ${name}: planning its manoeuvres...`, "info");
+  try {
+    await api("POST", `/api/presets/${encodeURIComponent(name)}/activate`, undefined, app.teacher);
+  } catch (e) {
+    say(e.message);
+  } finally {
+    button.disabled = false;
+  }
+};
 
 async function loadPresets(select) {
   const res = await api("GET", "/api/presets");
