@@ -65,11 +65,13 @@ def perturbed(base: Params, seed: int, tolerances: dict[str, float]) -> Params:
     )
 
 
-def trial(preset: Preset, nominal: Params, seed: int, keys: dict[str, float]):
+def trial(
+    preset: Preset, nominal: Params, seed: int, tolerances: dict[str, float]
+) -> tuple[bool, float, str, float]:
     """``(complete, min normal force in the turn (N), outcome, friction fit error)`` of one
     lab run; the fit's error is relative to the plant's b2 / (m2 r2^2) (NaN: no fit)."""
     settings = SensorSettings(torque_limit=nominal.torque_limit, **preset.sensor)
-    plant = perturbed(nominal, seed, keys)
+    plant = perturbed(nominal, seed, tolerances)
     rig = SimRig(plant, settings, seed, x0=initial_state(preset))
     core = LabCore(preset, rig=rig, params=nominal)
     truth = (plant.b2 / plant.m2 / plant.rr**2) / (nominal.b2 / nominal.m2 / nominal.rr**2)
@@ -104,14 +106,14 @@ def main() -> int:
         "I1, b1, b2 by 5 %%",
     )  # fmt: skip
     args = ap.parse_args()
-    keys = PERTURBED[args.perturb]
+    tolerances = PERTURBED[args.perturb]
     print(f"perturbed by U(+-tol) ({args.perturb}): "
-          + ", ".join(f"{k} {tol:.0%}" for k, tol in keys.items()))  # fmt: skip
+          + ", ".join(f"{k} {tol:.0%}" for k, tol in tolerances.items()))  # fmt: skip
     t0 = time.perf_counter()
     rates = {}
     preset = find_preset("revolve")
     for name, nominal in NOMINAL.items():
-        results = [trial(preset, nominal, seed, keys) for seed in range(args.seeds)]
+        results = [trial(preset, nominal, seed, tolerances) for seed in range(args.seeds)]
         rate = sum(r[0] for r in results) / args.seeds
         n_done = [r[1] for r in results if r[0]]
         n_all = [r[1] for r in results if r[1] == r[1]]

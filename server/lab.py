@@ -14,6 +14,7 @@ from typing import Any
 
 from server.control.manoeuvres import manoeuvre_factories, throw_key
 from server.control.modes import Mode, ModeError
+from server.control.revolve_plan import TrackerFamily, adopt, family_for
 from server.control.supervisor import Supervisor
 from server.metrics import BALL_FELL_OFF
 from server.presets import SENSOR_LIMITS, Preset, PresetError
@@ -101,7 +102,7 @@ def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any
     return {key: planner.plan(*key) for key in keys}
 
 
-def warm_revolve(preset: Preset, params: Params) -> Any:
+def warm_revolve(preset: Preset, params: Params) -> TrackerFamily | None:
     """Plan a revolve preset's turn now rather than when the revolve is requested.
 
     Returns the preset's :class:`~server.control.revolve_plan.TrackerFamily` (one
@@ -112,8 +113,6 @@ def warm_revolve(preset: Preset, params: Params) -> Any:
     """
     if "revolve" not in preset.modes:
         return None
-    from server.control.revolve_plan import family_for
-
     return family_for(params)
 
 
@@ -158,6 +157,7 @@ class LabCore:
         seed: int = 0,
         rate_hz: float = 200.0,
         params: Params | None = None,
+        revolve: TrackerFamily | None = None,
     ) -> None:
         if not (50.0 <= rate_hz <= 1000.0):
             raise ValueError(f"rate_hz: must be within [50, 1000] Hz, got {rate_hz!r}")
@@ -174,10 +174,12 @@ class LabCore:
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
-        self.configure(preset)
+        self.configure(preset, revolve=revolve)
 
     # -- configuration ----------------------------------------------------------------------
-    def configure(self, preset: Preset, plans: dict | None = None, revolve: Any = None) -> None:
+    def configure(
+        self, preset: Preset, plans: dict | None = None, revolve: TrackerFamily | None = None
+    ) -> None:
         """(Re)build the supervisor for ``preset`` and restart its program.
 
         ``plans`` (the throws) and ``revolve`` (the revolve's trackers) come from the web
@@ -195,8 +197,6 @@ class LabCore:
         if revolve is None:
             warm_revolve(preset, self.params)
         else:
-            from server.control.revolve_plan import adopt
-
             adopt(revolve)
         self.program = list(preset.program)
         self._program_start = self.t

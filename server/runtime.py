@@ -41,8 +41,11 @@ class LoopUnavailable(RuntimeError):
     """The loop process is not running or did not answer in time."""
 
 
-def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -> Any:
-    """Build the lab's ``LabCore`` inside the loop process (a picklable factory)."""
+def make_lab_core(
+    preset: dict[str, Any], rig: str, seed: int, rate_hz: float, revolve: Any = None
+) -> Any:
+    """Build the lab's ``LabCore`` inside the loop process (a picklable factory);
+    ``revolve``: the preset's revolve trackers, planned by the web side."""
     from server.lab import LabCore, make_rig, rig_params
     from server.presets import Preset
 
@@ -50,7 +53,13 @@ def make_lab_core(preset: dict[str, Any], rig: str, seed: int, rate_hz: float) -
     config = Preset.from_dict(preset)
     # on the wall clock the physics needs 0.1 ms of a 5 ms tick: no numba compiler
     lab_rig = make_rig(rig, config, params, seed, compiled=False)
-    return LabCore(config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params)
+    try:
+        return LabCore(
+            config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params, revolve=revolve
+        )
+    except BaseException:
+        lab_rig.close()  # a real rig's motor and camera
+        raise
 
 
 def _realtime_priority() -> None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from server.control import revolve_plan
+from server.control.behaviour import Estimate
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
 from server.control.revolve_plan import (
     END_RATE,
@@ -272,6 +273,33 @@ def test_the_loop_adopts_the_trackers_the_web_side_sent_with_the_preset(monkeypa
     assert family_for(DEFAULT) is sent
     core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
     assert core.supervisor.behaviour.family is sent
+
+
+def test_the_loop_process_starts_with_the_trackers_planned_by_the_web_side(monkeypatch):
+    """``flyingball serve --preset revolve``: the web side plans before it spawns the loop
+    process (whose start has a timeout), which gets the family with its factory."""
+    from server.runtime import make_lab_core
+
+    sent = pickle.loads(pickle.dumps(family_for(DEFAULT)))
+    monkeypatch.setattr(revolve_plan, "_families", {})
+    monkeypatch.setattr(revolve_plan.TurnTracker, "__init__", None)  # building one fails
+    core = make_lab_core(find_preset("revolve").to_dict(), "sim", 0, 200.0, revolve=sent)
+    assert family_for(DEFAULT) is sent
+    core.close()
+
+
+def test_a_fitted_friction_beyond_the_plans_stops_the_revolve_before_the_turn():
+    """40 % more ball friction than the model: no plan holds it, so the revolve fails on
+    its approach with the fitted value (the supervisor then levels the beam) instead of
+    turning and throwing the ball; a restart forgets the fit."""
+    behaviour = RevolveBehaviour(DEFAULT)
+    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * 1.4), 0, behaviour)
+    assert "beyond the plans for 0.85-1.15" in run.failed
+    assert "turn" not in run.phase
+    assert behaviour.friction_scale == pytest.approx(1.4, abs=0.05)
+    behaviour.start(Estimate(0.0, 0.0, 0.0))
+    assert behaviour.friction_scale is None and behaviour.phase == "wait"
+    assert behaviour.tracker is behaviour.family.at(1.0)
 
 
 def test_without_the_web_side_the_loop_builds_the_trackers_at_configure(monkeypatch):

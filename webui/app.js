@@ -186,7 +186,7 @@ $("preset-activate").onclick = async () => {
   const button = $("preset-activate");
   const name = $("preset-select").value;
   button.disabled = true; // planning a revolve preset the first time takes a minute or more
-  say(`activating ${name}: planning its manoeuvres...`, "info");
+  say(`activating ${name}...`, "info");
   try {
     await api("POST", `/api/presets/${encodeURIComponent(name)}/activate`, undefined, app.teacher);
   } catch (e) {

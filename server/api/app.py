@@ -36,7 +36,7 @@ from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
-from server.lab import CommandError, prepare, rig_params
+from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 
@@ -113,10 +113,14 @@ class Lab:
         """Start the 3D view and the loop process (blocking; call from a thread)."""
         cfg = self.config
         preset = self.preset.to_dict()
+        # a revolve preset's plans, here rather than within the loop process's start timeout
+        revolve = warm_revolve(self.preset, self.params)
         factory = (
             cfg.core_factory(preset)
             if cfg.core_factory
-            else functools.partial(make_lab_core, preset, cfg.rig, cfg.seed, cfg.rate_hz)
+            else functools.partial(
+                make_lab_core, preset, cfg.rig, cfg.seed, cfg.rate_hz, revolve=revolve
+            )
         )
         self.runtime = LoopRuntime(factory, self._on_batch)
         self.runtime.launch()  # the loop process boots while the 3D view starts

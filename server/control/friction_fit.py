@@ -42,30 +42,31 @@ class FrictionFit:
     def __init__(self, dyn: Dynamics) -> None:
         k = dyn.constants(0)
         self.k = k
-        self.b2 = SCALES * k.b2  # (M,)
+        self._be = SCALES * k.b2 * k.e  # (M,): the friction's terms of each scale
+        self._bee = self._be * k.e
         self.ticks: list[tuple[float, float, float]] = []
         self.paths: list[np.ndarray] = []  # per tick: s of (particular, unit s0, unit v0)
         self.frames: list[tuple[float, float]] = []
-        self._y: np.ndarray | None = None
+        self._y: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, t: float, theta: float, theta_dot: float) -> None:
         k, m = self.k, len(SCALES)
-        y = np.zeros((2, 3, m))  # (s, w) of the particular and the two homogeneous paths
-        y[1, 0] = k.m12c * theta_dot  # w = m12 theta_dot + m22 s_dot with s_dot = 0
-        y[0, 1] = 1.0
-        y[1, 2] = k.m22
-        self._y = y
-        self.ticks, self.paths, self.frames = [(t, theta, theta_dot)], [y[0].copy()], []
+        s, w = np.zeros((3, m)), np.zeros((3, m))  # the particular and two homogeneous paths
+        w[0] = k.m12c * theta_dot  # w = m12 theta_dot + m22 s_dot with s_dot = 0
+        s[1] = 1.0
+        w[2] = k.m22
+        self._y = (s, w)
+        self.ticks, self.paths, self.frames = [(t, theta, theta_dot)], [s.copy()], []
 
-    def _rate(self, y: np.ndarray, th: float, thd: float) -> np.ndarray:
-        """``(s_dot, w_dot)``; ``w`` is the ball row's momentum ``m12 theta_dot + m22 s_dot``."""
+    def _rate(self, s: np.ndarray, w: np.ndarray, th: float, thd: float):
+        """``(s_dot, w_dot)``; ``w`` is the ball row's momentum ``m12 theta_dot + m22 s_dot``.
+        The beam's own terms drive only the particular path (row 0)."""
         k = self.k
-        forced = np.array([1.0, 0.0, 0.0])[:, None]  # the beam's terms drive only the first
-        s, w = y
-        sd = (w - forced * k.m12c * thd) / k.m22
-        wd = -self.b2 * k.e * (k.c * thd * forced + k.e * sd) + k.m2 * k.tx * k.tx * thd**2 * s
-        wd = wd + forced * k.m2 * k.tx * (k.x0 * thd**2 - k.g * math.sin(th))
-        return np.stack([sd, wd])
+        sd = w / k.m22
+        sd[0] -= k.m12c * thd / k.m22
+        wd = k.m2 * k.tx * k.tx * thd * thd * s - self._bee * sd
+        wd[0] += -self._be * k.c * thd + k.m2 * k.tx * (k.x0 * thd * thd - k.g * math.sin(th))
+        return sd, wd
 
     def tick(self, t: float, theta: float, theta_dot: float) -> None:
         """Step every path to ``t`` (RK4, the beam linear in between)."""
@@ -76,14 +77,16 @@ class FrictionFit:
         if h <= 0:
             return
         mid = (0.5 * (th0 + theta), 0.5 * (thd0 + theta_dot))
-        y = self._y
-        k1 = self._rate(y, th0, thd0)
-        k2 = self._rate(y + 0.5 * h * k1, *mid)
-        k3 = self._rate(y + 0.5 * h * k2, *mid)
-        k4 = self._rate(y + h * k3, theta, theta_dot)
-        self._y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        s, w = self._y
+        a1, b1 = self._rate(s, w, th0, thd0)
+        a2, b2 = self._rate(s + 0.5 * h * a1, w + 0.5 * h * b1, *mid)
+        a3, b3 = self._rate(s + 0.5 * h * a2, w + 0.5 * h * b2, *mid)
+        a4, b4 = self._rate(s + h * a3, w + h * b3, theta, theta_dot)
+        s = s + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        w = w + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+        self._y = (s, w)
         self.ticks.append((t, theta, theta_dot))
-        self.paths.append(self._y[0].copy())
+        self.paths.append(s)
 
     def frame(self, t_capture: float, d: float) -> None:
         """A camera frame of the ball at ``d`` m on the top face, captured at ``t_capture``."""
@@ -105,17 +108,18 @@ class FrictionFit:
         if np.ptp(d) < MIN_TRAVEL:
             return None
         times = np.array([t for t, _, _ in self.ticks])
-        paths = np.array(self.paths)  # (ticks, 3, M)
         i = np.clip(np.searchsorted(times, tc), 1, len(times) - 1)
         f = ((tc - times[i - 1]) / (times[i] - times[i - 1]))[:, None, None]
-        at = paths[i - 1] * (1 - f) + paths[i] * f  # (frames, 3, M)
+        before, after = (np.array([self.paths[k] for k in ks]) for ks in (i - 1, i))
+        at = before * (1 - f) + after * f  # (frames, 3, M): the paths at the captures
         s = (d - self.k.x0) / self.k.tx
-        res = np.empty(len(SCALES))
-        for j in range(len(SCALES)):
-            A = at[:, 1:, j]
-            r = s - at[:, 0, j]
-            coef, *_ = np.linalg.lstsq(A, r, rcond=None)
-            res[j] = float(np.sum((r - A @ coef) ** 2))
+        A = at[:, 1:, :]  # (frames, 2, M): the initial place's and rate's paths
+        r = s[:, None] - at[:, 0, :]  # (frames, M): what they must explain
+        # every scale's two-parameter least squares at once (normal equations)
+        coef = np.linalg.solve(
+            np.einsum("fim,fjm->mij", A, A), np.einsum("fim,fm->mi", A, r)[..., None]
+        )[..., 0]
+        res = np.sum((r - np.einsum("fim,mi->fm", A, coef)) ** 2, axis=0)
         j = int(np.argmin(res))
         if j in (0, len(SCALES) - 1):
             return None

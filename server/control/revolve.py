@@ -38,6 +38,11 @@ APPROACH_ACCEL = 0.1
 #: 8 % less ball friction than planned but only 4 % more, so this centres the window on
 #: the fit (its error: mean 0.9 %, max 3.4 % in benchmarks/revolve_success.py).
 PLAN_FRICTION_BIAS = 1.02
+#: A fit beyond the family's frictions that would move the planned ball path by more than
+#: this (m, by the family's sensitivity) stops the revolve before the turn: the nearest
+#: plan would lose the ball (with the default friction 2 mm is 5 % beyond; with the
+#: identified one, whose plans hardly depend on it, 2 mm is never reached).
+PLAN_SHIFT_LIMIT = 0.002
 #: Torque limit during the turn, N m (the plan's torque stays within 0.35 N m).
 TURN_TORQUE = 0.5
 #: The turn's torque keeps the model's normal force above this, N (m2 g = 0.32 N; the
@@ -107,8 +112,12 @@ class RevolveBehaviour:
         self.good_since = math.nan
 
     def start(self, est: Estimate) -> None:
+        """(Re)start from ``wait``: a fresh predictor on the model's friction, no fit yet."""
         self.tau = 0.0
         self._frame = (-1, math.nan, math.nan)  # (seq, capture time, d) of the last frame
+        self.friction_scale = None
+        self.tracker = self.family.at(1.0)
+        self.predictor = ModelPredictor(self.params)
         self._enter("wait", est.t)
 
     def _wait(self, est: Estimate, dt: float) -> Action:
@@ -190,11 +199,21 @@ class RevolveBehaviour:
         elif math.isnan(self.good_since):
             self.good_since = e.t
         if near and e.t - self.good_since >= 0.2:
-            self.friction_scale = self.fit.scale()
-            self.tracker = self.family.at((self.friction_scale or 1.0) * PLAN_FRICTION_BIAS)
-            if self.friction_scale is not None:
+            self.friction_scale = scale = self.fit.scale()
+            planned = (scale or 1.0) * PLAN_FRICTION_BIAS
+            lo, hi = self.family.scales[0], self.family.scales[-1]
+            beyond = max(planned - hi, lo - planned, 0.0)
+            if beyond * self.family.sensitivity > PLAN_SHIFT_LIMIT:
+                fitted = planned / PLAN_FRICTION_BIAS
+                why = (
+                    f"ball friction fitted at {fitted:.3f} of the model's b2/m2, beyond the "
+                    f"plans for {lo:g}-{hi:g}: not turning (is the model's b2 right?)"
+                )
+                return Action(torque=tau, phase="approach", failed=why)
+            self.tracker = self.family.at(planned)
+            if scale is not None:
                 p = self.params
-                self.predictor.use_params(p.replace(b2=p.b2 * self.friction_scale))
+                self.predictor.use_params(p.replace(b2=p.b2 * scale))
             self._enter("turn", e.t)
             return Action(torque=tau, d_ref=self.start_d, phase="approach", note=self._fitted())
         elif e.t - self.since > self.APPROACH_TIMEOUT:
@@ -203,7 +222,10 @@ class RevolveBehaviour:
 
     def _fitted(self) -> str:
         if self.friction_scale is None:
-            return "revolve: the approach could not tell the ball friction; turning on the model's"
+            return (
+                "revolve: the approach could not tell the ball friction; turning with the plan "
+                f"for {PLAN_FRICTION_BIAS:g} of the model's"
+            )
         return f"revolve: ball friction fitted at {self.friction_scale:.3f} of the model's b2/m2"
 
     def _turn(self, e: Estimate, dt: float) -> Action:

@@ -27,8 +27,10 @@ import functools
 import hashlib
 import math
 import os
+import threading
 
 import numpy as np
+from scipy import __version__ as scipy_version
 from scipy.linalg import expm, solve_discrete_are
 from scipy.optimize import minimize
 
@@ -49,6 +51,10 @@ END_RATE = (-0.05, 0.02)
 FALLBACK_N_MIN = 0.06
 #: Where the turn starts the ball: on the top face this far from its right corner, m.
 START_GAP = 0.006
+#: SLSQP's options; with the weights and scales, part of the key of a failed solve's
+#: marker, so a change to the solver does not trust an old failure.
+SOLVER_OPTIONS = {"maxiter": 500, "ftol": 1e-9}
+SOLVER = repr((SOLVER_OPTIONS, W_TORQUE, W_ROLL, W_SMOOTH, DEFECT_SCALE.tolist(), scipy_version))
 
 
 def _check(name: str, value: float, low: float, high: float) -> None:
@@ -238,8 +244,8 @@ class TurnPlan:
         else:  # continuation from another parameter set's plan
             nodes = np.column_stack([initial.states, initial.torques]).ravel()
             z0 = np.concatenate([[min(initial.duration, max_duration)], nodes])
-        # a failure depends on the start as well as the problem
-        start = hashlib.sha256(z0.tobytes()).hexdigest()[:8]
+        # a failure depends on the start and the solver's settings as well as the problem
+        start = hashlib.sha256(z0.tobytes() + SOLVER.encode()).hexdigest()[:8]
         failed = path.with_name(f"{path.stem}_{start}.infeasible")
         if failed.exists():  # an earlier solve of this very problem from here found no plan
             raise RuntimeError(f"revolve plan: no plan from this start ({failed})")
@@ -253,14 +259,14 @@ class TurnPlan:
                 {"type": "eq", "fun": self._eq, "jac": self._eq_jac},
                 {"type": "ineq", "fun": self._ineq, "jac": self._ineq_jac},
             ],
-            options={"maxiter": 500, "ftol": 1e-9},
+            options=SOLVER_OPTIONS,
         )
         if np.abs(self._eq(res.x)).max() > 1e-6 or self._ineq(res.x).min() < -1e-6:
             with contextlib.suppress(OSError):  # the next start skips this attempt
                 failed.write_text(f"{res.message}\n")
             raise RuntimeError(f"revolve plan: the collocation did not converge ({res.message})")
         try:  # a cache that cannot be written only costs the next start its solve
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+            tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp.npy")
             np.save(tmp, res.x)
             os.replace(tmp, path)
         except OSError:
@@ -306,7 +312,7 @@ class TurnTracker:
         R = np.array([[1 / r_max**2]])
         Ad, Bd = self._models(plan)
         P = solve_discrete_are(Ad[-1], Bd[-1], Q, R)
-        self.gains = [np.zeros(4)] * (n + 1)
+        self.gains = np.zeros((n + 1, 4))
         for k in range(n, -1, -1):
             a, b = Ad[k], Bd[k]
             K = np.linalg.solve(R + b.T @ P @ b, b.T @ P @ a)
@@ -338,10 +344,10 @@ class TurnTracker:
         feed-forward and gains; the plan is the nearer one's."""
         out = object.__new__(TurnTracker)
         out.plan = self.plan if w <= 0.5 else other.plan
-        out.duration = self.duration
+        out.duration = self.duration if w <= 0.5 else other.duration
         out.times = self.times
         out.ref = (1 - w) * self.ref + w * other.ref
-        out.gains = [(1 - w) * k + w * j for k, j in zip(self.gains, other.gains, strict=True)]
+        out.gains = (1 - w) * self.gains + w * other.gains
         return out
 
     def __getstate__(self) -> dict:
@@ -406,7 +412,7 @@ class TrackerFamily:
     Planning takes 2-60 s per set and building the trackers 0.1 s, far longer than a
     5 ms tick: build the family when a preset with the revolve is loaded
     (``server.lab.warm_revolve`` does, through :func:`family_for`); :meth:`at` then
-    blends two neighbours in microseconds. It pickles (without the plans), so the web
+    blends two neighbours in about 0.1 ms. It pickles (without the plans), so the web
     side builds it and the loop process :func:`adopt` s it.
     """
 
@@ -424,6 +430,14 @@ class TrackerFamily:
                 self.trackers[f] = tracker
                 previous = tracker.plan
         self.scales = sorted(self.trackers)
+        #: how far the planned ball path moves per unit of friction scale, m (the largest
+        #: change of ``u`` between the end members): how much a fit beyond them matters
+        lo, hi = self.trackers[self.scales[0]], self.trackers[self.scales[-1]]
+        n = min(len(lo.ref), len(hi.ref))
+        span = self.scales[-1] - self.scales[0]
+        self.sensitivity = (
+            float(np.abs(lo.ref[:n, 2] - hi.ref[:n, 2]).max() / span) if span else 0.0
+        )
 
     @staticmethod
     def _solve_member(
@@ -440,7 +454,10 @@ class TrackerFamily:
 
     def at(self, scale: float) -> TurnTracker:
         """The tracker for ``scale`` times the model's b2: the two nearest plans blended
-        linearly (states, torques and gains), clamped to the family's range."""
+        linearly (states, torques and gains), clamped to the family's range (a scale
+        that is not a number: the nominal plan)."""
+        if not math.isfinite(scale):
+            scale = 1.0
         f = min(max(scale, self.scales[0]), self.scales[-1])
         hi = next(x for x in self.scales if x >= f)
         lo = max(x for x in self.scales if x <= f)
@@ -456,13 +473,18 @@ _families: dict[Params, TrackerFamily] = {}
 KEEP_FAMILIES = 4
 
 
+_planning = threading.Lock()
+
+
 def family_for(params: Params) -> TrackerFamily:
-    """The :class:`TrackerFamily` of one parameter set, computed once and kept."""
-    family = _families.get(params)
-    if family is None:
-        family = TrackerFamily(params)
-        adopt(family)
-    return family
+    """The :class:`TrackerFamily` of one parameter set, computed once and kept (one
+    build at a time: two preset activations at once do not plan twice)."""
+    with _planning:
+        family = _families.get(params)
+        if family is None:
+            family = TrackerFamily(params)
+            adopt(family)
+        return family
 
 
 def adopt(family: TrackerFamily) -> None:

@@ -8,10 +8,9 @@ each command acts exactly from its arrival (see the timing contract in
 ``substep`` seconds, as the motor controller's own fast loop would. Otherwise the plant
 takes RK4 steps of up to ``physics_step`` (2.5 ms: a closed-loop thesis-pid run agrees
 with 1 ms steps within 1e-4 mm), ``compiled`` with numba (``sim.Plant``'s
-``kernel="numba"``), as the physics is most of a tick on the virtual clock (the closed
-loop's speed over the plant alone's: 0.44 without, 0.48-0.53 with), at 0.5 s more
-start-up and 100 MB more memory (numba's compiler): the wall-clock server, which needs
-0.1 ms of a 5 ms tick, turns it off.
+``kernel="numba"``), as the physics is most of a tick on the virtual clock (figures in
+docs/model.md, "Speed"), at 0.5 s more start-up and 100 MB more memory (numba's
+compiler): the wall-clock server, which needs 0.1 ms of a 5 ms tick, turns it off.
 """
 
 from __future__ import annotations
