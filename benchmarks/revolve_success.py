@@ -42,8 +42,6 @@ from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings
 
 TARGET = 0.8
-#: The revolve's event with the fitted friction scale.
-FITTED = "revolve: ball friction fitted at "
 DYNAMICS = {"m2": 0.05, "I1": 0.05, "b1": 0.05, "b2": 0.05}
 #: Relative tolerance per parameter of each perturbation set.
 PERTURBED = {
@@ -80,11 +78,11 @@ def trial(
         for k in range(round(preset.length / core.period)):
             sample = core.tick(k * core.period)
             if sample["phase"] == "turn":
+                if not n_turn:  # the approach fitted the friction in the tick before
+                    fitted = core.supervisor.behaviour.friction_scale
+                    fit_error = fitted / truth - 1 if fitted is not None else fit_error
                 n_turn.append(sample["normal_force"])
             messages = [e["message"] for e in core.drain_events() if e["kind"] != "physics"]
-            for m in messages:
-                if m.startswith(FITTED):
-                    fit_error = float(m[len(FITTED) :].split()[0]) / truth - 1
             if any("revolve finished" in m for m in messages):
                 outcome = "done"
                 break

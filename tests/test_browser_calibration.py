@@ -55,7 +55,7 @@ def test_teacher_calibrates_on_the_page(emulated_server):
                     timeout=30_000,
                 )
             except PlaywrightTimeout:  # say what the page said (a refused or failed capture)
-                said = page.inner_text("#cal-message"), page.inner_text("#messages")
+                said = [page.inner_text(f"#{i}") for i in ("cal-message", "step-error", "messages")]
                 raise AssertionError(f"step {step} captured nothing: {said}") from None
         assert page.inner_text("#step-error") == ""
         page.wait_for_function(

@@ -17,7 +17,6 @@ from server.control.revolve_plan import (
     FRICTION_SCALES,
     TurnPlan,
     family_for,
-    plan_segment,
     tracker_for,
 )
 from server.control.trajectory import run_behaviour
@@ -61,7 +60,8 @@ def test_plan_obeys_the_model_with_the_friction(tracker):
         for j in range(len(plan.times) - 1):
             th, thd, u, ud = plan.states[j]
             plant = Plant(params, max_step=1e-4)
-            seg, s = plan_segment(plan, u)
+            s = u if u >= 0 else plan.path.perimeter + u  # the arc from the top corner
+            seg = 0 if u >= 0 else plan.path.segment_of(s)
             plant.reset({"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0})
             plant.seg, plant.s, plant.sd, plant.th, plant.thd = seg, s, ud, th, thd
             tau = 0.5 * (plan.torques[j] + plan.torques[j + 1])

@@ -172,14 +172,18 @@ $("finish-btn").onclick = async () => {
   }
 };
 
+// The move's own answer, null if refused: a state poll that was under way may land after
+// it and put an older status in cal.status.
 async function moveTo(step) {
   $("step-error").textContent = "";
+  let moved = null;
   try {
-    cal.status = await tapi("POST", "/api/calibration/move", { step });
+    moved = cal.status = await tapi("POST", "/api/calibration/move", { step });
   } catch (err) {
     $("step-error").textContent = err.message;
   }
   render();
+  return moved;
 }
 
 async function capture(step) {
@@ -198,8 +202,8 @@ async function capture(step) {
 $("next-btn").onclick = async () => {
   const next = cal.status.steps.find((p) => p.u == null);
   if (!next) return;
-  await moveTo(next.step);
-  if (cal.status.step === next.step) await capture(next.step);
+  const moved = await moveTo(next.step);
+  if (moved && moved.step === next.step) await capture(next.step);
 };
 
 $("fit-btn").onclick = async () => {

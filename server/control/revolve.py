@@ -200,11 +200,11 @@ class RevolveBehaviour:
             self.good_since = e.t
         if near and e.t - self.good_since >= 0.2:
             self.friction_scale = scale = self.fit.scale()
-            planned = (scale or 1.0) * PLAN_FRICTION_BIAS
+            fitted = scale or 1.0
+            planned = fitted * PLAN_FRICTION_BIAS
             lo, hi = self.family.scales[0], self.family.scales[-1]
             beyond = max(planned - hi, lo - planned, 0.0)
             if beyond * self.family.sensitivity > PLAN_SHIFT_LIMIT:
-                fitted = planned / PLAN_FRICTION_BIAS
                 why = (
                     f"ball friction fitted at {fitted:.3f} of the model's b2/m2, beyond the "
                     f"plans for {lo:g}-{hi:g}: not turning (is the model's b2 right?)"

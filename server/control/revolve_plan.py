@@ -361,14 +361,6 @@ class TurnTracker:
         return self.ref[k, :4], float(self.ref[k, 4]), self.gains[k]
 
 
-def plan_segment(plan: TurnPlan, u: float) -> tuple[int, float]:
-    """``(segment, s)`` of the arc coordinate ``u`` (top face, right end, bottom face)."""
-    if u >= 0:
-        return 0, u
-    s = plan.path.perimeter + u
-    return plan.path.segment_of(s), s
-
-
 #: The ball frictions the revolve has a plan for, as multiples of the model's b2: the
 #: turn tolerates about 12 % of error in b2/m2, and the approach fits it within 1-3 %
 #: (:mod:`server.control.friction_fit`). With the default set, 1.2 has no plan.
