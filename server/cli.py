@@ -31,6 +31,7 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from server.control.turn_plan import PlanNotFound
     from server.headless import (
         apply_values,
         find_preset,
@@ -38,6 +39,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         parse_overrides,
         run_preset,
     )
+    from server.lab import warm_revolve
     from sim import Params
 
     preset = find_preset(args.preset)
@@ -45,6 +47,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     values = load_solution(preset.name) if args.solution else {}
     values.update(parse_overrides(args.set or []))  # --set wins over the solution
     preset, params = apply_values(preset, params, values)
+    revolve = warm_revolve(preset, params)
+    if isinstance(revolve, PlanNotFound):
+        raise revolve  # one line and exit 2 (main)
     out = Path(args.out) if args.out else None
     summary = run_preset(
         preset, args.duration, args.seed, out, params, progress=not args.quiet, rig=args.rig

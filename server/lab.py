@@ -14,9 +14,11 @@ from typing import Any
 
 from server.control.manoeuvres import manoeuvre_factories, throw_key
 from server.control.modes import Mode, ModeError
-from server.control.revolve_plan import TrackerFamily, adopt, family_for
 from server.control.supervisor import Supervisor
+from server.control.turn_plan import PlanNotFound
+from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
+from server.plans import Progress, family_for
 from server.presets import SENSOR_LIMITS, Preset, PresetError
 from server.rig.base import MotorCommand, Rig
 from server.rig.simrig import SimRig
@@ -102,23 +104,32 @@ def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any
     return {key: planner.plan(*key) for key in keys}
 
 
-def warm_revolve(preset: Preset, params: Params) -> TrackerFamily | None:
+def warm_revolve(
+    preset: Preset, params: Params, progress: Progress | None = None
+) -> TrackerFamily | PlanNotFound | None:
     """Plan a revolve preset's turn now rather than when the revolve is requested.
 
-    Returns the preset's :class:`~server.control.revolve_plan.TrackerFamily` (one
-    tracker per ball friction the approach may fit), kept in this process by
-    ``family_for`` and its plans on disk; None for a preset without the revolve. The web
-    side pays the solves at preset load and sends the family with the preset, so the
-    loop process adopts it instead of building trackers (0.1 s) between two ticks.
+    Returns the preset's :class:`~server.control.turn_tracker.TrackerFamily` (one
+    tracker per ball friction the approach may fit, from :func:`server.plans.family_for`:
+    shipped, cached or solved in a worker), the :class:`PlanNotFound` that says why there
+    is none (the preset then runs with the revolve disabled), or None for a preset
+    without the revolve. The web side pays this at preset load and sends the family with
+    the preset, so the loop process builds no trackers (0.1 s) between two ticks.
     """
     if "revolve" not in preset.modes:
         return None
-    return family_for(params)
+    try:
+        return family_for(params, progress)
+    except PlanNotFound as exc:
+        return exc
 
 
-def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
+def prepare(
+    command: dict[str, Any], params: Params, progress: Progress | None = None
+) -> dict[str, Any]:
     """Do a command's heavy computing before it goes to the loop (the web side calls this
-    in a worker thread): a throw is planned, a preset's program throws are planned.
+    in a worker thread): a throw is planned, a preset's program throws and revolve are
+    planned (``progress`` hears how the revolve's planning goes).
 
     A throw that cannot be planned raises :class:`CommandError` naming the field.
     """
@@ -133,7 +144,7 @@ def prepare(command: dict[str, Any], params: Params) -> dict[str, Any]:
             raise CommandError(field, str(exc)) from exc
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
-        revolve = warm_revolve(preset, params)
+        revolve = warm_revolve(preset, params, progress)
         return {**command, "plans": throw_plans(preset, params), "revolve": revolve}
     return command
 
@@ -157,7 +168,7 @@ class LabCore:
         seed: int = 0,
         rate_hz: float = 200.0,
         params: Params | None = None,
-        revolve: TrackerFamily | None = None,
+        revolve: TrackerFamily | PlanNotFound | None = None,
     ) -> None:
         if not (50.0 <= rate_hz <= 1000.0):
             raise ValueError(f"rate_hz: must be within [50, 1000] Hz, got {rate_hz!r}")
@@ -178,12 +189,16 @@ class LabCore:
 
     # -- configuration ----------------------------------------------------------------------
     def configure(
-        self, preset: Preset, plans: dict | None = None, revolve: TrackerFamily | None = None
+        self,
+        preset: Preset,
+        plans: dict | None = None,
+        revolve: TrackerFamily | PlanNotFound | None = None,
     ) -> None:
         """(Re)build the supervisor for ``preset`` and restart its program.
 
-        ``plans`` (the throws) and ``revolve`` (the revolve's trackers) come from the web
-        side's :func:`prepare`; without them they are computed here.
+        ``plans`` (the throws) and ``revolve`` (the revolve's trackers, or why there are
+        none) come from the web side's :func:`prepare`; without them they are computed
+        here. A revolve with no plan is disabled: requesting it says why.
 
         On the simulated rig the preset's sensor settings apply and the ball is put
         back where the exercise starts it (so activating an exercise starts it afresh).
@@ -195,9 +210,12 @@ class LabCore:
         self.preset = preset
         self.plans = throw_plans(preset, self.params) if plans is None else plans
         if revolve is None:
-            warm_revolve(preset, self.params)
-        else:
-            adopt(revolve)
+            revolve = warm_revolve(preset, self.params)
+        self.revolve = revolve
+        if isinstance(revolve, PlanNotFound):
+            self._events.append(
+                {"kind": "error", "t": self.t, "message": f"{revolve}: the revolve is disabled"}
+            )
         self.program = list(preset.program)
         self._program_start = self.t
         self.supervisor = Supervisor(
@@ -207,7 +225,7 @@ class LabCore:
             self.period,
             camera_period=preset.sensor["frame_period"],
             modes={Mode(m) for m in preset.modes},
-            behaviours=manoeuvre_factories(self.params, self.period),
+            behaviours=manoeuvre_factories(self.params, self.period, revolve),
         )
         self.supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
@@ -265,7 +283,7 @@ class LabCore:
                         key = throw_key(kwargs.get("release"), kwargs.get("target"))
                         kwargs["plan"] = self.plans.get(key)
                     self.supervisor.request_mode(ev.mode, t, "reference program", **kwargs)
-            except ModeError as exc:
+            except ValueError as exc:  # an illegal mode, or a manoeuvre with no plan
                 self._events.append({"kind": "error", "t": t, "message": f"program: {exc}"})
 
     def _trip(self, reason: str) -> None:

@@ -9,19 +9,15 @@ import pickle
 import numpy as np
 import pytest
 
-from server.control import revolve_plan
+from server import plans
 from server.control.behaviour import Estimate
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
-from server.control.revolve_plan import (
-    END_RATE,
-    FRICTION_SCALES,
-    TurnPlan,
-    family_for,
-    tracker_for,
-)
 from server.control.trajectory import run_behaviour
+from server.control.turn_plan import END_RATE, PlanNotFound, TurnProblem
+from server.control.turn_tracker import FRICTION_SCALES, TurnTracker
 from server.headless import find_preset
 from server.lab import LabCore, prepare
+from server.plans import family_for
 from sim import Params, Plant
 from sim.sensors import SensorSettings
 from tests.conftest import load_benchmark
@@ -31,7 +27,7 @@ DEFAULT = Params.thesis()
 
 @pytest.fixture(scope="module")
 def tracker():
-    return tracker_for(DEFAULT)
+    return family_for(DEFAULT).trackers[1.0]
 
 
 def test_plan_is_a_half_turn_from_rest_to_rest_onto_the_other_face(tracker):
@@ -55,9 +51,9 @@ def test_plan_obeys_the_model_with_the_friction(tracker):
 
     def worst(params: Params) -> float:
         plan = tracker.plan
-        h = plan.times[1]
         err = 0.0
         for j in range(len(plan.times) - 1):
+            h = plan.times[j + 1] - plan.times[j]
             th, thd, u, ud = plan.states[j]
             plant = Plant(params, max_step=1e-4)
             s = u if u >= 0 else plan.path.perimeter + u  # the arc from the top corner
@@ -72,7 +68,7 @@ def test_plan_obeys_the_model_with_the_friction(tracker):
         return err
 
     exact = worst(DEFAULT)
-    assert exact < 0.5e-3  # m of the ball's arc per 17.5 ms interval
+    assert exact < 0.5e-3  # m of the ball's arc per 10-17 ms interval
     assert worst(DEFAULT.replace(b2=0.0)) > 2 * exact
 
 
@@ -95,7 +91,8 @@ def _run(params: Params, seed: int, behaviour: RevolveBehaviour | None = None):
         params, x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0}
     )
     return run_behaviour(
-        behaviour or RevolveBehaviour(DEFAULT), plant, 6.0, sensors=SensorSettings(),
+        behaviour or RevolveBehaviour(DEFAULT, family_for(DEFAULT)), plant, 6.0,
+        sensors=SensorSettings(),
         seed=seed, estimator="raw", stop_when_done=True, model_params=DEFAULT,
     )  # fmt: skip
 
@@ -118,7 +115,7 @@ def test_revolve_fits_the_ball_friction_on_its_approach_and_turns_with_it(scale)
     """10 % more or less ball friction than the model: the nominal plan alone lost the
     ball from +5 % (docs/manoeuvres.md); the approach fits the friction within 4 % and the
     turn takes the family's plan for it."""
-    behaviour = RevolveBehaviour(DEFAULT)
+    behaviour = RevolveBehaviour(DEFAULT, family_for(DEFAULT))
     run = _run(DEFAULT.replace(b2=DEFAULT.b2 * scale), 0, behaviour)
     assert behaviour.friction_scale == pytest.approx(scale, abs=0.04)
     assert not run.failed and run.done
@@ -138,20 +135,23 @@ def test_the_family_blends_its_two_nearest_plans_and_clamps_at_its_ends():
 
 
 def test_a_friction_without_a_plan_ends_the_family_on_that_side(monkeypatch):
-    """SLSQP finds no plan for 1.15 (from either start): the family stops at 1.1 and a
-    higher fitted friction clamps there, rather than the revolve failing to load."""
-    family_for(DEFAULT)  # the other members' plans are on disk
-    solve = revolve_plan._solve_tracker
+    """No plan for 1.15: the family stops at 1.1 and a higher fitted friction clamps
+    there, rather than the revolve failing to load; no plan for the nominal friction is
+    a PlanNotFound."""
+    plan_for = plans.plan_for
 
-    def no_plan_above(params, initial):
-        if params.b2 > 1.12 * DEFAULT.b2:
-            raise RuntimeError("revolve plan: the collocation did not converge (test)")
-        return solve(params, initial)
+    def no_plan_above(problem):
+        if problem.params.b2 > 1.12 * DEFAULT.b2:
+            raise PlanNotFound("revolve: no half turn (test)")
+        return plan_for(problem)
 
-    monkeypatch.setattr(revolve_plan, "_solve_tracker", no_plan_above)
-    family = revolve_plan.TrackerFamily(DEFAULT)
+    monkeypatch.setattr(plans, "plan_for", no_plan_above)
+    monkeypatch.setattr(plans, "_families", {})
+    family = family_for(DEFAULT)
     assert family.scales == [0.85, 0.9, 0.95, 1.0, 1.05, 1.1]
     assert family.at(1.3) is family.trackers[1.1]
+    with pytest.raises(PlanNotFound, match="no half turn"):
+        family_for(DEFAULT.replace(b2=DEFAULT.b2 * 1.2))
 
 
 def _lab_run(seed: int) -> dict:
@@ -208,52 +208,29 @@ def test_revolve_through_the_lab_on_perturbed_plants():
 
 def test_bad_arguments_name_the_field():
     with pytest.raises(ValueError, match="n_min"):
-        TurnPlan(DEFAULT, n_min=0.5)
+        TurnProblem(DEFAULT, n_min=0.5)
     with pytest.raises(ValueError, match="max_duration"):
-        TurnPlan(DEFAULT, max_duration=0.1)
+        TurnProblem(DEFAULT, max_duration=0.1)
     with pytest.raises(ValueError, match="final_d"):
-        RevolveBehaviour(DEFAULT, final_d=0.2)
+        RevolveBehaviour(DEFAULT, family_for(DEFAULT), final_d=0.2)
     with pytest.raises(ValueError, match="end_gap"):
-        TurnPlan(DEFAULT, end_gap=(0.02, 0.01))
+        TurnProblem(DEFAULT, end_gap=(0.02, 0.01))
 
 
-def test_a_solved_plan_is_kept_on_disk_and_a_damaged_one_is_solved_again(tmp_path, monkeypatch):
-    """The 2-60 s solve is paid once per machine: the next start reads the checked file."""
-    import server.control.revolve_plan as rp
+def _no_planning(monkeypatch):
+    """A fresh loop process that must not plan or build a tracker."""
 
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    params = DEFAULT.replace(b2=2.574e-6)  # the identified friction: a 3 s solve
-    first = TurnPlan(params)
-    (cached,) = (tmp_path / "flyingball").glob("revolve_plan_*.npy")
+    def build(*_):
+        raise AssertionError("the loop built a tracker or planned")
 
-    def no_solve(*args, **kwargs):
-        raise AssertionError("solved although the cache held a valid plan")
-
-    monkeypatch.setattr(rp, "minimize", no_solve)
-    again = TurnPlan(params)
-    assert np.array_equal(again.states, first.states) and again.duration == first.duration
-
-    z = np.load(cached)
-    z[1 + 5 * 10 + 2] += 0.01  # node 10's ball 10 mm off: the dynamics no longer hold
-    np.save(cached, z)
-
-    class Solved(Exception):
-        pass
-
-    def solve(*args, **kwargs):
-        raise Solved
-
-    monkeypatch.setattr(rp, "minimize", solve)
-    with pytest.raises(Solved):
-        TurnPlan(params)
-    cached.write_bytes(b"not a numpy file")
-    with pytest.raises(Solved):
-        TurnPlan(params)
+    monkeypatch.setattr(plans, "_families", {})
+    monkeypatch.setattr(plans, "family_for", build)
+    monkeypatch.setattr(TurnTracker, "__init__", build)
 
 
 def test_the_loop_adopts_the_trackers_the_web_side_sent_with_the_preset(monkeypatch):
     """The web side's prepare() builds the revolve's trackers at preset load and sends
-    them through the queue (a pickle); the loop process adopts them: it builds none
+    them through the queue (a pickle); the loop process uses them: it builds none
     between two ticks, and the tick that starts the revolve finds them ready."""
     cmd = pickle.loads(
         pickle.dumps(
@@ -263,16 +240,11 @@ def test_the_loop_adopts_the_trackers_the_web_side_sent_with_the_preset(monkeypa
     sent = cmd["revolve"]
     assert sent.trackers[1.0].plan is None  # pickled without the plan's model functions
     core = LabCore(find_preset("thesis-pid"), params=DEFAULT)
-
-    def build(*_):
-        raise AssertionError("the loop built a tracker")
-
-    monkeypatch.setattr(revolve_plan, "_families", {})  # a fresh loop process
-    monkeypatch.setattr(revolve_plan.TurnTracker, "__init__", build)
+    _no_planning(monkeypatch)
     core.apply(cmd)
-    assert family_for(DEFAULT) is sent
     core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
     assert core.supervisor.behaviour.family is sent
+    core.close()
 
 
 def test_the_loop_process_starts_with_the_trackers_planned_by_the_web_side(monkeypatch):
@@ -281,10 +253,9 @@ def test_the_loop_process_starts_with_the_trackers_planned_by_the_web_side(monke
     from server.runtime import make_lab_core
 
     sent = pickle.loads(pickle.dumps(family_for(DEFAULT)))
-    monkeypatch.setattr(revolve_plan, "_families", {})
-    monkeypatch.setattr(revolve_plan.TurnTracker, "__init__", None)  # building one fails
+    _no_planning(monkeypatch)
     core = make_lab_core(find_preset("revolve").to_dict(), "sim", 0, 200.0, revolve=sent)
-    assert family_for(DEFAULT) is sent
+    assert core.revolve is sent
     core.close()
 
 
@@ -292,7 +263,7 @@ def test_a_fitted_friction_beyond_the_plans_stops_the_revolve_before_the_turn():
     """40 % more ball friction than the model: no plan holds it, so the revolve fails on
     its approach with the fitted value (the supervisor then levels the beam) instead of
     turning and throwing the ball; a restart forgets the fit."""
-    behaviour = RevolveBehaviour(DEFAULT)
+    behaviour = RevolveBehaviour(DEFAULT, family_for(DEFAULT))
     run = _run(DEFAULT.replace(b2=DEFAULT.b2 * 1.4), 0, behaviour)
     assert "beyond the plans for 0.85-1.15" in run.failed
     assert "turn" not in run.phase
@@ -302,8 +273,26 @@ def test_a_fitted_friction_beyond_the_plans_stops_the_revolve_before_the_turn():
     assert behaviour.tracker is behaviour.family.at(1.0)
 
 
-def test_without_the_web_side_the_loop_builds_the_trackers_at_configure(monkeypatch):
-    monkeypatch.setattr(revolve_plan, "_families", {})
+def test_without_the_web_side_the_loop_builds_the_trackers_at_configure():
     core = LabCore(find_preset("thesis-pid"), params=DEFAULT)
     core.configure(find_preset("revolve"), plans={})  # a headless run: no web side
-    assert family_for(DEFAULT).trackers[1.0].plan is not None
+    assert core.revolve is family_for(DEFAULT)
+    core.close()
+
+
+def test_a_revolve_with_no_plan_is_disabled_and_says_why(monkeypatch):
+    """The preset still runs (balance, hold, stop); requesting the revolve is refused with
+    the planner's reason, and the event log said it at activation."""
+
+    def none(*_):
+        raise PlanNotFound("revolve: no half turn for b2=9 (test)")
+
+    monkeypatch.setattr(plans, "_families", {})
+    monkeypatch.setattr(plans, "plan_for", none)
+    core = LabCore(find_preset("revolve"), params=DEFAULT)
+    events = [e["message"] for e in core.drain_events()]
+    assert any("no half turn for b2=9 (test): the revolve is disabled" in m for m in events)
+    with pytest.raises(ValueError, match="no half turn for b2=9"):
+        core.apply({"type": "mode", "mode": "revolve", "target": 0.05})
+    assert core.apply({"type": "mode", "mode": "hold"})["mode"] == "hold"
+    core.close()

@@ -36,6 +36,7 @@ from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
+from server.control.turn_plan import PlanNotFound
 from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
@@ -115,6 +116,8 @@ class Lab:
         preset = self.preset.to_dict()
         # a revolve preset's plans, here rather than within the loop process's start timeout
         revolve = warm_revolve(self.preset, self.params)
+        if isinstance(revolve, PlanNotFound):
+            self.publish_event({"kind": "error", "message": f"{revolve}: the revolve is disabled"})
         factory = (
             cfg.core_factory(preset)
             if cfg.core_factory
@@ -310,17 +313,29 @@ class Lab:
             self.runtime.status = {**self.runtime.status, "mode": result["mode"]}
         return _jsonable(result)
 
-    async def activate(self, preset: Preset) -> None:
+    def _planning_progress(self, done: int, total: int, message: str) -> None:
+        """From the planning thread: tell every page how far the revolve's planning is."""
+        event = {"kind": "planning", "message": f"{message} ({done}/{total})",
+                 "done": done, "total": total}  # fmt: skip
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self.publish_event, event)
+
+    async def activate(self, preset: Preset) -> str:
+        """Make ``preset`` the running exercise; returns a warning for the teacher ("" if
+        none): a revolve with no plan is disabled, and why."""
         assert self.runtime is not None
         cmd = await run_in_threadpool(
-            prepare, {"type": "preset", "preset": preset.to_dict()}, self.params
-        )
+            prepare, {"type": "preset", "preset": preset.to_dict()}, self.params,
+            self._planning_progress,
+        )  # fmt: skip
         fut = self.runtime.submit(cmd)
         self.end_program_run("the exercise changed")
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
         self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})
         self.start_program_run()
+        revolve = cmd.get("revolve")
+        return f"{revolve}: the revolve is disabled" if isinstance(revolve, PlanNotFound) else ""
 
     # -- driver ---------------------------------------------------------------------------
     def driver_lost(self, why: str) -> None:
@@ -575,8 +590,8 @@ def create_app(config: ServerConfig) -> FastAPI:
         lab.auth.require_teacher(token)
         if name not in lab.store.presets:
             return JSONResponse({"detail": f"no preset named {name!r}"}, 404)
-        await lab.activate(lab.store.get(name))
-        return {"ok": True, "active": name}
+        warning = await lab.activate(lab.store.get(name))
+        return {"ok": True, "active": name, "warning": warning}
 
     @app.get("/api/handout")
     async def handout() -> dict[str, Any]:

@@ -18,6 +18,7 @@ from server.control.revolve import RevolveBehaviour
 from server.control.round_balance import RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
 from server.control.trajectory import ModelPredictor
+from server.control.turn_tracker import TrackerFamily
 from sim.params import Params
 from sim.sensors import Frame
 from sim.state import State
@@ -66,8 +67,13 @@ class PredictedThrow:
         return action
 
 
-def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..., Behaviour]]:
+def manoeuvre_factories(
+    params: Params, period: float, revolve: TrackerFamily | Exception | None = None
+) -> dict[Mode, Callable[..., Behaviour]]:
     """Factories for the manoeuvres (keyword arguments of a mode request pass through).
+
+    ``revolve``: the revolve's trackers, or why there are none (requesting the revolve
+    then raises ``ValueError`` with that reason).
 
     ``balance_round`` expects the ball on the tip of the right end (a preset whose
     initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
@@ -82,10 +88,12 @@ def manoeuvre_factories(params: Params, period: float) -> dict[Mode, Callable[..
     ) -> Behaviour:
         return PredictedThrow(params, release, target, plan)
 
-    def revolve(target: float = 0.05, **_: float) -> Behaviour:
-        return RevolveBehaviour(params, final_d=target)
+    def revolve_(target: float = 0.05, **_: float) -> Behaviour:
+        if not isinstance(revolve, TrackerFamily):
+            raise ValueError(f"{revolve or 'revolve: the preset has no plan for the turn'}")
+        return RevolveBehaviour(params, final_d=target, family=revolve)
 
     def round_balance(**_: float) -> Behaviour:
         return RoundBalanceBehaviour(params, "lqr")
 
-    return {Mode.THROW: throw, Mode.REVOLVE: revolve, Mode.BALANCE_ROUND: round_balance}
+    return {Mode.THROW: throw, Mode.REVOLVE: revolve_, Mode.BALANCE_ROUND: round_balance}

@@ -1,8 +1,8 @@
 """Revolve: half a turn of the beam carrying the ball over the right rounded end.
 
 The turn is planned on the nonlinear model with the ball friction
-(:class:`~server.control.revolve_plan.TurnPlan`, direct collocation) and tracked with a
-time-varying LQR (:class:`~server.control.revolve_plan.TurnTracker`), the torque clipped
+(:class:`~server.control.turn_plan.TurnPlan`, direct collocation) and tracked with a
+time-varying LQR (:class:`~server.control.turn_tracker.TurnTracker`), the torque clipped
 to the range that keeps the model's normal force above :data:`N_MARGIN`
 (:func:`torque_bounds`).
 
@@ -21,8 +21,9 @@ import numpy as np
 
 from server.control.behaviour import Action, Estimate
 from server.control.friction_fit import FrictionFit
-from server.control.revolve_plan import START_GAP, TrackerFamily, family_for
 from server.control.trajectory import FaceBalancer, ModelPredictor
+from server.control.turn_plan import START_GAP
+from server.control.turn_tracker import TrackerFamily
 from sim import Params
 from sim.model import Dynamics
 from sim.sensors import Frame
@@ -86,17 +87,12 @@ class RevolveBehaviour:
     #: A tracking error beyond this (ball arc, m) means the ball is falling off.
     FALL_TOL = 0.02
 
-    def __init__(
-        self,
-        params: Params | None = None,
-        final_d: float = 0.05,
-        family: TrackerFamily | None = None,
-    ) -> None:
-        self.params = p = params or Params.thesis()
+    def __init__(self, params: Params, family: TrackerFamily, final_d: float = 0.05) -> None:
+        self.params = p = params
         half = 0.5 * p.d1
         if not (math.isfinite(final_d) and abs(final_d) < half):
             raise ValueError(f"final_d: must be within (-{half:g}, {half:g}) m, got {final_d!r}")
-        self.family = family or family_for(p)
+        self.family = family
         self.tracker = self.family.at(1.0)  # until the approach has fitted the friction
         self.dyn = Dynamics(p)
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
