@@ -19,7 +19,7 @@ nominal set (the revolve fits the ball friction on its approach). The sets:
 Complete: the supervisor logs "revolve finished" (the ball within 3 mm of 50 mm on the
 other face for 0.5 s). Two nominal sets: the default parameters (the thesis's tuned
 frictions, what the lab runs) and the same with the ball friction b2 as identified
-(eq. 4.1). Target: at least 80 % complete on the default set.
+(eq. 4.1). Target: at least 95 % complete on the default set.
 
     .venv/bin/python benchmarks/revolve_success.py [--seeds N] [--perturb measured|all|dynamics]
 """
@@ -41,7 +41,7 @@ from sim import Params
 from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings
 
-TARGET = 0.8
+TARGET = 0.95
 DYNAMICS = {"m2": 0.05, "I1": 0.05, "b1": 0.05, "b2": 0.05}
 #: Relative tolerance per parameter of each perturbation set.
 PERTURBED = {

@@ -185,10 +185,11 @@ $("revoke").onclick = () => api("DELETE", "/api/driver", undefined, app.teacher)
 $("preset-activate").onclick = async () => {
   const button = $("preset-activate");
   const name = $("preset-select").value;
-  button.disabled = true; // planning a revolve preset the first time takes a minute or more
+  button.disabled = true; // a revolve preset with parameters not shipped plans its turns first
   say(`activating ${name}...`, "info");
   try {
-    await api("POST", `/api/presets/${encodeURIComponent(name)}/activate`, undefined, app.teacher);
+    const res = await api("POST", `/api/presets/${encodeURIComponent(name)}/activate`, undefined, app.teacher);
+    if (res.warning) say(res.warning); // e.g. the revolve is disabled, and why
   } catch (e) {
     say(e.message);
   } finally {
