@@ -10,6 +10,9 @@ controls, commands and returns a telemetry sample.
   then spin for the last ``spin`` seconds, as NOTES.md measured best), counts missed
   deadlines and re-bases after an overrun; more than ``max_missed`` consecutive missed
   deadlines, or an exception from the tick, stops the rig and reports why.
+- :func:`run_for_life`: :func:`run_realtime` again after each trip, the loop time going
+  on from where it stopped: it is monotonic for the life of the server (the
+  supervisor's timeouts, programs and recordings all count on it).
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ class LoopStats:
     consecutive_missed: int = 0
     lateness: list[float] = field(default_factory=list)  # s, a bounded recent window
     tripped: str = ""
+    t_next: float = 0.0  # loop time of the next tick, s
 
     def record(self, late: float, period: float, keep: int = 20000) -> None:
         self.ticks += 1
@@ -83,9 +87,11 @@ def run_realtime(
     max_missed: int = 5,
     spin: float = 3e-4,
     clock: Callable[[], float] = time.perf_counter,
+    t0: float = 0.0,
 ) -> LoopStats:
-    """Tick ``core`` on the wall clock until ``stop`` is set or the watchdog trips."""
-    stats = LoopStats()
+    """Tick ``core`` on the wall clock until ``stop`` is set or the watchdog trips; the
+    first tick is at loop time ``t0``."""
+    stats = LoopStats(t_next=t0)
     period = core.period
     start = clock()
     k = 0
@@ -98,8 +104,10 @@ def run_realtime(
             pass
         late = clock() - deadline
         stats.record(late, period)
+        t = t0 + k * period
+        stats.t_next = t + period
         try:
-            sample = core.tick(k * period)
+            sample = core.tick(t)
         except Exception as exc:  # the rig or a controller failed: stop safely, say why
             stats.tripped = f"loop error: {type(exc).__name__}: {exc}"
             core.safe_stop(stats.tripped)
@@ -116,3 +124,24 @@ def run_realtime(
             skipped = math.floor(behind / period)
             start += skipped * period
     return stats
+
+
+def run_for_life(
+    core: Core,
+    stop: threading.Event,
+    on_tick: Callable[[dict[str, Any], LoopStats], None] | None = None,
+    on_trip: Callable[[str], None] | None = None,
+    pause: float = 1.0,
+    clock: Callable[[], float] = time.perf_counter,
+) -> None:
+    """:func:`run_realtime` until ``stop`` is set; after a trip (the core already in its
+    safe state) tell ``on_trip``, wait ``pause`` seconds and go on at the loop time where
+    it stopped, never back at 0."""
+    t_next = 0.0
+    while not stop.is_set():
+        stats = run_realtime(core, stop, on_tick, clock=clock, t0=t_next)
+        t_next = stats.t_next
+        if stats.tripped:
+            if on_trip is not None:
+                on_trip(stats.tripped)
+            stop.wait(pause)

@@ -76,7 +76,7 @@ def _loop_main(
     batch_period: float,
 ) -> None:
     """The loop process: build the core, run it on the wall clock, talk through queues."""
-    from server.loop import run_realtime
+    from server.loop import run_for_life
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -139,11 +139,8 @@ def _loop_main(
 
     out.put({"kind": "ready", "status": core.status(), "period": core.period})
     try:
-        while not stop.is_set():
-            stats = run_realtime(core, stop, on_tick)
-            if stats.tripped:  # the core is in its safe state; keep serving status and commands
-                out.put({"kind": "tripped", "message": stats.tripped})
-                stop.wait(1.0)
+        # after a trip the core is in its safe state; keep serving status and commands
+        run_for_life(core, stop, on_tick, lambda why: out.put({"kind": "tripped", "message": why}))
     except Exception as exc:
         out.put({"kind": "fatal", "message": f"the loop stopped: {exc}"})
     finally:

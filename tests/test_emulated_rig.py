@@ -3,6 +3,7 @@ rendered camera, in lockstep with the loop's virtual clock."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from server.lab import LabCore
-from server.loop import run_realtime
+from server.loop import run_for_life, run_realtime
 from server.presets import Preset
 from server.rig.base import MotorCommand, RigFault
 from server.rig.camera import RenderedCameraSource
@@ -76,6 +77,23 @@ class StepClock:
     def __call__(self) -> float:
         self.t += 1e-4
         return self.t
+
+
+class LateClock(StepClock):
+    """A :class:`StepClock` whose ``late(dt)`` makes the next tick start ``dt`` late (the
+    jump lands on the call after the loop's re-base check)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._jumps: list[float] = []
+
+    def late(self, dt: float) -> None:
+        self._jumps = [0.0, dt]
+
+    def __call__(self) -> float:
+        if self._jumps:
+            self.t += self._jumps.pop(0)
+        return super().__call__()
 
 
 def run_lab_until_stopped(core: LabCore, inject, at_tick: int = 10, limit: int = 100):
@@ -197,6 +215,40 @@ def test_a_motor_fault_is_reported_and_stops_the_lab(rigs):
     safety = [e for e in core.drain_events() if e["kind"] == "safety"]
     assert [e["message"] for e in safety] == [reason]
     assert rig.emulator.mode == 0  # stop mode
+
+
+def test_after_a_watchdog_trip_the_loop_time_goes_on_and_a_camera_stall_levels_the_beam(rigs):
+    """The loop's time is monotonic for the server's life: restarted at 0 after a trip,
+    the supervisor's "ball not seen for 200 ms" rule could not fire for as long as the
+    loop had run, and recordings went backwards."""
+    rig = rigs(x0=AT_REST)
+    balance = Preset.from_dict({"name": "x", "modes": ["hold", "balance"],
+                                "initial_mode": "balance"})  # fmt: skip
+    core = LabCore(balance, rig=rig)
+    clock, stop = LateClock(), threading.Event()
+    times, trips, stalled = [], [], []
+
+    def on_tick(sample, stats):
+        times.append(sample["t"])
+        if 100 <= len(times) < 108:  # eight ticks two periods late: the watchdog trips
+            clock.late(2 * P)
+        again = trips and not stalled and core.supervisor.mode.value == "balance"
+        if again and sample["t"] - trips[0] > 0.3:  # balancing again 0.3 s: stall the camera
+            rig.camera_stalled = True
+            stalled.append(sample["t"])
+        if len(times) > 1000 or (stalled and core.supervisor.mode.value == "hold"):
+            stop.set()
+
+    def on_trip(why):
+        trips.append(times[-1])
+        core.apply({"type": "mode", "mode": "hold"})  # the student re-arms and balances
+        core.apply({"type": "mode", "mode": "balance"})
+
+    run_for_life(core, stop, on_tick, on_trip, pause=0.0, clock=clock)
+    assert len(trips) == 1 and stalled
+    assert all(b > a for a, b in itertools.pairwise(times))  # never back
+    levelled = [e for e in core.drain_events() if e["message"] == "ball not found: beam level"]
+    assert levelled and 0.0 < levelled[-1]["t"] - stalled[0] <= 0.2 + 0.03 + P
 
 
 def test_a_can_timeout_is_reported_and_stops_the_lab(rigs):
