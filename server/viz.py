@@ -11,7 +11,9 @@ recording back with a time slider.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import math
 import threading
 import time
@@ -87,7 +89,10 @@ class Scene:
         recordings: Callable[[], dict[str, Path]] | None = None,
     ) -> None:
         self.params = p = params or Params.thesis()
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # viser prints a banner with its own port even when not verbose; the lab's first line
+        # must be the address to open (flyingball serve prints it), so the banner is dropped.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
         # A small panel that starts minimized leaves the beam visible on a phone; no share
         # button, since sharing goes through viser's internet relay (the room may be offline).

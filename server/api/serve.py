@@ -29,6 +29,18 @@ def _lan_address() -> str:
             return "127.0.0.1"
 
 
+def ready_message(host: str, port: int) -> str:
+    """The line that says where to open the lab: on this machine, and from the others on the
+    network when the server listens on every address and the machine has a network."""
+    if host not in ("0.0.0.0", "::"):
+        return f"Flying Ball and Beam lab ready: open http://{host}:{port}/"
+    here = f"Flying Ball and Beam lab ready: open http://localhost:{port}/ on this machine"
+    lan = _lan_address()
+    if lan == "127.0.0.1":
+        return f"{here} (no network address yet, so the other machines cannot reach it)"
+    return f"{here}, http://{lan}:{port}/ from the others on the network"
+
+
 def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
     """The uvicorn settings of the lab (small WebSocket frames; pings find dead clients)."""
     return uvicorn.Config(
@@ -42,21 +54,38 @@ def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
     )
 
 
+def listen(host: str, port: int) -> socket.socket:
+    """The page's listening socket, opened before anything else starts: a port in use is a
+    clear error at once, and the printed address answers from the moment it is printed
+    (connections wait in the backlog until uvicorn serves them)."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ValueError(
+            f"--host {host} --port {port}: cannot listen there ({exc.strerror})"
+        ) from None
+    sock.listen(2048)
+    return sock
+
+
 def serve(args: argparse.Namespace) -> int:
-    shown = _lan_address() if args.host in ("0.0.0.0", "::") else args.host
     config = ServerConfig(
         data_dir=Path(args.data_dir),
         rig=args.rig or "sim",
         preset=args.preset,
         viser_host=args.host,
         viser_port=args.viser_port,
-        ready_message=f"Flying Ball and Beam lab ready: open http://{shown}:{args.port}/",
+        ready_message=ready_message(args.host, args.port),
     )
     try:
         if args.rig:  # a broken rig config fails here, before anything starts
             from server.rig.config import RigConfig
 
             RigConfig.load(args.rig)
+        sock = listen(args.host, args.port)
         app = create_app(config)
     except ValueError as exc:
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
@@ -66,7 +95,7 @@ def serve(args: argparse.Namespace) -> int:
     # action would end the process before Python's finalizers release the loop's queues.
     signal.signal(signal.SIGTERM, _exit_cleanly)
     try:
-        server.run()
+        server.run(sockets=[sock])
     except (KeyboardInterrupt, SystemExit):
         print("flyingball serve: stopped", file=sys.stderr)
     return 0 if server.started else 1
