@@ -1,0 +1,153 @@
+"""The lab's second start: ``./scripts/lab`` on an installed virtual environment with no
+package index reachable, from the command to the printed address (issue 17).
+
+A first ``./scripts/lab --help`` installs when that is needed (then it needs the package
+index); every timed start runs with pip's index, links and proxies pointed at a closed
+loopback port, and must answer ``/healthz``. Target: the median start under 3 s. Prints
+each start, the figures and one summary line; exit 1 on a miss.
+
+    .venv/bin/python benchmarks/lab_start.py [--runs 5]   # needs httpx (dev); VENV=... another venv
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from serve_process import free_port, wait_ready
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = ROOT / "scripts" / "lab"
+TARGET = 3.0  # s, the median second start to the printed address
+ADDRESS = "Flying Ball and Beam lab ready: open http://"
+INSTALLING = "Installing the lab into"
+
+
+def offline_env(venv: str) -> dict[str, str]:
+    """This environment with every way pip could reach packages closed: no pip config
+    file, no index, no find-links, and the index and proxies on a loopback port nobody
+    listens on."""
+    closed = f"http://127.0.0.1:{free_port()}"
+    proxies = {"http_proxy", "https_proxy", "all_proxy", "no_proxy"}
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("PIP_") and k.lower() not in proxies
+    }
+    env.update(
+        VENV=venv,
+        PIP_CONFIG_FILE=os.devnull,
+        PIP_NO_INDEX="1",
+        PIP_INDEX_URL=f"{closed}/simple",
+        http_proxy=closed,
+        https_proxy=closed,
+        all_proxy=closed,
+        PYTHONUNBUFFERED="1",
+    )
+    return env
+
+
+@dataclass
+class Start:
+    """One ``./scripts/lab`` started on a free loopback port."""
+
+    proc: subprocess.Popen
+    url: str
+    lines: list[str]  # what it printed up to and including the address (or its end)
+    seconds: float | None  # from the command to the printed address; None if never printed
+
+
+def start_lab(env: dict[str, str], data_dir: str, timeout: float = 60.0) -> Start:
+    """Run ``./scripts/lab`` on the sim at a free 127.0.0.1 port and wait (at most
+    ``timeout`` s) for the line that says where to open it. The process keeps running."""
+    port = free_port()
+    cmd = [str(LAB), "--host", "127.0.0.1", "--port", str(port), "--viser-port", "0",
+           "--data-dir", data_dir]  # fmt: skip
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def drain() -> None:  # read to the end, so the server never blocks on a full pipe
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line.rstrip("\n"))
+        lines.put(None)
+
+    threading.Thread(target=drain, daemon=True).start()
+    seen: list[str] = []
+    while (left := t0 + timeout - time.monotonic()) > 0:
+        try:
+            line = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        if line is None:
+            break
+        seen.append(line)
+        if line.startswith(ADDRESS):
+            return Start(proc, f"http://127.0.0.1:{port}", seen, time.monotonic() - t0)
+    return Start(proc, f"http://127.0.0.1:{port}", seen, None)
+
+
+def stop(start: Start) -> int:
+    """Stop the lab as Ctrl-C would (SIGTERM to ``flyingball serve``); its exit code."""
+    start.proc.terminate()
+    try:
+        return start.proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        start.proc.kill()
+        return start.proc.wait()
+
+
+def first_start(venv: str) -> None:
+    """``./scripts/lab --help``: installs into ``venv`` when needed, starts nothing."""
+    subprocess.run([str(LAB), "--help"], cwd=ROOT, env={**os.environ, "VENV": venv},
+                   check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5)
+    args = ap.parse_args()
+    venv = os.environ.get("VENV", str(ROOT / ".venv"))
+    first_start(venv)
+    times: list[float] = []
+    failed: list[str] = []
+    with tempfile.TemporaryDirectory() as data_dir:
+        for i in range(args.runs):
+            start = start_lab(offline_env(venv), data_dir)
+            ok = start.seconds is not None and wait_ready(start.url, start.proc, 10.0) is not None
+            stop(start)
+            installed = any(line.startswith(INSTALLING) for line in start.lines)
+            if not ok or installed:
+                why = "it installed" if installed else "no address or no /healthz"
+                print(f"start {i + 1}: {why}; it printed:")
+                print("\n".join(f"  {line}" for line in start.lines))
+                failed.append(f"start {i + 1}")
+                continue
+            times.append(start.seconds)
+            print(f"start {i + 1}: address printed after {start.seconds:.2f} s")
+    load = os.getloadavg()[0]
+    print(f"load average {load:.1f} on {os.cpu_count()} cores after the runs")
+    if times:
+        median = statistics.median(times)
+        print(
+            f"second start to the printed address, offline: median {median:.2f} s, "
+            f"max {max(times):.2f} s over {len(times)} starts (target median < {TARGET:.0f} s)"
+        )
+        if median >= TARGET:
+            failed.append("median start")
+    print(f"SUMMARY lab_start: {'PASS' if not failed else 'FAIL ' + ', '.join(failed)}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
