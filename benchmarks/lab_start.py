@@ -12,6 +12,7 @@ each start, the figures and one summary line; exit 1 on a miss.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import queue
 import statistics
@@ -54,6 +55,21 @@ def offline_env(venv: str) -> dict[str, str]:
     return env
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` and of the children it has now, s: beside
+    the wall time, a figure that the machine's other work inflates less."""
+    pids = [pid]
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            pids += [int(c) for c in (task / "children").read_text().split()]
+    ticks = 0
+    for p in pids:
+        with contextlib.suppress(OSError):
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            ticks += int(fields[11]) + int(fields[12])  # utime, stime
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
 @dataclass
 class Start:
     """One ``./scripts/lab`` started on a free loopback port."""
@@ -62,6 +78,7 @@ class Start:
     url: str
     lines: list[str]  # what it printed up to and including the address (or its end)
     seconds: float | None  # from the command to the printed address; None if never printed
+    cpu: float = float("nan")  # s of CPU the lab's processes had used by then
 
 
 def start_lab(env: dict[str, str], data_dir: str, timeout: float = 60.0) -> Start:
@@ -93,7 +110,8 @@ def start_lab(env: dict[str, str], data_dir: str, timeout: float = 60.0) -> Star
             break
         seen.append(line)
         if line.startswith(ADDRESS):
-            return Start(proc, f"http://127.0.0.1:{port}", seen, time.monotonic() - t0)
+            seconds = time.monotonic() - t0
+            return Start(proc, f"http://127.0.0.1:{port}", seen, seconds, cpu_seconds(proc.pid))
     return Start(proc, f"http://127.0.0.1:{port}", seen, None)
 
 
@@ -120,6 +138,7 @@ def main() -> int:
     venv = os.environ.get("VENV", str(ROOT / ".venv"))
     first_start(venv)
     times: list[float] = []
+    cpus: list[float] = []
     failed: list[str] = []
     with tempfile.TemporaryDirectory() as data_dir:
         for i in range(args.runs):
@@ -134,14 +153,17 @@ def main() -> int:
                 failed.append(f"start {i + 1}")
                 continue
             times.append(start.seconds)
-            print(f"start {i + 1}: address printed after {start.seconds:.2f} s")
+            cpus.append(start.cpu)
+            print(f"start {i + 1}: address printed after {start.seconds:.2f} s "
+                  f"(the lab's processes used {start.cpu:.2f} s of CPU)")  # fmt: skip
     load = os.getloadavg()[0]
     print(f"load average {load:.1f} on {os.cpu_count()} cores after the runs")
     if times:
         median = statistics.median(times)
         print(
             f"second start to the printed address, offline: median {median:.2f} s, "
-            f"max {max(times):.2f} s over {len(times)} starts (target median < {TARGET:.0f} s)"
+            f"max {max(times):.2f} s over {len(times)} starts (target median < {TARGET:.0f} s); "
+            f"CPU median {statistics.median(cpus):.2f} s"
         )
         if median >= TARGET:
             failed.append("median start")
