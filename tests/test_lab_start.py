@@ -39,7 +39,7 @@ def test_second_start_offline_prints_the_address_first_and_answers(lab_start, tm
     try:
         assert start.seconds is not None, f"no address printed; the lab printed {start.lines}"
         # nothing before it: no pip, no install line, no banner of viser's
-        assert start.lines == [f"{lab_start.ADDRESS}127.0.0.1:{start.url.rsplit(':', 1)[1]}/"]
+        assert start.lines == [f"Flying Ball and Beam lab ready: open {start.url}/"]
         # the socket listens before the line is printed, so no retry is needed
         health = httpx.get(f"{start.url}/healthz", timeout=10.0).json()
         assert health["ok"] is True
