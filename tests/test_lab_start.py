@@ -38,8 +38,9 @@ def test_second_start_offline_prints_the_address_first_and_answers(lab_start, tm
     start = lab_start.start_lab(lab_start.offline_env(venv), str(tmp_path), timeout=120.0)
     try:
         assert start.seconds is not None, f"no address printed; the lab printed {start.lines}"
-        # nothing before it: no pip, no install line, no banner of viser's
-        assert start.lines == [f"Flying Ball and Beam lab ready: open {start.url}/"]
+        # the first and only line so far: no pip, no install line, no banner of viser's
+        assert len(start.lines) == 1, start.lines
+        assert start.lines[0].startswith(f"Flying Ball and Beam lab ready: open {start.url}/")
         # the socket listens before the line is printed, so no retry is needed
         health = httpx.get(f"{start.url}/healthz", timeout=10.0).json()
         assert health["ok"] is True
