@@ -88,8 +88,8 @@ def test_ensure_venv_installs_once_then_runs_no_pip(scratch_venv):
     with (ROOT / "pyproject.toml").open("rb") as f:
         build_requires = " ".join(tomllib.load(f)["build-system"]["requires"])
     assert _pip_calls(scratch_venv) == [
-        f"-m pip install -q {build_requires}",
-        "-m pip install -q --no-build-isolation -e .",
+        f"-m pip install -qq {build_requires}",
+        "-m pip install -qq --no-build-isolation -e .",
     ]
     again = _ensure(scratch_venv)
     assert (again.returncode, again.stdout, again.stderr) == (0, "", "")
@@ -102,7 +102,7 @@ def test_ensure_venv_reinstalls_for_a_missing_extra_or_changed_dependencies(scra
     assert dev.stdout == (
         f"Installing the lab into {scratch_venv} (the dev extras are not installed yet)...\n"
     )
-    assert _pip_calls(scratch_venv)[-1] == "-m pip install -q --no-build-isolation -e .[dev]"
+    assert _pip_calls(scratch_venv)[-1] == "-m pip install -qq --no-build-isolation -e .[dev]"
     # the dev install serves the plain lab too
     assert _ensure(scratch_venv).stdout == ""
     stamp = scratch_venv / "flyingball-install.stamp"
