@@ -287,7 +287,15 @@ def build_parser() -> argparse.ArgumentParser:
     srv = sub.add_parser("serve", help="the lab server: web page, API and 3D view")
     rig = srv.add_mutually_exclusive_group()
     rig.add_argument("--sim", action="store_true", help="the simulated rig (the default)")
-    rig.add_argument("--rig", metavar="CONFIG", help="rig config TOML of the real rig")
+    rig.add_argument(
+        "--rig", metavar="sim|emulated|CONFIG",
+        help="sim, emulated (the real driver and detector, no hardware) or the rig config "
+        "TOML of the real rig",
+    )  # fmt: skip
+    srv.add_argument(
+        "--config", metavar="FILE", help="with --rig emulated: try this rig config's motor, "
+        "camera and [model] before the hardware exists",
+    )  # fmt: skip
     srv.add_argument("--host", default="0.0.0.0")
     srv.add_argument("--port", type=int, default=8000)
     srv.add_argument("--viser-port", type=int, default=8080, help="port of the 3D view")

@@ -10,6 +10,7 @@ The server's loop process and ``flyingball run`` both drive it through
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 from server.control.manoeuvres import manoeuvre_factories, throw_key
@@ -60,22 +61,34 @@ def initial_state(preset: Preset) -> dict[str, Any]:
 
 
 def make_rig(
-    kind: str, preset: Preset, params: Params, seed: int = 0, compiled: bool = True
+    kind: str,
+    preset: Preset,
+    params: Params,
+    seed: int = 0,
+    compiled: bool = True,
+    config: str | Path | None = None,
 ) -> Rig:
     """The simulated rig, the emulated one (real driver code on a virtual CAN bus), or
     the hardware described by a rig config file. ``compiled``: the simulated rig's
-    physics compiled with numba (faster on the virtual clock; see :class:`SimRig`)."""
+    physics compiled with numba (faster on the virtual clock; see :class:`SimRig`);
+    ``config``: with the emulated rig, the rig config whose motor, camera and model it
+    emulates (``params`` should then be :func:`rig_params`'s for it)."""
+    if config is not None and kind != "emulated":
+        raise ValueError(f"config: only with the emulated rig, not with rig {kind!r}")
     x0 = initial_state(preset)
     if kind == "sim":
         settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
         return SimRig(params, settings, seed=seed, x0=x0, compiled=compiled)
     if kind == "emulated":
-        from server.rig.emulated import build_emulated_rig
+        from server.rig.emulated import build_emulated_rig, config_options
 
         s = preset.sensor
-        return build_emulated_rig(
-            params, seed, x0, frame_period=s["frame_period"], latency=s["latency"]
-        )
+        options = {"params": params, "frame_period": s["frame_period"], "latency": s["latency"]}
+        if config is not None:
+            from server.rig.config import RigConfig
+
+            options.update(config_options(RigConfig.load(config)))
+        return build_emulated_rig(seed=seed, x0=x0, **options)
     if kind.endswith(".toml"):  # a rig config: the real motor and camera
         from server.rig.config import build_hardware_rig
 
@@ -83,13 +96,15 @@ def make_rig(
     raise ValueError(f"rig: must be one of {', '.join(RIGS)} or a rig config .toml, got {kind!r}")
 
 
-def rig_params(rig: str) -> Params:
+def rig_params(rig: str, config: str | Path | None = None) -> Params:
     """The model parameters for a rig: the thesis's for the simulated and emulated rigs,
-    the rig config's identified I1, b1 and torque limit for real hardware."""
-    if rig.endswith(".toml"):
+    the rig config's measured [model], identified I1, b1 and torque limit for real
+    hardware and for the emulated rig that tries a ``config``."""
+    path = config if rig == "emulated" and config is not None else rig
+    if str(path).endswith(".toml"):
         from server.rig.config import RigConfig
 
-        return RigConfig.load(rig).params()
+        return RigConfig.load(path).params()
     return Params.thesis()
 
 

@@ -42,17 +42,23 @@ class LoopUnavailable(RuntimeError):
 
 
 def make_lab_core(
-    preset: dict[str, Any], rig: str, seed: int, rate_hz: float, revolve: Any = None
+    preset: dict[str, Any],
+    rig: str,
+    seed: int,
+    rate_hz: float,
+    revolve: Any = None,
+    rig_config: str | None = None,
 ) -> Any:
     """Build the lab's ``LabCore`` inside the loop process (a picklable factory);
-    ``revolve``: the preset's revolve trackers, planned by the web side."""
+    ``revolve``: the preset's revolve trackers, planned by the web side; ``rig_config``:
+    the rig config the emulated rig tries."""
     from server.lab import LabCore, make_rig, rig_params
     from server.presets import Preset
 
-    params = rig_params(rig)  # on a real rig the controllers use its identified I1, b1
+    params = rig_params(rig, rig_config)  # a real rig's controllers use its identified I1, b1
     config = Preset.from_dict(preset)
     # on the wall clock the physics needs 0.1 ms of a 5 ms tick: no numba compiler
-    lab_rig = make_rig(rig, config, params, seed, compiled=False)
+    lab_rig = make_rig(rig, config, params, seed, compiled=False, config=rig_config)
     try:
         return LabCore(
             config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params, revolve=revolve

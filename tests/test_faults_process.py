@@ -32,10 +32,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _serve(data: Path, port: int) -> subprocess.Popen:
+def _serve(data: Path, port: int, *extra: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+    """``flyingball serve`` (with ``extra`` arguments) as a child, once it answers."""
     cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port",
-           str(port), "--viser-port", "0", "--data-dir", str(data)]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+           str(port), "--viser-port", "0", "--data-dir", str(data), *extra]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=stdout, stderr=subprocess.DEVNULL)
     end = time.monotonic() + 60  # a busy machine (pytest -n auto) starts it slowly
     while time.monotonic() < end and proc.poll() is None:
         with contextlib.suppress(httpx.HTTPError):

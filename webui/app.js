@@ -102,6 +102,7 @@ function onState(st) {
   setBadge("safety", ok ? "safe" : `stopped: ${st.safety.reason}`, ok ? "on" : "off");
   if (!st.loop_running) setBadge("safety", `loop down: ${st.loop_failure}`, "off");
   $("preset-title").textContent = st.preset_title ? `— ${st.preset_title}` : "";
+  $("rig").textContent = rigLabel(st);
   for (const el of document.querySelectorAll(".sim-only")) el.hidden = st.rig !== "sim";
   const frame = $("viser");
   if (st.viser_port && !frame.src) {

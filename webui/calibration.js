@@ -47,6 +47,7 @@ async function refresh() {
   try {
     cal.lab = await request("GET", "/api/state");
     $("mode").textContent = `mode ${cal.lab.mode || "?"}`;
+    $("rig").textContent = rigLabel(cal.lab);
   } catch (_) { /* the status call below reports */ }
   if (!cal.teacher) return showLogin(true);
   try {

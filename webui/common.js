@@ -13,6 +13,13 @@ function say(text, kind = "error") {
   while ($("messages").children.length > 4) $("messages").lastChild.remove();
 }
 
+// What the header's rig badge says for /api/state (which rig the lab runs on).
+function rigLabel(st) {
+  if (st.rig === "sim") return "simulated rig";
+  if (st.rig === "emulated") return st.rig_config ? `emulated rig: ${st.rig_config}` : "emulated rig (no hardware)";
+  return st.rig ? "real rig" : "rig ?";
+}
+
 function errorText(body, status) {
   if (!body) return `HTTP ${status}`;
   if (typeof body.detail === "string") return body.detail;

@@ -53,6 +53,7 @@ _IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
 class ServerConfig:
     data_dir: Path
     rig: str = "sim"
+    rig_config: str | None = None  # with rig "emulated": the rig config it tries
     preset: str | None = None  # name; None: the first shipped preset
     viser_host: str = "0.0.0.0"
     viser_port: int | None = 8080  # None: no 3D view; 0: any free port
@@ -97,7 +98,7 @@ class Lab:
             names = ", ".join(sorted(self.store.presets))
             raise ValueError(f"preset: no preset named {name!r}; available: {names}")
         self.preset: Preset = self.store.presets[name]
-        self.params = rig_params(config.rig)  # the model the planners use, as the loop's
+        self.params = rig_params(config.rig, config.rig_config)  # the planners', as the loop's
         self.latest: dict[str, Any] = {}
         self.events: deque[dict[str, Any]] = deque(maxlen=50)
         self.scene: Any = None
@@ -119,7 +120,13 @@ class Lab:
             cfg.core_factory(preset)
             if cfg.core_factory
             else functools.partial(
-                make_lab_core, preset, cfg.rig, cfg.seed, cfg.rate_hz, revolve=revolve
+                make_lab_core,
+                preset,
+                cfg.rig,
+                cfg.seed,
+                cfg.rate_hz,
+                revolve=revolve,
+                rig_config=cfg.rig_config,
             )
         )
         self.runtime = LoopRuntime(factory, self._on_batch)
@@ -194,6 +201,7 @@ class Lab:
             "gains": (self.runtime.status.get("gains") if self.runtime else None),
             "params": _params_dict(),
             "rig": self.config.rig,
+            "rig_config": self.config.rig_config,
             "rate_hz": self.config.rate_hz,
         }
 
@@ -232,6 +240,7 @@ class Lab:
         status = dict(self.runtime.status) if self.runtime else {}
         return {
             **status,
+            "rig_config": self.config.rig_config,
             "loop_running": bool(self.runtime and self.runtime.running),
             "loop_failure": self.runtime.failure if self.runtime else "",
             "sample": {k: _finite(v) for k, v in self.latest.items()},

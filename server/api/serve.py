@@ -44,19 +44,19 @@ def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
 
 def serve(args: argparse.Namespace) -> int:
     shown = _lan_address() if args.host in ("0.0.0.0", "::") else args.host
-    config = ServerConfig(
-        data_dir=Path(args.data_dir),
-        rig=args.rig or "sim",
-        preset=args.preset,
-        viser_host=args.host,
-        viser_port=args.viser_port,
-        ready_message=f"Flying Ball and Beam lab ready: open http://{shown}:{args.port}/",
-    )
+    rig = args.rig or "sim"
     try:
-        if args.rig:  # a broken rig config fails here, before anything starts
-            from server.rig.config import RigConfig
-
-            RigConfig.load(args.rig)
+        check_rig(rig, args.config)  # a broken rig config fails here, before anything starts
+        config = ServerConfig(
+            data_dir=Path(args.data_dir),
+            rig=rig,
+            rig_config=args.config,
+            preset=args.preset,
+            viser_host=args.host,
+            viser_port=args.viser_port,
+            ready_message=f"Flying Ball and Beam lab ready: open http://{shown}:{args.port}/ "
+            f"({_rig_label(rig, args.config)})",
+        )
         app = create_app(config)
     except ValueError as exc:
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
@@ -70,6 +70,31 @@ def serve(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, SystemExit):
         print("flyingball serve: stopped", file=sys.stderr)
     return 0 if server.started else 1
+
+
+def check_rig(rig: str, config: str | None) -> None:
+    """``--rig`` and ``--config`` as ``serve`` takes them; raises ``ValueError`` naming the
+    flag: the simulated rig, the emulated one (trying ``config`` if given) or a rig
+    config file."""
+    from server.lab import RIGS
+    from server.rig.config import RigConfig
+
+    if config is not None:
+        if rig != "emulated":
+            raise ValueError(
+                "--config: only with --rig emulated (the real rig's config is --rig CONFIG)"
+            )
+        RigConfig.load(config)
+    elif rig not in RIGS:
+        RigConfig.load(rig)
+
+
+def _rig_label(rig: str, config: str | None) -> str:
+    if rig == "sim":
+        return "simulated rig"
+    if rig == "emulated":
+        return f"emulated rig trying {config}, no hardware" if config else "emulated rig"
+    return f"real rig of {rig}"
 
 
 def _exit_cleanly(signum: int, frame: object) -> None:

@@ -31,7 +31,7 @@ from server.rig.base import CameraMeasurement, MotorCommand
 from server.rig.calibration import Calibration
 from server.rig.config import RigConfig
 from server.rig.detect import BallDetector
-from server.rig.emulated import build_emulated_rig
+from server.rig.emulated import build_emulated_rig, config_options
 from server.rig.hardware import HardwareRig
 from server.rig.motor import MotorConfig, MotorFault, MotorState, SyncMoteusMotor
 from sim.camera import CameraModel
@@ -279,17 +279,9 @@ def hardware_probe(config: RigConfig) -> RigProbe:
 
 
 def emulated_probe(config: RigConfig | None = None, seed: int = 0) -> RigProbe:
-    """The emulated rig (ball at rest in the middle); with ``config``: its motor, detector
-    and homography (the rendered camera then is the calibrated one)."""
-    kwargs = {}
-    if config is not None:
-        # The emulator's thread shares a busy CPU: a long reply timeout, as by default.
-        kwargs["motor_config"] = config.motor.replace(reply_timeout=0.5)
-        if config.calibration is not None:
-            kwargs["camera_model"] = config.calibration.camera()
-    rig = build_emulated_rig(seed=seed, **kwargs)
-    if config is not None:
-        rig.hardware.detector = BallDetector(config.detector)
+    """The emulated rig (ball at rest in the middle); with ``config``: its model, motor,
+    detector, homography and frame rate (:func:`server.rig.emulated.config_options`)."""
+    rig = build_emulated_rig(seed=seed, **(config_options(config) if config else {}))
     emu = rig.emulator
 
     def wait(dt: float) -> None:

@@ -16,7 +16,7 @@ import math
 import uuid
 from collections import deque
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from server.rig.base import MotorCommand, RigReading
 from server.rig.camera import Frame, RenderedCameraSource
@@ -28,6 +28,9 @@ from sim.camera import CameraModel
 from sim.params import Params
 from sim.plant import Plant
 from sim.state import Event, State
+
+if TYPE_CHECKING:
+    from server.rig.config import RigConfig
 
 _EPS = 1e-12
 
@@ -153,6 +156,7 @@ def build_emulated_rig(
     pixel_noise: float = 0.0,
     camera_model: CameraModel | None = None,
     motor_config: MotorConfig | None = None,
+    detector: BallDetector | None = None,
     substep: float = 1e-3,
 ) -> EmulatedRig:
     """An emulated rig on a fresh virtual CAN channel.
@@ -162,7 +166,8 @@ def build_emulated_rig(
     ``pixel_noise``: Gaussian pixel noise of the rendered frames, grey levels, seeded by
     ``seed``; ``motor_config``: the driver's config (default: the torque limit of
     ``params`` and a 0.5 s reply timeout, since the emulator's thread shares a possibly
-    busy CPU: a 50 ms scheduling hiccup was seen, and lockstep timing does not need it).
+    busy CPU: a 50 ms scheduling hiccup was seen, and lockstep timing does not need it);
+    ``detector``: the ball detector (default: :class:`BallDetector`'s defaults).
     """
     params = params or Params.thesis()
     if not (math.isfinite(frame_period) and 1e-3 <= frame_period <= 1.0):
@@ -203,5 +208,23 @@ def build_emulated_rig(
     source = RenderedCameraSource(
         scene, camera_model or CameraModel.default(), params, noise_std=pixel_noise, seed=seed
     )
-    rig = EmulatedRig(emulator, motor, source, BallDetector(), frame_period, latency)
+    rig = EmulatedRig(emulator, motor, source, detector or BallDetector(), frame_period, latency)
     return rig
+
+
+def config_options(config: RigConfig) -> dict[str, Any]:
+    """:func:`build_emulated_rig`'s settings that try a rig config before its hardware
+    exists: the config's [model] (with its identified I1, b1 and torque limit), its motor
+    (with the emulator's long reply timeout), its detector, its calibrated homography (the
+    rendered camera is then the calibrated one) and its camera's frame rate."""
+    options: dict[str, Any] = {
+        "params": config.params(),
+        "motor_config": config.motor.replace(reply_timeout=REPLY_TIMEOUT),
+        "detector": BallDetector(config.detector),
+    }
+    if config.calibration is not None:
+        options["camera_model"] = config.calibration.camera()
+    fps = config.camera_source.options.get("fps")
+    if fps is not None:
+        options["frame_period"] = 1.0 / fps
+    return options
