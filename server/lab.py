@@ -80,14 +80,16 @@ def make_rig(
         settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
         return SimRig(params, settings, seed=seed, x0=x0, compiled=compiled)
     if kind == "emulated":
-        from server.rig.emulated import build_emulated_rig, config_options
+        from server.rig.emulated import CameraEffects, build_emulated_rig, config_options
 
         s = preset.sensor
-        options = {"params": params, "frame_period": s["frame_period"], "latency": s["latency"]}
+        effects = CameraEffects(shake=s["noise"])  # the preset's noise of the ball position
+        options = {"params": params, "frame_period": s["frame_period"], "latency": s["latency"],
+                   "effects": effects}  # fmt: skip
         if config is not None:
             from server.rig.config import RigConfig
 
-            options.update(config_options(RigConfig.load(config)))
+            options.update(config_options(RigConfig.load(config), effects))
         return build_emulated_rig(seed=seed, x0=x0, **options)
     if kind.endswith(".toml"):  # a rig config: the real motor and camera
         from server.rig.config import build_hardware_rig

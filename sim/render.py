@@ -44,7 +44,7 @@ _RIM_BRIGHTNESS = 0.6
 
 def camera_frame(
     theta: float,
-    ball_xy: tuple[float, float] | None,
+    ball_xy: tuple[float, float] | np.ndarray | None,
     camera: CameraModel | None = None,
     params: Params | None = None,
     *,
@@ -57,16 +57,18 @@ def camera_frame(
     """Render one ``height x width x 3`` uint8 RGB frame.
 
     ``theta``: beam angle, rad (counter-clockwise as seen facing the rig); ``ball_xy``:
-    ball centre in the world frame, m, or ``None`` for a frame without the ball;
-    ``noise_std``: Gaussian pixel noise in grey levels (0-255) drawn from ``rng``.
+    ball centre in the world frame, m, or ``None`` for a frame without the ball; an
+    ``N x 2`` array of centres is the ball's path over the exposure, rendered as the mean
+    of their images (motion blur); ``noise_std``: Gaussian pixel noise in grey levels
+    (0-255) drawn from ``rng``.
     """
     camera = camera or CameraModel.default()
     params = params or Params.thesis()
     if not math.isfinite(theta):
         raise ValueError(f"camera_frame theta: must be finite, got {theta!r}")
     if ball_xy is not None:
-        bx, by = (float(c) for c in ball_xy)
-        if not (math.isfinite(bx) and math.isfinite(by)):
+        centres = np.array(ball_xy, dtype=float).reshape(-1, 2)
+        if not (len(centres) and np.all(np.isfinite(centres))):
             raise ValueError(f"camera_frame ball_xy: must be finite (x, y) in m, got {ball_xy!r}")
     if not 0.0 <= noise_std <= 100.0:
         raise ValueError(
@@ -79,7 +81,7 @@ def camera_frame(
     frame[:] = background_rgb
     _draw_beam(frame, camera, params, theta, beam_rgb)
     if ball_xy is not None:
-        _draw_disc(frame, camera, (bx, by), params.r2, ball_rgb)
+        _draw_disc(frame, camera, centres, params.r2, ball_rgb)
     if noise_std > 0:
         frame = _add_noise(frame, noise_std, rng)
     return frame
@@ -126,14 +128,16 @@ def _draw_beam(
 def _draw_disc(
     frame: np.ndarray,
     camera: CameraModel,
-    centre: tuple[float, float],
+    centres: np.ndarray,
     radius: float,
     rgb: tuple[int, int, int],
 ) -> None:
-    """Blend a shaded world disc into ``frame`` by supersampling its pixel bounding box."""
-    cx, cy = centre
+    """Blend a shaded world disc into ``frame`` by supersampling its pixel bounding box;
+    several ``centres`` (``N x 2``, m) blend the mean of their discs (a blurred ball)."""
     a = np.linspace(0, 2 * math.pi, 32, endpoint=False)
-    u, v = camera.world_to_pixel(cx + radius * np.cos(a), cy + radius * np.sin(a))
+    u, v = camera.world_to_pixel(
+        (centres[:, :1] + radius * np.cos(a)).ravel(), (centres[:, 1:] + radius * np.sin(a)).ravel()
+    )
     h, w = frame.shape[:2]
     u0, u1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, w)
     v0, v1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, h)
@@ -144,14 +148,19 @@ def _draw_disc(
     su = (np.arange(u0, u1)[:, None] + offsets).ravel()
     sv = (np.arange(v0, v1)[:, None] + offsets).ravel()
     x, y = camera.pixel_to_world(su[None, :], sv[:, None])
-    rho2 = ((x - cx) ** 2 + (y - cy) ** 2) / radius**2
-    inside = rho2 < 1.0
-    shade = np.where(
-        inside, _RIM_BRIGHTNESS + (1 - _RIM_BRIGHTNESS) * np.sqrt(np.clip(1 - rho2, 0, 1)), 0.0
-    )
     rows, cols = v1 - v0, u1 - u0
-    cover = inside.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
-    light = shade.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
+    cover = np.zeros((rows, cols, 1))
+    light = np.zeros((rows, cols, 1))
+    for cx, cy in centres:
+        rho2 = ((x - cx) ** 2 + (y - cy) ** 2) / radius**2
+        inside = rho2 < 1.0
+        shade = np.where(
+            inside, _RIM_BRIGHTNESS + (1 - _RIM_BRIGHTNESS) * np.sqrt(np.clip(1 - rho2, 0, 1)), 0.0
+        )
+        cover += inside.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
+        light += shade.reshape(rows, n, cols, n).mean(axis=(1, 3))[..., None]
+    cover /= len(centres)
+    light /= len(centres)
     patch = frame[v0:v1, u0:u1].astype(np.float64)
     patch = patch * (1 - cover) + light * np.asarray(rgb, dtype=np.float64)
     frame[v0:v1, u0:u1] = np.rint(np.clip(patch, 0, 255)).astype(np.uint8)

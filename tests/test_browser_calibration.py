@@ -86,5 +86,5 @@ def test_teacher_calibrates_on_the_page(emulated_server):
     assert errors == []
     assert status["settings"]["threshold"] == 80.0
     assert status["steps"][2]["theta_deg"] == pytest.approx(60.0, abs=1.0)
-    assert 0 < rms < 0.05  # mm, as the API test measures
+    assert 0 < rms < 0.15  # mm, as the API test measures (the camera shakes 0.25 mm)
     assert str(emulated_server.data_dir / "emulated-rig.toml") in saved

@@ -139,14 +139,15 @@ def test_the_twelve_steps_give_a_saved_homography(emulated_server):
     )
 
     fit = result["result"]
-    # rendered markers without noise, sub-pixel centroids: measured 0.01-0.02 mm RMS, < 0.04 max
-    assert fit["rms_mm"] < 0.05 and fit["max_mm"] < 0.1
-    assert all(s["error_mm"] < 0.1 for s in result["steps"])
+    # the emulated camera's shake (0.25 mm per frame) through the median of 15 detections:
+    # measured 0.09 mm RMS, 0.14 mm max, 0.12 mm over the markers' circle
+    assert fit["rms_mm"] < 0.15 and fit["max_mm"] < 0.3
+    assert all(s["error_mm"] < 0.3 for s in result["steps"])
     fitted, truth = CameraModel(H=np.array(fit["H"])), CameraModel.default()
     u, v = np.meshgrid(np.linspace(150, 330, 7), np.linspace(150, 330, 7))
     x, y = fitted.pixel_to_world(u.ravel(), v.ravel())
     tx, ty = truth.pixel_to_world(u.ravel(), v.ravel())
-    assert 1000 * np.max(np.hypot(x - tx, y - ty)) < 0.1  # mm, over the markers' circle
+    assert 1000 * np.max(np.hypot(x - tx, y - ty)) < 0.3  # mm, over the markers' circle
 
     assert saved["path"] == str(path)
     stored = load_calibration(path)

@@ -111,7 +111,9 @@ def test_check_rig_passes_on_the_emulated_rig(capsys):
     lines = _lines(out)
     assert len(lines) == 6 and all("[PASS]" in line for line in lines.values())
     assert _figure(r"frame rate\s+([\d.]+) Hz", out) == pytest.approx(1 / 0.03, abs=0.05)
-    assert _figure(r"latency\s+mean ([\d.]+) ms", out) == pytest.approx(30.0, abs=0.1)
+    # 30 ms of latency plus the emulated camera's arrival jitter (mean 2 ms): 32.0 measured
+    assert 30.5 < _figure(r"latency\s+mean ([\d.]+) ms", out) < 34.0
+    assert _figure(r"latency\s+mean [\d.]+ ms, max ([\d.]+) ms", out) > 33.0
     assert "found in 20 of 20 frames" in out
     assert _figure(r"followed (\d+) % of a \+2.9 deg step", out) >= 90
     assert out.rstrip().endswith("all checks passed")
@@ -143,7 +145,7 @@ def test_check_rig_reports_a_missing_homography(tmp_path, capsys):
     out = capsys.readouterr().out
     lines = _lines(out)
     assert "[FAIL]" in lines["homography"] and "missing: no [camera] table" in lines["homography"]
-    assert sum("[PASS]" in line for line in lines.values()) == 5
+    assert sum("[PASS]" in line for line in lines.values()) == 5, out
     assert out.rstrip().endswith("FAILED: homography")
 
 

@@ -19,7 +19,7 @@ from server.presets import Preset
 from server.rig.base import MotorCommand, RigFault
 from server.rig.camera import RenderedCameraSource
 from server.rig.detect import BallDetector
-from server.rig.emulated import build_emulated_rig
+from server.rig.emulated import EXACT, CameraEffects, build_emulated_rig
 from server.rig.hardware import HardwareRig
 from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import MotorConfig, SyncMoteusMotor
@@ -53,7 +53,7 @@ def rigs(closer):
     """Builds emulated rigs (closed by ``closer``)."""
 
     def build(**kw):
-        rig = build_emulated_rig(**kw)
+        rig = build_emulated_rig(**{"effects": EXACT, **kw})  # exact timing unless asked
         closer.append(rig.close)
         return rig
 
@@ -269,13 +269,17 @@ def test_the_threaded_camera_maps_capture_times_onto_the_loop_clock(closer):
 
 
 @pytest.mark.parametrize(
-    ("kw", "field"),
-    [({"frame_period": 0.0}, "frame_period"), ({"latency": -0.01}, "latency"),
-     ({"pixel_noise": 500.0}, "pixel_noise")],
+    ("build", "field"),
+    [(lambda: build_emulated_rig(frame_period=0.0), "frame_period"),
+     (lambda: build_emulated_rig(latency=-0.01), "latency"),
+     (lambda: CameraEffects(pixel_noise=500.0), r"pixel_noise: must be within \[0, 100\] grey"),
+     (lambda: CameraEffects(shake=-1e-3), r"shake: must be within \[0, 0.01\] m"),
+     (lambda: CameraEffects(exposure=math.nan), "exposure"),
+     (lambda: CameraEffects(jitter=True), "jitter")],
 )  # fmt: skip
-def test_bad_settings_name_the_field(kw, field):
+def test_bad_settings_name_the_field(build, field):
     with pytest.raises(ValueError, match=field):
-        build_emulated_rig(**kw)
+        build()
 
 
 def test_each_tick_commands_the_controller_once(rigs):

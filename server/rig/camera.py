@@ -53,23 +53,31 @@ def center_crop(image: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
 class RenderedCameraSource:
     """Frames rendered by :func:`sim.render.camera_frame` from a scene callable.
 
-    ``scene()`` returns ``(t, theta, ball_xy)`` (ball_xy in m or None) for the frame to
-    render, or None to end the stream; ``t`` becomes ``t_capture``. Used by the
+    ``scene()`` returns ``(t, theta, ball)`` for the frame to render, or None to end the
+    stream: ``ball`` is the ball's centre ``(x, y)`` in m, its path over the exposure
+    (``N x 2``, blurred) or None; ``t`` becomes ``t_capture``. ``noise_std``: pixel noise,
+    grey levels; ``shake``: standard deviation of the whole picture's displacement in the
+    beam plane per frame, m (the camera's mount vibrating: the beam and ball move in the
+    image together, the homography does not), both drawn from ``seed``. Used by the
     emulated rig and by tests (the calibration test renders a marker as the "ball").
     """
 
     def __init__(
         self,
-        scene: Callable[[], tuple[float, float, tuple[float, float] | None] | None],
+        scene: Callable[[], tuple[float, float, Any] | None],
         camera: CameraModel | None = None,
         params: Params | None = None,
         noise_std: float = 0.0,
         seed: int = 0,
+        shake: float = 0.0,
     ) -> None:
+        if not (math.isfinite(shake) and 0.0 <= shake <= 0.01):
+            raise ValueError(f"shake: must be within [0, 0.01] m, got {shake!r}")
         self.scene = scene
         self.camera = camera or CameraModel.default()
         self.params = params or Params.thesis()
         self.noise_std = noise_std
+        self.shake = shake
         self._rng = np.random.default_rng(seed)
         self._seq = 0
 
@@ -77,9 +85,14 @@ class RenderedCameraSource:
         shot = self.scene()
         if shot is None:
             return None
-        t, theta, ball_xy = shot
+        t, theta, ball = shot
+        camera = self.camera
+        if self.shake > 0:
+            ex, ey = self.shake * self._rng.standard_normal(2)
+            moved = camera.H @ np.array([[1.0, 0.0, ex], [0.0, 1.0, ey], [0.0, 0.0, 1.0]])
+            camera = CameraModel(moved, camera.width, camera.height)
         image = camera_frame(
-            theta, ball_xy, self.camera, self.params, noise_std=self.noise_std, rng=self._rng
+            theta, ball, camera, self.params, noise_std=self.noise_std, rng=self._rng
         )
         frame = Frame(image, float(t), self._seq)
         self._seq += 1

@@ -288,14 +288,13 @@ def emulated_probe(config: RigConfig | None = None, seed: int = 0) -> RigProbe:
         emu.advance(dt)
 
     def measure() -> CameraMeasurement:
-        """Expose a frame now, deliver it ``latency`` later, the next one a period on."""
-        frame = rig.source.read()
-        if rig.latency > 0:
-            emu.advance(rig.latency)
-        m = rig.hardware.ingest(frame)
-        if rig.frame_period > rig.latency:
-            emu.advance(rig.frame_period - rig.latency)
-        return m
+        """Step the emulated rig tick by tick until its next frame arrives."""
+        seen, end = rig.delivered, emu.t + 1.0
+        while rig.delivered == seen:
+            if emu.t > end:
+                raise RuntimeError("no frame within 1 s")
+            rig.advance(emu.t + TICK)
+        return rig.measurement
 
     if config is None:
         return RigProbe(

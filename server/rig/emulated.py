@@ -4,21 +4,28 @@ The motor is an :class:`EmulatedMoteus` on its own python-can ``virtual`` channe
 answering the real moteus driver; the camera is a :class:`RenderedCameraSource` that
 renders the emulator's plant with :mod:`sim.render`, and the real :class:`BallDetector`
 and homography turn frames into measurements. Everything runs in lockstep with the
-loop's clock (deterministic, no camera thread): :meth:`EmulatedRig.advance` steps the
-emulator's physics to each frame's exposure time and renders it there, and hands the
-frame to the HardwareRig ``latency`` seconds later, when it "arrives". The emulator's
-plant is the truth, exposed like :class:`server.rig.simrig.SimRig` does.
+loop's clock (deterministic for a seed, no camera thread): :meth:`EmulatedRig.advance`
+steps the emulator's physics through each frame's exposure, sampling the ball's path
+for the motion blur, renders the frame at the exposure's end and hands it to the
+HardwareRig when it "arrives", ``latency`` plus a random jitter after the exposure
+started. :class:`CameraEffects` holds what makes the camera a real one (by default:
+pixel noise, the shake that gives the thesis's +-0.5 mm of d at rest, a 5 ms exposure,
+arrival jitter). The emulator's plant is the truth, exposed like
+:class:`server.rig.simrig.SimRig` does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import uuid
 from collections import deque
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
-from server.rig.base import MotorCommand, RigReading
+import numpy as np
+
+from server.rig.base import CameraMeasurement, MotorCommand, RigReading
 from server.rig.camera import Frame, RenderedCameraSource
 from server.rig.detect import BallDetector
 from server.rig.hardware import HardwareRig
@@ -27,12 +34,50 @@ from server.rig.motor import MotorConfig, SyncMoteusMotor
 from sim.camera import CameraModel
 from sim.params import Params
 from sim.plant import Plant
+from sim.sensors import SensorSettings
 from sim.state import Event, State
 
 if TYPE_CHECKING:
     from server.rig.config import RigConfig
 
 _EPS = 1e-12
+#: Samples of the ball's path over an exposure (the blur is their images' mean).
+BLUR_SAMPLES = 5
+#: A path shorter than this (m) is rendered as one still ball (a 50th of a pixel).
+_STILL = 1e-5
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraEffects:
+    """What makes the emulated camera behave like the rig's; all drawn from the seed.
+
+    ``pixel_noise``: each pixel's sensor noise, grey levels (assumed: 3; on its own it
+    moves the ball's centroid by only 0.02 mm RMS); ``shake``: the whole picture's
+    displacement per frame, standard deviation in the beam plane, m (the default is the
+    simulated rig's ``sensor.noise``, 0.25 mm: with the pixel noise it gives the thesis's
+    +-0.5 mm fluctuation of d at rest, section 7.2); ``exposure``: the ball is blurred
+    over it, s (the original rig's fixed 5 ms); ``jitter``: mean of the exponentially
+    distributed extra delay of a frame's arrival beyond the latency, s (assumed: 2 ms;
+    ``flyingball check-rig`` measures the real camera's latency).
+    """
+
+    pixel_noise: float = 3.0
+    shake: float = SensorSettings.noise
+    exposure: float = 0.005
+    jitter: float = 0.002
+
+    def __post_init__(self) -> None:
+        limits = {"pixel_noise": (100.0, "grey levels"), "shake": (0.01, "m"),
+                  "exposure": (0.1, "s"), "jitter": (0.1, "s")}  # fmt: skip
+        for name, (high, unit) in limits.items():
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            if not (ok and math.isfinite(value) and 0.0 <= value <= high):
+                raise ValueError(f"{name}: must be within [0, {high:g}] {unit}, got {value!r}")
+
+
+#: A camera without noise, shake, blur or jitter (tests of the exact timing and geometry).
+EXACT = CameraEffects(pixel_noise=0.0, shake=0.0, exposure=0.0, jitter=0.0)
 
 
 class EmulatedRig:
@@ -44,25 +89,40 @@ class EmulatedRig:
         self,
         emulator: EmulatedMoteus,
         motor: SyncMoteusMotor,
-        source: RenderedCameraSource,
+        camera_model: CameraModel,
         detector: BallDetector,
         frame_period: float,
         latency: float,
+        effects: CameraEffects = CameraEffects(),
+        seed: int = 0,
     ) -> None:
         self.emulator = emulator
         self.motor = motor
-        self.source = source
         self.frame_period = frame_period
         self.latency = latency
+        self.effects = effects
+        self.exposure = min(effects.exposure, frame_period)  # one frame exposes at a time
+        self.source = RenderedCameraSource(
+            self._shot, camera_model, emulator.plant.params, noise_std=effects.pixel_noise,
+            seed=seed, shake=effects.shake,
+        )  # fmt: skip
         self.hardware = HardwareRig(
-            motor, source, detector, source.camera, clock=lambda: emulator.t, threaded=False
+            motor, self.source, detector, camera_model, clock=lambda: emulator.t, threaded=False
         )
         self.camera_stalled = False  # fault injection: True stops new frames
         #: calibration: a marker on the beam's axis this far from the pivot (m) is what the
         #: camera shows in place of the ball; None: the ball as the plant has it
         self.marker: float | None = None
         self.events: list[Event] = []
+        #: the newest frame's measurement and how many frames have arrived
+        self.measurement: CameraMeasurement | None = None
+        self.delivered = 0
+        self._jitter_rng = np.random.default_rng((seed, 1))
         self._next_capture = emulator.t
+        self._exposing: deque[float] = deque()  # the current exposure's sample times left
+        self._views: list[tuple[float, tuple[float, float] | None]] = []  # its samples
+        self._t_exposed = 0.0  # its start
+        self._last_arrival = -math.inf
         self._in_flight: deque[tuple[float, Frame]] = deque()  # (arrival time, frame)
 
     # -- Rig interface ----------------------------------------------------------------------
@@ -75,19 +135,20 @@ class EmulatedRig:
     def advance(self, t: float) -> None:
         """Step the emulator to ``t``, exposing and delivering the frames due on the way."""
         emu = self.emulator
+        if not self._exposing:  # time that passed outside advance (check-rig's waits)
+            self._next_capture = max(self._next_capture, emu.t)
         while True:
             t_arrive = self._in_flight[0][0] if self._in_flight else math.inf
-            t_next = min(self._next_capture, t_arrive)
+            t_sample = self._exposing[0] if self._exposing else self._next_capture
+            t_next = min(t_sample, t_arrive)
             if t_next > t + _EPS:
                 break
             self._run_to(t_next)
             if t_arrive <= emu.t + _EPS:
-                self.hardware.ingest(self._in_flight.popleft()[1])
-            elif self._next_capture <= emu.t + _EPS:
-                if not self.camera_stalled:
-                    frame = self.source.read()
-                    self._in_flight.append((frame.t_capture + self.latency, frame))
-                self._next_capture += self.frame_period
+                self.measurement = self.hardware.ingest(self._in_flight.popleft()[1])
+                self.delivered += 1
+            else:
+                self._expose()
         self._run_to(t)
         self._collect_events()
 
@@ -134,6 +195,48 @@ class EmulatedRig:
         self._collect_events()
         self.plant.reset(x0, t=self.plant.t)
 
+    # -- the camera -------------------------------------------------------------------------
+    def _expose(self) -> None:
+        """One sample of the exposure under way (starting one if none is); after the
+        last, the frame is rendered and sent on its way."""
+        if not self._exposing:
+            self._t_exposed = self._next_capture
+            self._next_capture += self.frame_period
+            if self.camera_stalled:
+                return
+            n = BLUR_SAMPLES if self.exposure > 0 else 1
+            step = self.exposure / max(n - 1, 1)
+            self._exposing.extend(self._t_exposed + i * step for i in range(n))
+            self._views = []
+        self._exposing.popleft()
+        self._views.append(self._view())
+        if self._exposing:
+            return
+        frame = self.source.read()
+        jitter = self._jitter_rng.exponential(self.effects.jitter) if self.effects.jitter else 0.0
+        arrival = max(self._t_exposed + self.latency + jitter, self.emulator.t, self._last_arrival)
+        self._last_arrival = arrival
+        self._in_flight.append((arrival, frame))
+
+    def _view(self) -> tuple[float, tuple[float, float] | None]:
+        """What the camera sees now: the beam angle and the ball (or the calibration
+        marker; None: no ball in sight)."""
+        st = self.plant.state
+        if self.marker is not None:
+            return st.theta, (self.marker * math.cos(st.theta), self.marker * math.sin(st.theta))
+        return st.theta, None if st.contact == "lost" else (st.x, st.y)
+
+    def _shot(self) -> tuple[float, float, Any]:
+        """The scene of the exposure just ended: its start, the beam at its middle and the
+        ball's path over it (one point if it stood still; None if it was not in sight)."""
+        theta = self._views[len(self._views) // 2][0]
+        path = np.array([ball for _, ball in self._views if ball is not None])
+        if not len(path):
+            return self._t_exposed, theta, None
+        if np.ptp(path, axis=0).max() < _STILL:
+            return self._t_exposed, theta, path.mean(axis=0)
+        return self._t_exposed, theta, path
+
     # -- helpers ----------------------------------------------------------------------------
     def _run_to(self, t: float) -> None:
         dt = t - self.emulator.t
@@ -153,7 +256,7 @@ def build_emulated_rig(
     *,
     frame_period: float = 0.03,
     latency: float = 0.03,
-    pixel_noise: float = 0.0,
+    effects: CameraEffects = CameraEffects(),
     camera_model: CameraModel | None = None,
     motor_config: MotorConfig | None = None,
     detector: BallDetector | None = None,
@@ -163,19 +266,18 @@ def build_emulated_rig(
 
     ``x0``: the plant's initial state (default: ball at rest in the middle, beam level);
     ``frame_period`` / ``latency``: camera frame period and exposure-to-arrival delay, s;
-    ``pixel_noise``: Gaussian pixel noise of the rendered frames, grey levels, seeded by
-    ``seed``; ``motor_config``: the driver's config (default: the torque limit of
-    ``params`` and a 0.5 s reply timeout, since the emulator's thread shares a possibly
-    busy CPU: a 50 ms scheduling hiccup was seen, and lockstep timing does not need it);
-    ``detector``: the ball detector (default: :class:`BallDetector`'s defaults).
+    ``effects``: the camera's noise, shake, blur and jitter, drawn from ``seed`` (default:
+    realistic; :data:`EXACT`: none); ``motor_config``: the driver's config (default: the
+    torque limit of ``params`` and a 0.5 s reply timeout, since the emulator's thread
+    shares a possibly busy CPU: a 50 ms scheduling hiccup was seen, and lockstep timing
+    does not need it); ``detector``: the ball detector (default: :class:`BallDetector`'s
+    defaults).
     """
     params = params or Params.thesis()
     if not (math.isfinite(frame_period) and 1e-3 <= frame_period <= 1.0):
         raise ValueError(f"frame_period: must be within [0.001, 1] s, got {frame_period!r}")
     if not (math.isfinite(latency) and 0.0 <= latency <= 1.0):
         raise ValueError(f"latency: must be within [0, 1] s, got {latency!r}")
-    if not (math.isfinite(pixel_noise) and 0.0 <= pixel_noise <= 100.0):
-        raise ValueError(f"pixel_noise: must be within [0, 100] grey levels, got {pixel_noise!r}")
     config = motor_config or MotorConfig(
         torque_limit=params.torque_limit, reply_timeout=REPLY_TIMEOUT
     )
@@ -195,36 +297,29 @@ def build_emulated_rig(
     except Exception:
         emulator.close()
         raise
-
-    def scene() -> tuple[float, float, tuple[float, float] | None]:
-        """What the camera sees now: the emulator's time, beam angle and ball (or the
-        calibration marker; ``rig`` is bound below, before the first frame is rendered)."""
-        st = plant.state
-        if rig.marker is not None:
-            return emulator.t, st.theta, (rig.marker * math.cos(st.theta),
-                                          rig.marker * math.sin(st.theta))  # fmt: skip
-        return emulator.t, st.theta, None if st.contact == "lost" else (st.x, st.y)
-
-    source = RenderedCameraSource(
-        scene, camera_model or CameraModel.default(), params, noise_std=pixel_noise, seed=seed
-    )
-    rig = EmulatedRig(emulator, motor, source, detector or BallDetector(), frame_period, latency)
-    return rig
+    return EmulatedRig(
+        emulator, motor, camera_model or CameraModel.default(), detector or BallDetector(),
+        frame_period, latency, effects, seed,
+    )  # fmt: skip
 
 
-def config_options(config: RigConfig) -> dict[str, Any]:
+def config_options(config: RigConfig, effects: CameraEffects = CameraEffects()) -> dict[str, Any]:
     """:func:`build_emulated_rig`'s settings that try a rig config before its hardware
     exists: the config's [model] (with its identified I1, b1 and torque limit), its motor
     (with the emulator's long reply timeout), its detector, its calibrated homography (the
-    rendered camera is then the calibrated one) and its camera's frame rate."""
+    rendered camera is then the calibrated one), its camera's frame rate and exposure
+    (on top of ``effects``)."""
     options: dict[str, Any] = {
         "params": config.params(),
         "motor_config": config.motor.replace(reply_timeout=REPLY_TIMEOUT),
         "detector": BallDetector(config.detector),
+        "effects": effects,
     }
     if config.calibration is not None:
         options["camera_model"] = config.calibration.camera()
-    fps = config.camera_source.options.get("fps")
-    if fps is not None:
-        options["frame_period"] = 1.0 / fps
+    camera = config.camera_source.options
+    if "fps" in camera:
+        options["frame_period"] = 1.0 / camera["fps"]
+    if "exposure_us" in camera:
+        options["effects"] = dataclasses.replace(effects, exposure=1e-6 * camera["exposure_us"])
     return options
