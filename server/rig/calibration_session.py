@@ -122,7 +122,9 @@ class CalibrationSession:
             raise CalibrationError(
                 "rig",
                 f"the {getattr(rig, 'kind', '?')} rig has no camera images (it measures the "
-                "ball directly): start the server with --rig emulated or a rig config",
+                "ball directly): to rehearse the calibration, start the server with "
+                "`flyingball serve --rig emulated`; on the real rig, with its rig config "
+                "(--rig CONFIG)",
             )
         return hardware
 
