@@ -252,7 +252,7 @@ def asyncio_run(coro):
     ("fault", "reason"),
     [
         ("motor", "motor: fault 33: motor driver fault"),
-        ("can_silent", "motor: CAN timeout: no reply from moteus id 1 within 500 ms"),
+        ("can_silent", "motor: CAN timeout: no reply from moteus id 1 within 1000 ms"),
     ],
 )
 def test_motor_and_can_faults_on_the_emulated_rig_stop_it(emulated_lab, fault, reason):

@@ -20,6 +20,7 @@ import pytest
 from server.rig.calibration import calibrate, marker_world_points, save_calibration
 from sim.camera import CameraModel
 from sim.params import Params
+from tests.conftest import TEACHER_PASSWORD
 from tests.test_faults_process import _free_port, _serve
 
 #: A camera 1300 px/m away with a little perspective (not the emulator's default one).
@@ -39,9 +40,12 @@ m2 = 0.0565
 
 @contextlib.contextmanager
 def served(data: Path, *args: str) -> Iterator[tuple[httpx.Client, subprocess.Popen]]:
-    """The server as a child process; stopped with SIGTERM (as systemd does) at the end."""
+    """``flyingball serve --rig emulated ARGS`` as a child process with the test teacher
+    password; stopped with SIGTERM (as systemd does) at the end."""
     port = _free_port()
-    proc = _serve(data, port, "--rig", "emulated", *args, stdout=subprocess.PIPE)
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
+        proc = _serve(data, port, "--rig", "emulated", *args, stdout=subprocess.PIPE)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0) as http:
             yield http, proc

@@ -20,7 +20,9 @@ class _Strict(BaseModel):
 
 class GainsCommand(_Strict):
     type: Literal["gains"] = "gains"
-    values: dict[str, float] = Field(description="gain name -> value, SI units")
+    values: dict[str, bool | float] = Field(
+        description="gain name -> value, SI units; an on/off gain (kalman) is true or false"
+    )
 
 
 class ReferenceCommand(_Strict):

@@ -268,8 +268,8 @@ def build_emulated_rig(
     ``frame_period`` / ``latency``: camera frame period and exposure-to-arrival delay, s;
     ``effects``: the camera's noise, shake, blur and jitter, drawn from ``seed`` (default:
     realistic; :data:`EXACT`: none); ``motor_config``: the driver's config (default: the
-    torque limit of ``params`` and a 0.5 s reply timeout, since the emulator's thread
-    shares a possibly busy CPU: a 50 ms scheduling hiccup was seen, and lockstep timing
+    torque limit of ``params`` and a 1 s reply timeout, since the emulator's thread
+    shares a possibly busy CPU (see REPLY_TIMEOUT), and lockstep timing
     does not need it); ``detector``: the ball detector (default: :class:`BallDetector`'s
     defaults).
     """

@@ -47,8 +47,10 @@ from sim import Params, Plant
 
 TWO_PI = 2.0 * math.pi
 #: the driver's reply timeout against this emulator, s: it answers from a Python thread
-#: that a loaded machine can hold up for tens of ms (a real controller answers in < 1 ms)
-REPLY_TIMEOUT = 0.5
+#: that a loaded machine can hold up (a real controller answers in < 1 ms); 0.5 s was
+#: exceeded in 2 of 3 emulated 30 s runs at nice 10 on a 2-core machine at load 9, so the
+#: longest timeout MotorConfig allows
+REPLY_TIMEOUT = 1.0
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _HOST_MASK = 0x7F
 R = moteus.Register

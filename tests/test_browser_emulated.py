@@ -1,0 +1,101 @@
+"""A preset's journey in Debian's Chromium on the emulated rig (``flyingball serve --rig
+emulated --preset throw``): the hardware path (moteus driver over the virtual CAN bus,
+rendered frames through the detector) under the page, as tests/test_browser.py drives
+the simulated one. Take the driver role, apply a gain, balance, throw, STOP."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.test_browser import ARGS, CHROMIUM
+from tests.test_serve_emulated import served
+
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
+)
+
+
+#: The shipped throw preset without its program (which would throw before the page loads).
+BY_HAND = """
+name = "throw-by-hand"
+title = "The throw, by hand"
+pipeline = "lqr"
+modes = ["hold", "balance", "throw", "stop"]
+initial_mode = "balance"
+
+[reference]
+d = -0.05
+ball = -0.05
+"""
+
+
+def _until(http, predicate, timeout: float = 30.0) -> dict:
+    end = time.monotonic() + timeout
+    state = http.get("/api/state").json()
+    while not predicate(state) and time.monotonic() < end:
+        time.sleep(0.05)
+        state = http.get("/api/state").json()
+    return state
+
+
+def test_throw_journey_on_the_emulated_rig(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    data = tmp_path / "data"
+    (data / "presets").mkdir(parents=True)
+    (data / "presets" / "throw-by-hand.toml").write_text(BY_HAND)
+    with served(data, "--preset", "throw-by-hand") as (http, _), sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 1100})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        viser = http.get("/api/state").json()["viser_port"]
+        page.route(f"**:{viser}/**", lambda route: route.abort())  # software WebGL: too slow
+        page.goto(str(http.base_url))
+        page.wait_for_selector("#conn.on")
+        page.wait_for_function("document.getElementById('rig').textContent !== 'rig ?'")
+        assert page.inner_text("#rig") == "emulated rig (no hardware)"
+        assert page.is_hidden("#sim-reset")  # the simulated rig's controls are not offered
+
+        page.click("#driver-btn")
+        page.wait_for_selector("#role.on")
+        assert page.inner_text("#role") == "driver"
+
+        page.fill("#gain-ref_rate", "0.2")
+        page.click("#gains-apply")
+        page.wait_for_function("document.getElementById('messages').textContent !== ''")
+        said = page.inner_text("#messages")
+        state = _until(http, lambda s: s["gains"]["ref_rate"] == 0.2)
+        assert state["gains"]["ref_rate"] == 0.2 and state["gains"]["q_d"] == 200000.0, said
+        assert state["gains"]["kalman"] is True  # the page sends the on/off gain as it is
+
+        page.click("#mode-buttons button[data-mode=balance]")
+        state = _until(
+            http, lambda s: s["mode"] == "balance" and abs(s["sample"]["d"] + 0.05) < 0.003
+        )
+        said = [e["message"] for e in http.get("/api/events").json()]
+        assert state["mode"] == "balance" and abs(state["sample"]["d"] + 0.05) < 0.003, said
+
+        page.fill("#throw-release", "-50")
+        page.fill("#throw-target", "50")
+        page.click("#mode-buttons button[data-mode=throw]")
+        state = _until(http, lambda s: s["mode"] == "throw", timeout=10.0)
+        assert state["mode"] == "throw"
+        state = _until(
+            http, lambda s: s["mode"] == "balance" and abs(s["sample"]["d"] - 0.05) < 0.005
+        )
+        sample = state["sample"]
+        assert state["mode"] == "balance" and state["safety"]["ok"]
+        assert abs(sample["d"] - 0.05) < 0.005 and sample["contact"] == "flat"  # caught
+        assert abs(sample["d_measured"] - sample["d"]) < 0.002  # and seen by the camera
+
+        page.click("#stop-btn")
+        state = _until(http, lambda s: s["mode"] == "stop")
+        page.wait_for_selector("#mode:has-text('stop')")
+        assert state["mode"] == "stop"
+        events = [e["message"] for e in http.get("/api/events").json()]
+        browser.close()
+    assert errors == []
+    assert any("throw" in m for m in events)
