@@ -5,12 +5,10 @@ the simulated one. Take the driver role, apply a gain, balance, throw, STOP."""
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from tests.test_browser import ARGS, CHROMIUM
-from tests.test_serve_emulated import served
+from tests.test_serve_emulated import _wait, served
 
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
@@ -29,15 +27,6 @@ initial_mode = "balance"
 d = -0.05
 ball = -0.05
 """
-
-
-def _until(http, predicate, timeout: float = 30.0) -> dict:
-    end = time.monotonic() + timeout
-    state = http.get("/api/state").json()
-    while not predicate(state) and time.monotonic() < end:
-        time.sleep(0.05)
-        state = http.get("/api/state").json()
-    return state
 
 
 def test_throw_journey_on_the_emulated_rig(tmp_path):
@@ -67,12 +56,12 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         page.click("#gains-apply")
         page.wait_for_function("document.getElementById('messages').textContent !== ''")
         said = page.inner_text("#messages")
-        state = _until(http, lambda s: s["gains"]["ref_rate"] == 0.2)
+        state = _wait(http, lambda s: s["gains"]["ref_rate"] == 0.2)
         assert state["gains"]["ref_rate"] == 0.2 and state["gains"]["q_d"] == 200000.0, said
         assert state["gains"]["kalman"] is True  # the page sends the on/off gain as it is
 
         page.click("#mode-buttons button[data-mode=balance]")
-        state = _until(
+        state = _wait(
             http, lambda s: s["mode"] == "balance" and abs(s["sample"]["d"] + 0.05) < 0.003
         )
         said = [e["message"] for e in http.get("/api/events").json()]
@@ -81,9 +70,9 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         page.fill("#throw-release", "-50")
         page.fill("#throw-target", "50")
         page.click("#mode-buttons button[data-mode=throw]")
-        state = _until(http, lambda s: s["mode"] == "throw", timeout=10.0)
+        state = _wait(http, lambda s: s["mode"] == "throw", timeout=10.0)
         assert state["mode"] == "throw"
-        state = _until(
+        state = _wait(
             http, lambda s: s["mode"] == "balance" and abs(s["sample"]["d"] - 0.05) < 0.005
         )
         sample = state["sample"]
@@ -92,7 +81,7 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         assert abs(sample["d_measured"] - sample["d"]) < 0.002  # and seen by the camera
 
         page.click("#stop-btn")
-        state = _until(http, lambda s: s["mode"] == "stop")
+        state = _wait(http, lambda s: s["mode"] == "stop")
         page.wait_for_selector("#mode:has-text('stop')")
         assert state["mode"] == "stop"
         events = [e["message"] for e in http.get("/api/events").json()]

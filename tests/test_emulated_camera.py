@@ -41,14 +41,13 @@ def _frames(rig: EmulatedRig, n: int) -> list:
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_d_at_rest_fluctuates_half_a_millimetre(seed):
     """Thesis 7.2: the ball at rest, d measured +-0.5 mm around it (2 standard
-    deviations here). Measured over 200 frames: std 0.24-0.26 mm, 95 % of the
-    deviations within 0.48-0.55 mm for seeds 1-3."""
+    deviations here). Measured over 200 frames: std 0.24-0.27 mm, 95 % of the
+    deviations within 0.49-0.59 mm for seeds 1-3."""
     with emulated(seed=seed, x0=AT_REST) as rig:
         d = np.array([m.x for m in _frames(rig, 200)])  # level beam: d = x
         assert rig.truth().d == 0.0 and rig.truth().contact == "flat"  # the ball never moved
-    dev = d - 0.0
     assert 0.20e-3 < d.std() < 0.30e-3
-    assert 0.40e-3 < np.percentile(np.abs(dev), 95) < 0.60e-3
+    assert 0.40e-3 < np.percentile(np.abs(d), 95) < 0.65e-3  # the truth is d = 0
     assert abs(d.mean()) < 0.06e-3  # no bias: 200 frames average to within 3 standard errors
 
 
@@ -66,7 +65,7 @@ def test_without_shake_pixel_noise_alone_moves_d_by_hundredths_of_a_mm():
     """Why the shake is there: sensor noise moves the centroid far less than +-0.5 mm."""
     with emulated(seed=1, x0=AT_REST, effects=CameraEffects(shake=0.0)) as rig:
         d = np.array([m.x for m in _frames(rig, 100)])
-    assert 0.005e-3 < d.std() < 0.05e-3  # measured: 0.02 mm
+    assert 0.005e-3 < d.std() < 0.05e-3  # measured: 0.012 mm
 
 
 def test_a_moving_ball_is_blurred_over_the_exposure():

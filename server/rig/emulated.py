@@ -52,7 +52,7 @@ class CameraEffects:
     """What makes the emulated camera behave like the rig's; all drawn from the seed.
 
     ``pixel_noise``: each pixel's sensor noise, grey levels (assumed: 3; on its own it
-    moves the ball's centroid by only 0.02 mm RMS); ``shake``: the whole picture's
+    moves the ball's centroid by only 0.012 mm RMS); ``shake``: the whole picture's
     displacement per frame, standard deviation in the beam plane, m (the default is the
     simulated rig's ``sensor.noise``, 0.25 mm: with the pixel noise it gives the thesis's
     +-0.5 mm fluctuation of d at rest, section 7.2); ``exposure``: the ball is blurred
