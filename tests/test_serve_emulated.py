@@ -68,9 +68,13 @@ def _wait(http: httpx.Client, predicate, timeout: float = 30.0) -> dict:
 
 
 def _settled_at(d_ref: float):
+    """Balancing near ``d_ref`` with the beam level and still (the ball at rest: what the
+    camera measured 30 ms ago is where the ball is now)."""
+
     def check(state: dict) -> bool:
         s = state["sample"]
-        return state["mode"] == "balance" and abs(s["d"] - d_ref) < 0.003
+        still = abs(s["theta"]) < 0.02 and abs(s["theta_dot"]) < 0.02
+        return state["mode"] == "balance" and abs(s["d"] - d_ref) < 0.003 and still
 
     return check
 
