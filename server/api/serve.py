@@ -72,19 +72,18 @@ def listen(host: str, port: int) -> socket.socket:
 
 
 def serve(args: argparse.Namespace) -> int:
-    config = ServerConfig(
-        data_dir=Path(args.data_dir),
-        rig=args.rig or "sim",
-        preset=args.preset,
-        viser_host=args.host,
-        viser_port=args.viser_port,
-        ready_message=ready_message(args.host, args.port),
-    )
+    rig = args.rig or "sim"
     try:
-        if args.rig:  # a broken rig config fails here, before anything starts
-            from server.rig.config import RigConfig
-
-            RigConfig.load(args.rig)
+        check_rig(rig, args.config)  # a broken rig config fails here, before anything starts
+        config = ServerConfig(
+            data_dir=Path(args.data_dir),
+            rig=rig,
+            rig_config=args.config,
+            preset=args.preset,
+            viser_host=args.host,
+            viser_port=args.viser_port,
+            ready_message=f"{ready_message(args.host, args.port)} ({_rig_label(rig, args.config)})",
+        )
         sock = listen(args.host, args.port)
         app = create_app(config)
     except ValueError as exc:
@@ -99,6 +98,31 @@ def serve(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, SystemExit):
         print("flyingball serve: stopped", file=sys.stderr)
     return 0 if server.started else 1
+
+
+def check_rig(rig: str, config: str | None) -> None:
+    """``--rig`` and ``--config`` as ``serve`` takes them; raises ``ValueError`` naming the
+    flag: the simulated rig, the emulated one (trying ``config`` if given) or a rig
+    config file."""
+    from server.lab import RIGS
+    from server.rig.config import RigConfig
+
+    if config is not None:
+        if rig != "emulated":
+            raise ValueError(
+                "--config: only with --rig emulated (the real rig's config is --rig CONFIG)"
+            )
+        RigConfig.load(config)
+    elif rig not in RIGS:
+        RigConfig.load(rig)
+
+
+def _rig_label(rig: str, config: str | None) -> str:
+    if rig == "sim":
+        return "simulated rig"
+    if rig == "emulated":
+        return f"emulated rig trying {config}, no hardware" if config else "emulated rig"
+    return f"real rig of {rig}"
 
 
 def _exit_cleanly(signum: int, frame: object) -> None:
