@@ -144,3 +144,33 @@ def test_serve_refuses_bad_rig_flags(tmp_path, args, message):
     cmd = [sys.executable, "-m", "server.cli", "serve", "--data-dir", str(tmp_path / "d"), *args]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and message in done.stderr
+
+
+def test_a_measured_ball_plans_its_revolve_in_a_worker_with_progress_and_keeps_it(
+    tmp_path, monkeypatch
+):
+    """A rig config's ``[model]`` that differs from the shipped plans' parameters: the
+    revolve preset's activation plans the seven turns in the worker, every page hears
+    each step ("planning" events, as the page's status line shows them), and the plans
+    are kept: the next server reads them from the cache without solving again."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    config = tmp_path / "rig.toml"
+    config.write_text("[model]\nr2 = 0.0101  # m, a ball measured 0.1 mm larger\n")
+    kept = {}
+    for start in ("first", "second"):
+        with served(tmp_path / "data", "--config", str(config)) as (http, _):
+            token = http.post("/api/login", json={"password": TEACHER_PASSWORD}).json()["token"]
+            teacher = {"Authorization": f"Bearer {token}"}
+            r = http.post("/api/presets/revolve/activate", headers=teacher, timeout=300)
+            assert r.status_code == 200 and r.json() == {"ok": True, "active": "revolve",
+                                                         "warning": ""}  # fmt: skip
+            planning = [e for e in http.get("/api/events").json() if e["kind"] == "planning"]
+            assert [(e["done"], e["total"]) for e in planning] == [(k, 7) for k in range(8)]
+            assert planning[0]["message"] == "revolve: planning the turn for 1 b2 (0/7)"
+            assert "revolve" in http.get("/api/state").json()["allowed_modes"]
+        files = sorted((tmp_path / "cache" / "flyingball").glob("revolve_plan_*.json"))
+        if start == "first":
+            assert len(files) == 7  # the whole family, solved here
+            kept = {f: f.stat().st_mtime_ns for f in files}
+        else:
+            assert {f: f.stat().st_mtime_ns for f in files} == kept  # read, not solved again
