@@ -7,14 +7,21 @@ reply echoes it); batches come out about every 33 ms with the samples since the 
 batch, the core's status, its new events and the loop's tick timing. The loop never
 blocks on the web side: it polls for commands without waiting and drops a batch if the
 outgoing queue is full (the count travels in the next batch).
+
+STOP has its own path: a counter in shared memory that the web side increments (no
+queue, no lock, no answer awaited) and the loop reads every tick; a new value stops the
+rig on that tick. The counter of the last request the loop applied comes back the same
+way, so a client can see that its STOP arrived without waiting for a reply.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import ctypes
 import gc
 import itertools
+import logging
 import multiprocessing as mp
 import os
 import queue
@@ -26,6 +33,46 @@ from typing import Any
 
 BATCH_PERIOD = 1.0 / 30.0  # s between batches sent to the web side
 _OUT_QUEUE_LEN = 120  # batches (4 s) before the loop starts dropping
+_STOP_REASON_BYTES = 200  # as StopCommand.reason's max_length
+log = logging.getLogger(__name__)
+
+
+class StopLine:
+    """The STOP path in shared memory: requests in, acknowledgements out.
+
+    ``requested`` is incremented by the web process (``request``); the loop process
+    calls :meth:`poll` every tick and, for a new value, stops the core and stores the
+    value in ``applied``. Aligned 64-bit words need no lock to be read whole; two web
+    threads incrementing at once may merge their requests into one, which still stops.
+    """
+
+    def __init__(self, ctx: Any) -> None:
+        self._requested = ctx.RawValue(ctypes.c_uint64, 0)
+        self._applied = ctx.RawValue(ctypes.c_uint64, 0)
+        self._reason = ctx.RawArray(ctypes.c_char, _STOP_REASON_BYTES + 1)
+
+    def request(self, reason: str) -> int:
+        """Ask the loop to stop (returns at once); the request's number."""
+        self._reason.value = reason.encode("utf-8", "replace")[:_STOP_REASON_BYTES]
+        self._requested.value += 1
+        return self._requested.value
+
+    @property
+    def applied(self) -> int:
+        """The number of the last request the loop has applied."""
+        return self._applied.value
+
+    def poll(self, core: Any) -> None:
+        """Loop process, every tick: apply a new request (the motor off if that fails)."""
+        wanted = self._requested.value
+        if wanted == self._applied.value:
+            return
+        reason = self._reason.value.decode("utf-8", "replace") or "stop requested"
+        try:
+            core.apply({"type": "stop", "reason": reason})
+        except Exception:  # never leave a STOP unapplied: the motor's safe state instead
+            core.safe_stop(reason)
+        self._applied.value = wanted
 
 
 class CommandRejected(Exception):
@@ -74,6 +121,7 @@ def _loop_main(
     out: mp.Queue,
     stop: Any,
     batch_period: float,
+    stop_line: StopLine,
 ) -> None:
     """The loop process: build the core, run it on the wall clock, talk through queues."""
     from server.loop import run_realtime
@@ -96,6 +144,7 @@ def _loop_main(
 
     def on_tick(sample: dict, stats: Any) -> None:
         nonlocal dropped, last_batch
+        stop_line.poll(core)
         now = time.perf_counter()
         samples.append(sample)
         if stats.lateness:
@@ -143,7 +192,9 @@ def _loop_main(
             stats = run_realtime(core, stop, on_tick)
             if stats.tripped:  # the core is in its safe state; keep serving status and commands
                 out.put({"kind": "tripped", "message": stats.tripped})
-                stop.wait(1.0)
+                deadline = time.monotonic() + 1.0
+                while not stop.wait(0.02) and time.monotonic() < deadline:
+                    stop_line.poll(core)  # acknowledged while the loop rests
     except Exception as exc:
         out.put({"kind": "fatal", "message": f"the loop stopped: {exc}"})
     finally:
@@ -156,7 +207,9 @@ class LoopRuntime:
     """The web side's handle on the loop process.
 
     ``on_batch`` is called from a reader thread with every batch, plus synthetic batches
-    with an "error" event when the process stops on its own.
+    with an "error" event when the process stops on its own. The reader survives
+    anything a message or ``on_batch`` raises (it logs it and counts it in
+    ``reader_errors``); :meth:`ensure_reader` starts a new one if it ended anyway.
     """
 
     def __init__(
@@ -169,9 +222,10 @@ class LoopRuntime:
         self._commands: mp.Queue = ctx.Queue()
         self._out: mp.Queue = ctx.Queue(_OUT_QUEUE_LEN)
         self._stop = ctx.Event()
+        self.stop_line = StopLine(ctx)
         self._proc = ctx.Process(
             target=_loop_main,
-            args=(factory, self._commands, self._out, self._stop, batch_period),
+            args=(factory, self._commands, self._out, self._stop, batch_period, self.stop_line),
             name="flyingball-loop",
             daemon=True,
         )
@@ -183,6 +237,8 @@ class LoopRuntime:
         self.period = 0.0
         self.running = False
         self.failure = ""
+        self.last_batch = 0.0  # time.monotonic() of the newest batch
+        self.reader_errors = 0
 
     def launch(self) -> None:
         """Spawn the loop process (it imports and builds its core meanwhile)."""
@@ -201,9 +257,29 @@ class LoopRuntime:
             self._proc.join(2.0)
             raise LoopUnavailable(msg.get("message", "the loop process failed"))
         self.status, self.period, self.running = msg["status"], msg["period"], True
+        self.last_batch = time.monotonic()
+        self.ensure_reader()
+        return self.status
+
+    def ensure_reader(self) -> bool:
+        """Start the reader thread if it is not running; True if it had to be (re)started."""
+        if not self.running or (self._reader is not None and self._reader.is_alive()):
+            return False
         self._reader = threading.Thread(target=self._read, name="loop-reader", daemon=True)
         self._reader.start()
-        return self.status
+        return True
+
+    def request_stop(self, reason: str) -> int:
+        """STOP through shared memory: returns at once, the loop applies it on its next
+        tick; the request's number (compare with :attr:`stop_applied`)."""
+        if not self.running:
+            raise LoopUnavailable(self.failure or "the control loop is not running")
+        return self.stop_line.request(reason)
+
+    @property
+    def stop_applied(self) -> int:
+        """The number of the last STOP request the loop has applied."""
+        return self.stop_line.applied
 
     @property
     def pid(self) -> int | None:
@@ -217,6 +293,7 @@ class LoopRuntime:
             return fut
         cmd_id = next(self._ids)
         self._pending[cmd_id] = fut
+        fut.add_done_callback(lambda _: self._pending.pop(cmd_id, None))  # also when cancelled
         self._commands.put((cmd_id, command))
         return fut
 
@@ -239,29 +316,38 @@ class LoopRuntime:
             except (EOFError, OSError):
                 self._died("the control loop process ended unexpectedly")
                 return
-            kind = msg["kind"]
-            if kind == "reply":
-                fut = self._pending.pop(msg["id"], None)
-                if fut is None:
-                    continue
-                if msg["ok"]:
-                    fut.set_result(msg["result"])
-                else:
-                    fut.set_exception(CommandRejected(msg["field"], msg["message"]))
-            elif kind == "batch":
-                self.status = msg["status"]
-                self._on_batch(msg)
-            elif kind == "tripped":
-                self._on_batch(self._error_batch(msg["message"], "safety"))
-            elif kind == "fatal":
-                self.failure = msg["message"]
-                self._on_batch(self._error_batch(msg["message"]))
-            elif kind == "exit":
-                self.status = msg["status"]
-                self._on_batch({"kind": "batch", "samples": [], "lateness": [], "dropped": 0,
-                                "status": msg["status"], "events": msg["events"]})  # fmt: skip
-                self._died(self.failure or "the control loop stopped")
-                return
+            try:
+                if self._handle(msg):
+                    return
+            except Exception:  # one bad message or callback must not end the reader
+                self.reader_errors += 1
+                log.exception("loop reader: handling a %r message failed", msg.get("kind"))
+
+    def _handle(self, msg: dict[str, Any]) -> bool:
+        """Handle one message from the loop process; True when it was the last one."""
+        kind = msg["kind"]
+        if kind == "reply":
+            fut = self._pending.pop(msg["id"], None)
+            if msg["ok"]:
+                _resolve(fut, result=msg["result"])
+            else:
+                _resolve(fut, error=CommandRejected(msg["field"], msg["message"]))
+        elif kind == "batch":
+            self.last_batch = time.monotonic()
+            self.status = msg["status"]
+            self._on_batch(msg)
+        elif kind == "tripped":
+            self._on_batch(self._error_batch(msg["message"], "safety"))
+        elif kind == "fatal":
+            self.failure = msg["message"]
+            self._on_batch(self._error_batch(msg["message"]))
+        elif kind == "exit":
+            self.status = msg["status"]
+            self._on_batch({"kind": "batch", "samples": [], "lateness": [], "dropped": 0,
+                            "status": msg["status"], "events": msg["events"]})  # fmt: skip
+            self._died(self.failure or "the control loop stopped")
+            return True
+        return False
 
     def _error_batch(self, message: str, kind: str = "error") -> dict:
         event = {"kind": kind, "t": self.status.get("t", 0.0), "message": message}
@@ -271,8 +357,8 @@ class LoopRuntime:
     def _died(self, message: str) -> None:
         was_running, self.running = self.running, False
         self.failure = self.failure or message
-        for fut in self._pending.values():
-            fut.set_exception(LoopUnavailable(self.failure))
+        for fut in list(self._pending.values()):
+            _resolve(fut, error=LoopUnavailable(self.failure))
         self._pending.clear()
         if was_running and not self._stop.is_set():
             self._on_batch(self._error_batch(self.failure))
@@ -288,3 +374,16 @@ class LoopRuntime:
         if self._reader is not None:
             self._reader.join(2.0)
         self.running = False
+
+
+def _resolve(
+    fut: concurrent.futures.Future | None, result: Any = None, error: Exception | None = None
+) -> None:
+    """Complete a command's future, unless its waiter already gave up (timed out)."""
+    if fut is None:
+        return
+    with contextlib.suppress(concurrent.futures.InvalidStateError):  # cancelled meanwhile
+        if error is not None:
+            fut.set_exception(error)
+        else:
+            fut.set_result(result)

@@ -47,6 +47,7 @@ _WS_RATE = 20.0  # messages/s a client may send on average
 _WS_BURST = 40.0
 _WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
 _IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
+TELEMETRY_STALE = 1.0  # s without a batch from the loop (30 a second) before healthz fails
 
 
 @dataclass
@@ -154,7 +155,8 @@ class Lab:
                 trail = [(s["ball_x"], s["ball_y"]) for s in samples]
                 self.scene.update(samples[-1], trail)
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self._dispatch, batch)
+            with contextlib.suppress(RuntimeError):  # the event loop closed: shutting down
+                self.loop.call_soon_threadsafe(self._dispatch, batch)
 
     def _dispatch(self, batch: dict[str, Any]) -> None:
         self.batches += 1
@@ -294,9 +296,20 @@ class Lab:
             raise AuthError(409, f"{cmd.type} works only on the simulated rig")
         return cmd.model_dump()
 
+    def emergency_stop(self, reason: str) -> dict[str, Any]:
+        """STOP on its own path (anyone, any time): written to shared memory, which the
+        loop reads every tick; no thread pool, lock, planner or reply is waited for."""
+        if self.runtime is None:
+            raise LoopUnavailable("the control loop is not running")
+        request = self.runtime.request_stop(reason)
+        self.runtime.status = {**self.runtime.status, "mode": "stop"}  # as the next batch will
+        return {"ok": True, "mode": "stop", "stop_request": request}
+
     async def command(self, cmd: Any, token: str | None) -> Any:
         """Authorise, validate and send one command; returns the loop's reply."""
-        role = "anyone" if isinstance(cmd, models.StopCommand) else self.auth.require_command(token)
+        if isinstance(cmd, models.StopCommand):
+            return self.emergency_stop(cmd.reason)
+        role = self.auth.require_command(token)
         loop_cmd = self.validate(cmd, role)
         if self.runtime is None:
             raise LoopUnavailable("the control loop is not running")
@@ -328,12 +341,15 @@ class Lab:
         self.publish_event({"kind": "driver", "message": why, "driver": None})
         mode = self.runtime.status.get("mode") if self.runtime else None
         if self.runtime is not None and self.runtime.running and mode in ("throw", "revolve"):
-            self.runtime.submit({"type": "stop", "reason": f"{why} during {mode}"})
+            self.emergency_stop(f"{why} during {mode}")
 
     async def housekeeping(self) -> None:
-        """Lease expiry (1 Hz check) and a state message to every client at 2 Hz."""
+        """Lease expiry (1 Hz check), the loop reader kept alive, and a state message to
+        every client at 2 Hz."""
         while True:
             await asyncio.sleep(0.5)
+            if self.runtime is not None and self.runtime.ensure_reader():
+                self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
             if self.auth.expire() is not None:
                 self.driver_lost("the driver lease expired (inactivity)")
             self.hub.broadcast(json.dumps({"type": "state", **self.state()}, default=str))
@@ -431,8 +447,13 @@ def create_app(config: ServerConfig) -> FastAPI:
     # -- status -----------------------------------------------------------------------
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
+        """``ok`` only while the loop runs and its telemetry is fresh (a batch within
+        ``TELEMETRY_STALE`` s): a stuck reader or a frozen loop shows here."""
         running = bool(lab.runtime and lab.runtime.running)
-        return {"ok": running, "loop": running, "batches": lab.batches}
+        age = time.monotonic() - lab.runtime.last_batch if lab.runtime else None
+        fresh = age is not None and age < TELEMETRY_STALE
+        return {"ok": running and fresh, "loop": running, "telemetry_fresh": fresh,
+                "telemetry_age": age, "batches": lab.batches}  # fmt: skip
 
     @app.get("/api/state")
     async def get_state() -> dict[str, Any]:

@@ -1,0 +1,148 @@
+"""STOP's own path and the web side noticing its own faults (issue 15, findings 1 and 3).
+
+On a real server (uvicorn on loopback, the loop in its own process): STOP is answered
+and applied by the loop while every worker thread is stuck in a planner; a reply that
+arrives after its waiter gave up does not end the loop-reader thread; a reader that
+fails is restarted; ``/healthz`` says false while telemetry is stale.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+
+from server.api import app as app_module
+from tests.conftest import LabServer
+
+_STUCK = 45  # throw requests held in the planner: more than anyio's 40 worker threads
+
+
+def _lab(lab_server: LabServer):
+    return lab_server.app.state.lab
+
+
+def _wait(predicate, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < end:
+        time.sleep(0.02)
+    return predicate()
+
+
+def _driver(http: httpx.Client) -> dict[str, str]:
+    token = http.post("/api/driver", json={}).json()["token"]
+    return {"Authorization": f"Bearer {token}"}
+
+
+def test_stop_reaches_the_loop_while_every_worker_thread_is_stuck_planning(
+    lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    lab = _lab(lab_server)
+    release, entered = threading.Event(), threading.Semaphore(0)
+
+    def stuck_prepare(command, params):  # a planner that takes forever (a throw flood)
+        entered.release()
+        release.wait(30)
+        return command
+
+    monkeypatch.setattr(app_module, "prepare", stuck_prepare)
+    with httpx.Client(base_url=lab_server.url, timeout=30) as http:
+        auth = _driver(http)
+    pool = ThreadPoolExecutor(_STUCK)
+    try:
+        throws = [
+            pool.submit(
+                httpx.put,
+                f"{lab_server.url}/api/reference",
+                json={"d": 0.01},
+                headers=auth,
+                timeout=60,
+            )
+            for _ in range(_STUCK)
+        ]
+        for _ in range(40):  # every worker thread of the server is now inside the planner
+            assert entered.acquire(timeout=20)
+        before = lab.runtime.stop_applied
+        stop = httpx.post(f"{lab_server.url}/api/stop", json={"reason": "flood"}, timeout=10)
+        assert stop.status_code == 200, stop.text
+        result = stop.json()["result"]
+        assert result["mode"] == "stop" and result["stop_request"] > before
+        # the loop applied it (shared memory, no reply waited for) while the pool is stuck
+        assert _wait(lambda: lab.runtime.stop_applied >= result["stop_request"])
+        assert _wait(lambda: lab_server.state()["mode"] == "stop")
+        assert not any(f.done() for f in throws)  # the planners were still stuck throughout
+    finally:
+        release.set()
+        for f in throws:
+            f.result()
+        pool.shutdown()
+        with httpx.Client(base_url=lab_server.url, timeout=10) as http:
+            http.delete("/api/driver", headers=auth)
+    assert any("flood" in e["message"] for e in httpx.get(f"{lab_server.url}/api/events").json())
+
+
+def test_a_reply_after_its_waiter_gave_up_does_not_end_the_reader(lab_server: LabServer) -> None:
+    runtime = _lab(lab_server).runtime
+    errors = runtime.reader_errors
+    futures = [runtime.submit({"type": "reference", "d": 0.0}) for _ in range(20)]
+    assert all(f.cancel() for f in futures)  # gave up before the loop could answer
+    batches = _lab(lab_server).batches
+    assert _wait(lambda: _lab(lab_server).batches > batches + 10)  # replies came, batches go on
+    assert runtime._reader.is_alive() and runtime.reader_errors == errors
+    assert runtime._pending == {}  # the cancelled ones were forgotten, not kept forever
+    assert runtime.call({"type": "stop", "reason": "after"}, timeout=5)["mode"] == "stop"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_failing_reader_is_restarted_and_a_faulty_batch_is_skipped(
+    lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    lab = _lab(lab_server)
+    runtime = lab.runtime
+    on_batch, failures = runtime._on_batch, []
+
+    def failing(batch):
+        if len(failures) == 0:
+            failures.append("raise")
+            raise ValueError("a bad batch")  # one message: skipped, counted
+        if len(failures) == 1:
+            failures.append("exit")
+            raise SystemExit  # the thread itself ends: housekeeping starts a new one
+        on_batch(batch)
+
+    errors, old = runtime.reader_errors, runtime._reader
+    monkeypatch.setattr(runtime, "_on_batch", failing)
+    assert _wait(lambda: len(failures) == 2)
+    assert runtime.reader_errors == errors + 1
+    assert _wait(lambda: runtime._reader is not old and runtime._reader.is_alive())
+    batches = lab.batches
+    assert _wait(lambda: lab.batches > batches + 5)
+    messages = [e["message"] for e in httpx.get(f"{lab_server.url}/api/events").json()]
+    assert "the loop reader was restarted" in messages
+    assert httpx.get(f"{lab_server.url}/healthz").json()["ok"] is True
+
+
+def test_healthz_is_false_while_telemetry_is_stale(
+    lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runtime = _lab(lab_server).runtime
+    on_batch, release = runtime._on_batch, threading.Event()
+
+    def stuck(batch):  # the reader is stuck (e.g. behind a lock): no telemetry arrives
+        release.wait(20)
+        on_batch(batch)
+
+    monkeypatch.setattr(runtime, "_on_batch", stuck)
+    try:
+        health = lambda: httpx.get(f"{lab_server.url}/healthz", timeout=5).json()  # noqa: E731
+        assert _wait(lambda: health()["ok"] is False)
+        stale = health()
+        assert stale["loop"] is True and stale["telemetry_fresh"] is False
+        assert stale["telemetry_age"] >= app_module.TELEMETRY_STALE
+    finally:
+        release.set()
+        monkeypatch.setattr(runtime, "_on_batch", on_batch)
+    assert _wait(lambda: health()["ok"] is True)
