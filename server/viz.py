@@ -12,6 +12,7 @@ recording back with a time slider.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import threading
 import time
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import viser
+from viser import _messages
 
 from sim import Params
 
@@ -32,6 +34,9 @@ CONTACT_COLOURS = {
     "lost": (130, 130, 130),
 }
 TRAIL_LENGTH = 60  # points (2 s at 30 Hz)
+_NO_REPLAY = "(none)"
+log = logging.getLogger(__name__)
+VISER_MAX_MESSAGE = 64 * 1024  # bytes a viewer may send in one message (GUI updates: < 1 kB)
 
 
 def stadium_mesh(d1: float, r1: float, w1: float, n_arc: int = 24) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +70,28 @@ def _segments(points: list[tuple[float, float]]) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
+def _refuse_uploads_and_sharing(server: viser.ViserServer) -> None:
+    """Make the viser port as closed as the API: no file uploads (a client may aim one at
+    any GUI element, and viser buffers it), no share-link tunnel (hiding the button does
+    not stop a raw ``ShareUrlRequest``), no message over ``VISER_MAX_MESSAGE`` bytes
+    (viser allows 50 MB). viser 1.1 has no switch for these: its handlers are removed."""
+    ws = server._websock_server
+    for message in (
+        _messages.FileTransferStartUpload,
+        _messages.FileTransferPart,
+        _messages.ShareUrlRequest,
+        _messages.ShareUrlDisconnect,
+    ):
+        ws.unregister_handler(message)
+
+    def limit_size(client: Any) -> None:
+        connection = ws._live_connections.get(client.client_id)
+        if connection is not None:  # checked per frame from the next one on
+            connection.protocol.max_message_size = VISER_MAX_MESSAGE
+
+    ws.on_client_connect(limit_size)
+
+
 def read_recording(path: Path) -> dict[str, np.ndarray]:
     """The numeric columns of a recording CSV (empty cells become NaN)."""
     with path.open(newline="") as f:
@@ -93,9 +120,14 @@ class Scene:
         # button, since sharing goes through viser's internet relay (the room may be offline).
         self.server.gui.configure_theme(control_width="small", show_share_button=False)
         self.server.gui.main_panel.minimize()
+        _refuse_uploads_and_sharing(self.server)
         self._lock = threading.Lock()
         self._recordings = recordings or dict
         self._replay: dict[str, np.ndarray] | None = None
+        self._wanted: dict[str, Any] = {}  # the replay worker's next job (newest wins)
+        self._wake = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._closed = False
         self._trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_LENGTH)
         self.updates = 0
         scene = self.server.scene
@@ -156,9 +188,13 @@ class Scene:
 
     # -- replay ---------------------------------------------------------------------------
     def _add_replay_gui(self) -> None:
+        """The Replay panel. Anyone on the network can send it any value (viser checks
+        none), so every value is checked here and all the work (loading a recording,
+        drawing a frame, playing) is done by one worker thread that takes the newest
+        request: a flood of presses or slider moves costs no more than one."""
         gui = self.server.gui
         with gui.add_folder("Replay", expand_by_default=False):
-            self._pick = gui.add_dropdown("Recording", options=("(none)",))
+            self._pick = gui.add_dropdown("Recording", options=(_NO_REPLAY,))
             refresh = gui.add_button("Refresh list")
             self._slider = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.01, initial_value=0)
             play = gui.add_button("Play")
@@ -166,23 +202,84 @@ class Scene:
 
         @refresh.on_click
         def _(_: Any) -> None:
-            self._pick.options = ("(none)", *sorted(self._recordings(), reverse=True))
+            self._pick.options = (_NO_REPLAY, *sorted(self._recordings(), reverse=True))
 
         @self._pick.on_update
-        def _(_: Any) -> None:
-            self.load_replay(None if self._pick.value == "(none)" else self._pick.value)
+        def _(event: Any) -> None:
+            if event.client_id is None:
+                return  # our own assignment
+            value = self._pick.value
+            if value != _NO_REPLAY and value not in self._recordings():
+                self._pick.value = _NO_REPLAY  # not a recording: refused, back to none
+                value = _NO_REPLAY
+            self._request(load=None if value == _NO_REPLAY else value)
 
         @self._slider.on_update
-        def _(_: Any) -> None:
-            self.replay_at(self._slider.value)
+        def _(event: Any) -> None:
+            if event.client_id is None:
+                return  # the player's own moves
+            t = self._clamp_time(self._slider.value)
+            if t != self._slider.value:
+                self._slider.value = t  # what the client sent was out of range: corrected
+            self._request(seek=t)
 
         @play.on_click
         def _(_: Any) -> None:
-            threading.Thread(target=self._play, daemon=True).start()
+            self._request(play=True)
 
         @live.on_click
         def _(_: Any) -> None:
-            self.load_replay(None)
+            self._request(load=None)
+
+    def _clamp_time(self, value: Any) -> float:
+        """A replay time within the loaded recording (0 for NaN, infinities, non-numbers)."""
+        data = self._replay
+        end = float(data["t"][-1]) if data is not None else 0.0
+        try:
+            t = float(value)
+        except (TypeError, ValueError):
+            return 0.0
+        return min(max(t, 0.0), end) if math.isfinite(t) else 0.0
+
+    def _request(self, **what: Any) -> None:
+        """Hand a replay request to the worker (newest wins); start it on first use."""
+        with self._lock:
+            self._wanted.update(what)
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._work, name="viz-replay", daemon=True)
+                self._worker.start()
+        self._wake.set()
+
+    def _work(self) -> None:
+        """The replay worker: load, seek and play, one request at a time."""
+        playing_from: float | None = None  # monotonic time of t = 0 while playing
+        while not self._closed:
+            self._wake.wait(1.0 / 30.0 if playing_from is not None else None)
+            self._wake.clear()
+            with self._lock:
+                wanted, self._wanted = self._wanted, {}
+            if "load" in wanted:
+                playing_from = None
+                try:
+                    self.load_replay(wanted["load"])
+                except (KeyError, OSError, ValueError) as exc:  # deleted or unreadable
+                    log.warning("replay of %s failed: %s", wanted["load"], exc)
+                    self._replay = None
+            if "seek" in wanted:
+                self.replay_at(wanted["seek"])
+                if playing_from is not None:
+                    playing_from = time.monotonic() - wanted["seek"]
+            if wanted.get("play") and self._replay is not None and playing_from is None:
+                playing_from = time.monotonic() - self._clamp_time(self._slider.value)
+            if playing_from is not None and self._replay is not None:
+                t = time.monotonic() - playing_from
+                if t > self._replay["t"][-1]:
+                    playing_from = None
+                else:
+                    self._slider.value = round(t, 2)
+                    self.replay_at(t)
+            elif self._replay is None:
+                playing_from = None
 
     def load_replay(self, rec_id: str | None) -> float:
         """Switch the view to a recording (None: back to live); returns its duration, s."""
@@ -212,17 +309,7 @@ class Scene:
         trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
         self._show(sample, trail)
 
-    def _play(self) -> None:
-        data = self._replay
-        if data is None:
-            return
-        start = time.monotonic() - float(self._slider.value)
-        while self._replay is data:
-            t = time.monotonic() - start
-            if t > data["t"][-1]:
-                break
-            self._slider.value = round(t, 2)  # on_update shows the frame
-            time.sleep(1.0 / 30.0)
-
     def close(self) -> None:
+        self._closed = True
+        self._wake.set()
         self.server.stop()
