@@ -99,6 +99,8 @@ class Preset:
             raise PresetError(path.name, f"cannot read the file: {exc}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise PresetError(path.name, f"not valid TOML: {exc}") from exc
+        except RecursionError:  # tomllib recurses per nesting level (~500 is too many)
+            raise PresetError(path.name, "not valid TOML: nested too deep") from None
         data.setdefault("name", path.stem)
         return cls.from_dict(data, source=str(path))
 
@@ -111,7 +113,7 @@ class Preset:
         }  # fmt: skip
         _no_unknown("preset", data, known)
         name = data.get("name")
-        if not isinstance(name, str) or not NAME_RE.match(name):
+        if not isinstance(name, str) or not NAME_RE.fullmatch(name):
             raise PresetError("name", "must be 1-64 of a-z, 0-9, '-' and '_', starting alnum")
         pipeline = data.get("pipeline", "thesis")
         if pipeline not in PIPELINE_GAINS:
@@ -153,7 +155,7 @@ class Preset:
             if not isinstance(data.get(key, ""), str):
                 raise PresetError(key, "must be a string")
         handout = data.get("handout", "")
-        if handout and not re.match(r"^[\w.-]+\.md$", handout):
+        if handout and not re.fullmatch(r"[\w.-]+\.md", handout):
             raise PresetError("handout", "must be a Markdown file name in lab_exercises/")
         return cls(
             name=name, title=data.get("title", name), pipeline=pipeline, modes=modes,

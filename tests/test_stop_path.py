@@ -1,7 +1,8 @@
 """STOP's own path and the web side noticing its own faults (issue 15, findings 1 and 3).
 
 On a real server (uvicorn on loopback, the loop in its own process): STOP is answered
-and applied by the loop while every worker thread is stuck in a planner; a reply that
+and applied by the loop while 45 commands are stuck in a planner (which holds at most
+two worker threads, so the page is still served); a reply that
 arrives after its waiter gave up does not end the loop-reader thread; a reader that
 fails is restarted; ``/healthz`` says false while telemetry is stale.
 """
@@ -18,7 +19,7 @@ import pytest
 from server.api import app as app_module
 from tests.conftest import LabServer
 
-_STUCK = 45  # throw requests held in the planner: more than anyio's 40 worker threads
+_STUCK = 45  # commands held in the planner: more than anyio's 40 worker threads
 
 
 def _lab(lab_server: LabServer):
@@ -37,7 +38,7 @@ def _driver(http: httpx.Client) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
 
 
-def test_stop_reaches_the_loop_while_every_worker_thread_is_stuck_planning(
+def test_stop_reaches_the_loop_while_commands_are_stuck_planning(
     lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     lab = _lab(lab_server)
@@ -63,7 +64,7 @@ def test_stop_reaches_the_loop_while_every_worker_thread_is_stuck_planning(
             )
             for _ in range(_STUCK)
         ]
-        for _ in range(40):  # every worker thread of the server is now inside the planner
+        for _ in range(app_module._PLANNERS):  # the planners are busy, the rest wait
             assert entered.acquire(timeout=20)
         before = lab.runtime.stop_applied
         stop = httpx.post(f"{lab_server.url}/api/stop", json={"reason": "flood"}, timeout=10)
@@ -74,6 +75,10 @@ def test_stop_reaches_the_loop_while_every_worker_thread_is_stuck_planning(
         assert _wait(lambda: lab.runtime.stop_applied >= result["stop_request"])
         assert _wait(lambda: lab_server.state()["mode"] == "stop")
         assert not any(f.done() for f in throws)  # the planners were still stuck throughout
+        # at most _PLANNERS worker threads planning: the page's files still get theirs
+        assert not entered.acquire(timeout=0.5)
+        page = httpx.get(f"{lab_server.url}/static/app.js", timeout=10)
+        assert page.status_code == 200 and "connect" in page.text
     finally:
         release.set()
         for f in throws:

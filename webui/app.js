@@ -613,7 +613,10 @@ $("replay-live").onclick = () => {
 // -- handout --------------------------------------------------------------------------
 async function loadHandout() {
   const h = await api("GET", "/api/handout");
-  $("handout-body").innerHTML = h.html || `<p>${h.title}: no handout for this exercise.</p>`;
+  if (h.html) { $("handout-body").innerHTML = h.html; return; } // rendered on the server from the handout file
+  const p = document.createElement("p");
+  p.textContent = `${h.title}: no handout for this exercise.`; // a preset's title is text, never HTML
+  $("handout-body").replaceChildren(p);
 }
 
 initPlots();

@@ -13,6 +13,7 @@ import contextlib
 import functools
 import json
 import math
+import os
 import time
 import tomllib
 from collections import deque
@@ -21,18 +22,27 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
 
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from server.api import calibration, models
 from server.api.auth import Auth, AuthError, load_password_hash
-from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_large
+from server.api.errors import BODY, COMMAND, GUARD, TEACHER, BodyLimit, responses, too_large
+from server.api.guard import (
+    COMMAND_RATE,
+    STATE_CHANGING,
+    Buckets,
+    RequestGuard,
+    default_allowed_hosts,
+    origin_allowed,
+)
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
@@ -47,6 +57,8 @@ _WS_RATE = 20.0  # messages/s a client may send on average
 _WS_BURST = 40.0
 _WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
 _IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
+ALLOWED_HOSTS_ENV = "FLYINGBALL_ALLOWED_HOSTS"  # more host names, comma-separated ("*": any)
+_PLANNERS = 2  # commands planned at once (worker threads); the rest wait their turn
 TELEMETRY_STALE = 1.0  # s without a batch from the loop (30 a second) before healthz fails
 
 
@@ -63,6 +75,10 @@ class ServerConfig:
     presets_dir: Path | None = None  # default: lab_exercises/
     core_factory: Callable[[dict[str, Any]], Callable[[], Any]] | None = None  # tests
     ready_message: str = ""  # printed once the loop runs
+    #: host names requests may use (Host, Origin); None: localhost, this machine's names
+    #: and addresses, and FLYINGBALL_ALLOWED_HOSTS
+    allowed_hosts: list[str] | None = None
+    command_rate: float = COMMAND_RATE  # state-changing requests/s per client address
 
 
 def _bearer(request: Request) -> str | None:
@@ -108,6 +124,13 @@ class Lab:
         self.lateness: deque[float] = deque(maxlen=12000)  # s, the loop's last 60 s at 200 Hz
         self.loop_counts = {"ticks": 0, "missed": 0, "dropped_batches": 0}
         self.program_run: tuple[str, float] | None = None  # recording id, loop time it ends
+        extra = [h.strip() for h in os.environ.get(ALLOWED_HOSTS_ENV, "").split(",") if h.strip()]
+        self.allowed_hosts = (
+            config.allowed_hosts
+            if config.allowed_hosts is not None
+            else default_allowed_hosts(extra)
+        )
+        self._planning = asyncio.Semaphore(_PLANNERS)  # a throw flood cannot take every worker
 
     # -- start / stop ---------------------------------------------------------------------
     def start(self) -> None:
@@ -314,7 +337,8 @@ class Lab:
         if self.runtime is None:
             raise LoopUnavailable("the control loop is not running")
         try:  # heavy work (planning a throw) here, in a worker thread, never in the loop
-            loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
+            async with self._planning:
+                loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
         except CommandError as exc:
             raise PresetError(exc.field, exc.message) from None
         result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
@@ -405,7 +429,10 @@ def create_app(config: ServerConfig) -> FastAPI:
         description="REST and WebSocket API of the lab server. SI units: m, rad, s, N m.",
     )
     app.state.lab = lab
-    app.add_middleware(BodyLimit)
+    buckets = Buckets(config.command_rate)
+    app.add_middleware(RequestGuard, allowed_hosts=lab.allowed_hosts, buckets=buckets)
+    app.add_middleware(BodyLimit)  # before RequestGuard: an oversized body is a 413 first
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=lab.allowed_hosts)  # outermost
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -564,6 +591,8 @@ def create_app(config: ServerConfig) -> FastAPI:
             raise PresetError("toml", "the file is not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise PresetError("toml", f"not valid TOML: {exc}") from None
+        except RecursionError:  # tomllib recurses per nesting level (~500 is too many)
+            raise PresetError("toml", "not valid TOML: nested too deep") from None
         if name is not None:
             data["name"] = name
         if not isinstance(data.get("name"), str):
@@ -657,8 +686,8 @@ def create_app(config: ServerConfig) -> FastAPI:
     # -- WebSocket --------------------------------------------------------------------
     @app.websocket("/ws")
     async def ws_endpoint(websocket: WebSocket) -> None:
-        origin = websocket.headers.get("origin")
-        if origin and urlparse(origin).netloc != websocket.headers.get("host"):
+        host = websocket.headers.get("host")
+        if not origin_allowed(websocket.headers.get("origin"), host, lab.allowed_hosts):
             await websocket.close(code=1008, reason="cross-origin WebSocket refused")
             return
         await websocket.accept()
@@ -702,6 +731,9 @@ def create_app(config: ServerConfig) -> FastAPI:
         cache = {"Cache-Control": "public, max-age=86400"}  # 4.6 MB; changes only on upgrade
         return FileResponse(path, media_type="text/javascript", headers=cache)
 
+    for route in app.routes:  # RequestGuard's answers, declared where it can give them
+        if isinstance(route, APIRoute) and route.methods & STATE_CHANGING:
+            route.responses = {**responses(*GUARD), **route.responses}
     return app
 
 

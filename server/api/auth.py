@@ -15,6 +15,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -100,6 +101,7 @@ class Auth:
     lease: Lease | None = None
     sessions: dict[str, float] = field(default_factory=dict)  # token -> expiry
     failures: dict[str, deque[float]] = field(default_factory=dict)
+    _login_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     # -- teacher ----------------------------------------------------------------------------
     @property
@@ -115,16 +117,18 @@ class Auth:
                 f"teacher features are disabled: set {PASSWORD_ENV} or run "
                 f"'flyingball set-password --data-dir DATA_DIR' to store a password",
             )
-        recent = self.failures.setdefault(client, deque())
-        while recent and recent[0] < now - self.login_window:
-            recent.popleft()
-        if len(recent) >= self.login_max_failures:
-            wait = recent[0] + self.login_window - now
-            raise AuthError(429, f"too many failed logins; try again in {wait:.0f} s")
+        with self._login_lock:  # logins run in worker threads, many at once
+            recent = self.failures.setdefault(client, deque())
+            while recent and recent[0] < now - self.login_window:
+                recent.popleft()
+            if len(recent) >= self.login_max_failures:
+                wait = recent[0] + self.login_window - now
+                raise AuthError(429, f"too many failed logins; try again in {wait:.0f} s")
+            recent.append(now)  # counted as failed before the slow check: concurrent tries see it
         if not verify_password(password, self.password_hash):
-            recent.append(now)
             raise AuthError(401, "wrong password")
-        recent.clear()
+        with self._login_lock:
+            recent.clear()
         token = "t-" + secrets.token_urlsafe(24)
         self.sessions[token] = now + self.session_ttl
         return token

@@ -50,12 +50,17 @@ class FieldErrorBody(BaseModel):
 _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
     400: (ErrorBody, "the body cannot be parsed (e.g. JSON nested too deep)"),
     401: (ErrorBody, "no token (take the lease or log in), or a wrong password"),
-    403: (ErrorBody, "this token's role may not do this, or the session expired"),
+    403: (
+        ErrorBody,
+        "this token's role may not do this, the session expired, or the request "
+        "came from another site's page",
+    ),
     404: (ErrorBody, "no such preset or recording"),
     409: (ErrorBody, "someone else drives, a recording runs, or the rig is not the sim"),
     413: (TooLargeBody, "the request body is larger than the limit"),
+    415: (ErrorBody, "the body's content type is not JSON (or TOML for an import)"),
     422: (FieldErrorBody, "a value is invalid: the field and its allowed range"),
-    429: (ErrorBody, "too many failed logins from this address; wait"),
+    429: (ErrorBody, "too many failed logins or requests from this address; wait"),
     503: (ErrorBody, "the control loop is not running or did not answer; no teacher password"),
     507: (ErrorBody, "the data directory's disk is full"),
 }
@@ -63,6 +68,7 @@ _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
 BODY = (400, 413, 422)  # any route that reads a JSON body
 COMMAND = (*BODY, 401, 403, 503)  # a command to the loop (driver or teacher)
 TEACHER = (401, 403, 422, 503)  # a teacher action that may switch the exercise
+GUARD = (403, 415, 429)  # every state-changing route (server.api.guard.RequestGuard)
 
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:

@@ -42,7 +42,7 @@ def version() -> str:
 
 def check_id(rec_id: str) -> str:
     """``rec_id`` if it is a valid recording id, else ``ValueError`` naming the rule."""
-    if not _ID.match(rec_id):
+    if not _ID.fullmatch(rec_id):
         raise ValueError(
             "recording id: 1-80 characters of letters, digits, '_' and '-', starting with a "
             f"letter or digit; got {rec_id!r}"

@@ -7,43 +7,50 @@ process, which puts the rig in its safe state first.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
-import socket
 import sys
 from pathlib import Path
 
 import uvicorn
 
 from server.api.app import ServerConfig, create_app
+from server.api.guard import guarded_h11, lan_address
 
 WS_MAX_SIZE = 64 * 1024  # bytes; larger WebSocket frames are refused
-
-
-def _lan_address() -> str:
-    """This machine's address on the local network (no packet is sent)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.connect(("10.255.255.255", 1))
-            return s.getsockname()[0]
-        except OSError:
-            return "127.0.0.1"
+#: open connections (HTTP and WebSocket) before uvicorn answers 503; under LimitNOFILE
+MAX_CONNECTIONS = 2048
+KEEP_ALIVE = 5.0  # s an idle keep-alive connection stays open after a response
+MAX_HEAD_BYTES = 16 * 1024  # request line and headers
+#: the reverse proxy's address whose X-Forwarded-For is believed; unset: none is
+FORWARDED_ENV = "FLYINGBALL_FORWARDED_ALLOW_IPS"
 
 
 def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
-    """The uvicorn settings of the lab (small WebSocket frames; pings find dead clients)."""
+    """The uvicorn settings of the lab: small WebSocket frames, pings that find dead
+    clients, bounded connections (per client and in all), a deadline for requests to
+    arrive whole, and X-Forwarded-For trusted only from ``FLYINGBALL_FORWARDED_ALLOW_IPS``
+    (uvicorn's default trusts it from 127.0.0.1)."""
+    forwarded = os.environ.get(FORWARDED_ENV, "").strip()
     return uvicorn.Config(
         app,
         host=host,
         port=port,
         log_level="warning",
+        http=guarded_h11(),
         ws_max_size=WS_MAX_SIZE,
         ws_ping_interval=10.0,
         ws_ping_timeout=10.0,
+        limit_concurrency=MAX_CONNECTIONS,
+        timeout_keep_alive=KEEP_ALIVE,
+        h11_max_incomplete_event_size=MAX_HEAD_BYTES,
+        proxy_headers=bool(forwarded),
+        forwarded_allow_ips=forwarded or None,
     )
 
 
 def serve(args: argparse.Namespace) -> int:
-    shown = _lan_address() if args.host in ("0.0.0.0", "::") else args.host
+    shown = lan_address() if args.host in ("0.0.0.0", "::") else args.host
     config = ServerConfig(
         data_dir=Path(args.data_dir),
         rig=args.rig or "sim",
