@@ -2,7 +2,7 @@
 
 Starts the server (a subprocess), records 2 s, then for ``--duration`` s floods it from
 other loopback addresses (127.0.0.2-7, a second process) while this process presses
-STOP (``POST /api/stop``, a new connection each time, from 127.0.0.1) every 100 ms:
+STOP (``POST /api/stop`` on a new connection each time, from 127.0.0.1) every 100 ms:
 
 - 1010 connections that send a request line and a Host header and nothing more;
 - 200 connections that send one byte every 5 s;
@@ -129,34 +129,63 @@ async def _viser(port: int, slider: str, play: str, stop_at: float) -> None:
             await asyncio.sleep(0.5)
 
 
-def _floods(url: str, token: str, viser_ids: tuple[int, str, str], duration: float) -> None:
-    """The flooding process: every flood at once, until ``duration`` s have passed."""
+FLOODS = ("idle", "drip", "throws", "ws", "viser")
+
+
+def _floods(
+    url: str, token: str, viser_ids: tuple[int, str, str], duration: float, only: list[str]
+) -> None:
+    """The flooding process: the floods in ``only`` at once, until ``duration`` s passed."""
     port = int(url.rsplit(":", 1)[1])
     stop_at = time.monotonic() + duration
+    floods = {
+        "idle": lambda: _idle(port, stop_at),
+        "drip": lambda: _drip(port, stop_at),
+        "throws": lambda: _throws(url, token, stop_at),
+        "ws": lambda: _ws_flood(url, stop_at),
+        "viser": lambda: _viser(*viser_ids, stop_at),
+    }
 
     async def run() -> None:
-        await asyncio.gather(
-            _idle(port, stop_at), _drip(port, stop_at), _throws(url, token, stop_at),
-            _ws_flood(url, stop_at), _viser(*viser_ids, stop_at),
-        )  # fmt: skip
+        await asyncio.gather(*(floods[name]() for name in only))
 
     asyncio.run(run())
 
 
+def _stop_once(port: int) -> tuple[float, str]:
+    """One STOP on a new connection, as a page's button would send it: (ms, status line).
+    A raw socket, so the figure is the server's (an ``httpx.post`` spends 40-70 ms here
+    building its client)."""
+    body = b'{"reason": "benchmark"}'
+    head = (b"POST /api/stop HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b"Content-Length: %d\r\nConnection: close\r\n\r\n")  # fmt: skip
+    request = head % len(body) + body
+    t0 = time.perf_counter()
+    with socket.create_connection(("127.0.0.1", port), 10) as s:
+        s.sendall(request)
+        answer = b""
+        while chunk := s.recv(65536):
+            answer += chunk
+    ms = (time.perf_counter() - t0) * 1e3
+    head, _, payload = answer.partition(b"\r\n\r\n")
+    status = head.split(b"\r\n")[0].decode("latin-1")
+    return ms, status if b'"mode":"stop"' in payload else f"{status} {payload[:80]!r}"
+
+
 def _stops(url: str, duration: float) -> tuple[list[float], list[str]]:
-    """Press STOP every PERIOD s (a new connection each time): latencies (ms), failures."""
+    """Press STOP every PERIOD s: the latencies (ms) of the answered, the failures."""
+    port = int(url.rsplit(":", 1)[1])
     latencies, failures = [], []
     end = time.monotonic() + duration
     while time.monotonic() < end:
         t0 = time.perf_counter()
         try:
-            r = httpx.post(f"{url}/api/stop", json={"reason": "benchmark"}, timeout=10)
-            ms = (time.perf_counter() - t0) * 1e3
-            if r.status_code == 200 and r.json()["result"]["mode"] == "stop":
+            ms, status = _stop_once(port)
+            if status == "HTTP/1.1 200 OK":
                 latencies.append(ms)
             else:
-                failures.append(f"{r.status_code} {r.text[:80]}")
-        except httpx.HTTPError as exc:
+                failures.append(status)
+        except OSError as exc:
             failures.append(f"{type(exc).__name__}: {exc}")
         time.sleep(max(0.0, PERIOD - (time.perf_counter() - t0)))
     return latencies, failures
@@ -165,6 +194,8 @@ def _stops(url: str, duration: float) -> tuple[list[float], list[str]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=20.0, help="s of floods (default 20)")
+    ap.add_argument("--only", nargs="+", choices=FLOODS, default=list(FLOODS),
+                    help="run only these floods (default: all at once)")  # fmt: skip
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as data:
         proc, url = start_server(data)
@@ -181,7 +212,8 @@ def main() -> int:
             ids = _viser_ids(url)
             quiet, _ = _stops(url, 3.0)
             flood = mp.get_context("spawn").Process(
-                target=_floods, args=(url, token, (viser_port, *ids), args.duration + 5.0)
+                target=_floods,
+                args=(url, token, (viser_port, *ids), args.duration + 5.0, args.only),
             )
             flood.start()
             time.sleep(3.0)  # the floods are under way
@@ -208,7 +240,8 @@ def main() -> int:
           f"{timing['ticks']} deadlines")  # fmt: skip
     ok = p99 < TARGET_P99_MS and not failures and health["ok"]
     print(
-        f"stop_latency: p99 {p99:.1f} ms under floods, {len(failures)} failed: "
+        f"stop_latency: p99 {p99:.1f} ms under floods ({', '.join(args.only)}), "
+        f"{len(failures)} failed: "
         f"{'PASS' if ok else 'FAIL'} (target p99 < {TARGET_P99_MS:g} ms, none failed)"
     )
     return 0 if ok else 1
