@@ -116,7 +116,9 @@ def _lab(root: Path, **options) -> Iterator[LabServer]:
 @pytest.fixture(scope="module")
 def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
     """A running ``flyingball serve`` equivalent on 127.0.0.1 with its own data dir."""
-    with _lab(tmp_path_factory.mktemp("lab"), viser_port=0, lease_timeout=30.0) as lab:
+    # no revoke cool-down: tests revoke a lease and take it again from the same address
+    options = {"viser_port": 0, "lease_timeout": 30.0, "revoke_cooldown": 0.0}
+    with _lab(tmp_path_factory.mktemp("lab"), **options) as lab:
         yield lab
 
 

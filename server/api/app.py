@@ -72,6 +72,9 @@ class ServerConfig:
     seed: int = 0
     rate_hz: float = 200.0
     lease_timeout: float = 60.0
+    lease_idle: float = 600.0  # s without a command before any lease ends (teacher-set)
+    revoke_cooldown: float = 60.0  # s before a driver the teacher revoked may drive again
+    recording_max_s: float = 900.0  # s a recording may run before it is stopped
     presets_dir: Path | None = None  # default: lab_exercises/
     core_factory: Callable[[dict[str, Any]], Callable[[], Any]] | None = None  # tests
     ready_message: str = ""  # printed once the loop runs
@@ -99,7 +102,12 @@ class Lab:
     def __init__(self, config: ServerConfig) -> None:
         self.config = config
         config.data_dir.mkdir(parents=True, exist_ok=True)
-        self.auth = Auth(load_password_hash(config.data_dir), lease_timeout=config.lease_timeout)
+        self.auth = Auth(
+            load_password_hash(config.data_dir),
+            lease_timeout=config.lease_timeout,
+            idle_timeout=config.lease_idle,
+            revoke_cooldown=config.revoke_cooldown,
+        )
         self.hub = Hub()
         self.recorder = Recorder(config.data_dir)
         self.store = PresetStore(config.data_dir, config.presets_dir)
@@ -197,6 +205,8 @@ class Lab:
                 with contextlib.suppress(OSError):  # closing it may fail the same way
                     self.recorder.stop()
                 self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            if self.recorder.active and self.recorder.length() >= self.config.recording_max_s:
+                self._stop_long_recording()
             clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
             self.hub.broadcast(
                 json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
@@ -209,6 +219,20 @@ class Lab:
                 self.end_program_run("the program was stopped by a command")
             elif samples and samples[-1]["t"] >= self.program_run[1]:
                 self.end_program_run("the program finished")
+
+    def _stop_long_recording(self) -> None:
+        """A recording that reached the length limit is stopped (a forgotten one would
+        fill the disk)."""
+        rec_id, limit = self.recorder.active, self.config.recording_max_s
+        if self.program_run is not None and self.program_run[0] == rec_id:
+            self.program_run = None
+        try:
+            self.recorder.stop()
+        except OSError as exc:
+            self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            return
+        message = f"recording {rec_id} stopped: it reached the length limit of {limit:g} s"
+        self.publish_event({"kind": "recording", "message": message})
 
     # -- the exercise's program as a graded run -------------------------------------------
     def recording_meta(self) -> dict[str, Any]:
@@ -261,6 +285,8 @@ class Lab:
             "loop_failure": self.runtime.failure if self.runtime else "",
             "sample": {k: _finite(v) for k, v in self.latest.items()},
             "driver": self.auth.driver_info(),
+            "driver_idle_minutes": self.auth.idle_timeout / 60.0,
+            "recording_max_s": self.config.recording_max_s,
             "preset": self.preset.name,
             "preset_title": self.preset.title,
             "limits": {
@@ -515,6 +541,14 @@ def create_app(config: ServerConfig) -> FastAPI:
         if released:
             lab.driver_lost("the driver lease was released")
         return {"released": released}
+
+    @app.put("/api/driver/idle", responses=responses(*BODY, 401, 403))
+    async def set_lease_idle(body: models.LeaseIdle, token: str | None = token_dep):
+        """Teacher: a lease ends after this many minutes without a command (even while
+        its WebSocket stays open)."""
+        lab.auth.require_teacher(token)
+        lab.auth.idle_timeout = body.minutes * 60.0
+        return {"ok": True, "minutes": body.minutes}
 
     @app.post("/api/login", responses=responses(*BODY, 401, 429, 503))
     async def login(body: models.LoginBody, request: Request) -> dict[str, Any]:

@@ -85,8 +85,12 @@ class AuthError(Exception):
 class Lease:
     token: str
     owner: str  # a label for the UI (client address)
-    last_seen: float
+    last_seen: float  # the token's last use (a command, an auth, a heartbeat)
     ws_bound: int = 0  # open WebSocket connections that authenticated with this token
+    last_command: float = 0.0  # the driver's last command (idle expiry)
+
+    def __post_init__(self) -> None:
+        self.last_command = self.last_command or self.last_seen
 
 
 @dataclass
@@ -95,12 +99,15 @@ class Auth:
 
     password_hash: str | None
     lease_timeout: float = 60.0  # s without a command or heartbeat
+    idle_timeout: float = 600.0  # s without a command: the lease ends, WebSocket or not
+    revoke_cooldown: float = 60.0  # s before a driver the teacher revoked may drive again
     session_ttl: float = 4 * 3600.0  # s, teacher sessions
     login_window: float = 60.0  # s
     login_max_failures: int = 5  # per client address per window
     lease: Lease | None = None
     sessions: dict[str, float] = field(default_factory=dict)  # token -> expiry
     failures: dict[str, deque[float]] = field(default_factory=dict)
+    revoked: dict[str, float] = field(default_factory=dict)  # owner -> may drive again at
     _login_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     # -- teacher ----------------------------------------------------------------------------
@@ -148,10 +155,14 @@ class Auth:
 
     # -- driver ---------------------------------------------------------------------------
     def expire(self, now: float | None = None) -> Lease | None:
-        """Drop the lease if it timed out; returns the dropped lease."""
+        """Drop the lease if it timed out (no use for ``lease_timeout`` without a WebSocket,
+        or no command for ``idle_timeout``); returns the dropped lease."""
         now = time.monotonic() if now is None else now
         lease = self.lease
-        if lease is not None and lease.ws_bound == 0 and now - lease.last_seen > self.lease_timeout:
+        if lease is None:
+            return None
+        quiet = lease.ws_bound == 0 and now - lease.last_seen > self.lease_timeout
+        if quiet or now - lease.last_command > self.idle_timeout:
             self.lease = None
             return lease
         return None
@@ -162,14 +173,26 @@ class Auth:
         self.expire(now)
         if self.lease is not None:
             raise AuthError(409, f"{self.lease.owner} is driving; ask them or the teacher")
+        self.revoked = {o: t for o, t in self.revoked.items() if t > now}
+        if owner in self.revoked:
+            wait = self.revoked[owner] - now
+            raise AuthError(
+                409, f"the teacher ended your lease; you may drive again in {wait:.0f} s"
+            )
         self.lease = Lease("d-" + secrets.token_urlsafe(24), owner, now)
         return self.lease.token
 
     def release(self, token: str | None, now: float | None = None) -> bool:
-        """Release the lease: its own driver, or the teacher (revoke). False if nothing held."""
+        """Release the lease: its own driver, or the teacher (revoke: that driver may not
+        take it again for ``revoke_cooldown`` s). False if nothing held."""
+        now = time.monotonic() if now is None else now
         if self.lease is None:
             return False
-        if self.is_driver(token, now, touch=False) or self.is_teacher(token, now):
+        if self.is_driver(token, now, touch=False):
+            self.lease = None
+            return True
+        if self.is_teacher(token, now):
+            self.revoked[self.lease.owner] = now + self.revoke_cooldown
             self.lease = None
             return True
         raise AuthError(403, "only the driver or the teacher can release the lease")
@@ -189,6 +212,8 @@ class Auth:
         if not token:
             raise AuthError(401, "commands need a token: take the driver lease (POST /api/driver)")
         if self.is_driver(token, now):
+            assert self.lease is not None
+            self.lease.last_command = time.monotonic() if now is None else now
             return "driver"
         if self.is_teacher(token, now):
             return "teacher"

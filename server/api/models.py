@@ -94,3 +94,9 @@ class CommandMessage(_Strict):
 
 
 WsMessage = Annotated[AuthMessage | CommandMessage, Field(discriminator="type")]
+
+
+class LeaseIdle(_Strict):
+    """Teacher: how long a driver may hold the lease without sending a command."""
+
+    minutes: float = Field(ge=1.0, le=240.0, description="idle time before the lease ends, min")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
 import re
@@ -20,7 +21,7 @@ import time
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -51,9 +52,40 @@ def check_id(rec_id: str) -> str:
 
 
 def _atomic_write(path: Path, text: str) -> None:
+    """Replace ``path`` whole or not at all (no ``.tmp`` is left when the disk is full)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _csv_text(rows: list[list[Any]]) -> bytes:
+    out = io.StringIO(newline="")
+    csv.writer(out).writerows(rows)
+    return out.getvalue().encode()
+
+
+def _summary_columns(path: Path) -> tuple[dict[str, list[Any]], int]:
+    """The summary's columns of a recording CSV and its row count; a torn last row (the
+    server was killed mid-write) is cut off the file first."""
+    data = path.read_bytes()
+    whole = data[: data.rfind(b"\n") + 1]
+    if len(whole) != len(data):
+        with path.open("r+b") as f:
+            f.truncate(len(whole))
+    reader = csv.DictReader(io.StringIO(whole.decode("utf-8", "replace"), newline=""))
+    columns: dict[str, list[Any]] = {c: [] for c in _SUMMARY_COLUMNS}
+    for row in reader:
+        for c, values in columns.items():
+            cell = row.get(c) or ""
+            if c in ("mode", "contact"):
+                values.append(cell)
+            else:
+                values.append(float(cell) if cell else math.nan)
+    return columns, len(columns["t"])
 
 
 def json_safe(value: Any) -> Any:
@@ -103,12 +135,48 @@ class Recorder:
         self.folder = data_dir / "recordings"
         self.folder.mkdir(parents=True, exist_ok=True)
         self.active: str | None = None
-        self._file: TextIO | None = None
-        self._writer: Any = None
+        self._file: BinaryIO | None = None
+        self._pending: list[list[Any]] = []  # rows not yet on disk
         self._meta: dict[str, Any] = {}
         self._last_flush = 0.0
         self._columns: dict[str, list[Any]] = {}
         self._events: list[dict[str, Any]] = []
+        self.repaired = self.repair()
+
+    def repair(self) -> list[str]:
+        """Finish what a killed server or a full disk left (at start-up): a sidecar with
+        no stop time is completed from its CSV (samples, stop time = the CSV's last write,
+        summary and criteria; the loop's events are lost with the process), a torn last
+        row is cut off, stray ``.tmp`` files and CSVs of failed starts (no sidecar, no
+        rows) are removed. Returns the ids completed."""
+        for tmp in self.folder.glob("*.tmp"):
+            tmp.unlink(missing_ok=True)
+        done = []
+        for csv_path in sorted(self.folder.glob("*.csv")):
+            meta_path = csv_path.with_suffix(".json")
+            if not meta_path.exists():
+                if csv_path.read_bytes().count(b"\n") <= 1:  # at most the header
+                    csv_path.unlink()
+                continue
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, ValueError):
+                continue  # listed as "sidecar unreadable"
+            if not isinstance(meta, dict) or meta.get("stopped"):
+                continue
+            columns, rows = _summary_columns(csv_path)
+            stamp = datetime.fromtimestamp(csv_path.stat().st_mtime, UTC).isoformat()
+            criteria = (meta.get("preset") or {}).get("criteria", {})
+            meta.update(
+                samples=rows,
+                stopped=stamp,
+                summary=run_summary(columns, [], criteria),
+                repaired="completed at start-up from the CSV: the server stopped while recording",
+            )
+            with contextlib.suppress(OSError):
+                _atomic_write(meta_path, json.dumps(meta, indent=2))
+                done.append(meta_path.stem)
+        return done
 
     def start(self, name: str | None, meta: dict[str, Any]) -> str:
         """Open a new recording; ``name`` (optional) becomes part of its id."""
@@ -129,16 +197,17 @@ class Recorder:
             "samples": 0,
             **meta,
         }
-        file = (self.folder / f"{rec_id}.csv").open("w", newline="")
-        try:  # a full disk fails here: no half-open recording is left behind
-            csv.writer(file).writerow(COLUMNS)
-            file.flush()
+        csv_path = self.folder / f"{rec_id}.csv"
+        file = csv_path.open("wb", buffering=0)  # whole rows reach the disk, or none
+        try:  # a full disk fails here: no half-open recording (and no file) is left behind
+            _write_all(file, _csv_text([list(COLUMNS)]))
             _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
         except OSError:
             with contextlib.suppress(OSError):
                 file.close()
+            csv_path.unlink(missing_ok=True)
             raise
-        self._file, self._writer = file, csv.writer(file)
+        self._file, self._pending = file, []
         self.active = rec_id
         self._last_flush = time.monotonic()
         self._columns = {c: [] for c in _SUMMARY_COLUMNS}
@@ -146,18 +215,40 @@ class Recorder:
         return rec_id
 
     def write(self, samples: list[dict[str, Any]]) -> None:
-        """Append samples; flush when the last flush is a second old."""
-        if self._writer is None or self._file is None:
+        """Append samples; they reach the disk once the last flush is a second old."""
+        if self._file is None:
             return
         for s in samples:
-            self._writer.writerow([csv_cell(s.get(c, math.nan)) for c in COLUMNS])
+            self._pending.append([csv_cell(s.get(c, math.nan)) for c in COLUMNS])
             for c, values in self._columns.items():
                 values.append(s.get(c, math.nan))
         self._meta["samples"] += len(samples)
         now = time.monotonic()
         if now - self._last_flush >= FLUSH_PERIOD:
-            self._file.flush()
+            self._flush()
             self._last_flush = now
+
+    def _flush(self) -> None:
+        """Write the pending rows; on a full disk, cut the file back to its last whole row
+        (a short write can end mid-row) and raise."""
+        assert self._file is not None
+        rows, self._pending = self._pending, []
+        if not rows:
+            return
+        good = self._file.tell()
+        try:
+            _write_all(self._file, _csv_text(rows))
+        except OSError:
+            with contextlib.suppress(OSError):
+                self._file.truncate(good)
+                self._file.seek(good)
+            self._meta["samples"] -= len(rows)  # what the disk holds
+            raise
+
+    def length(self) -> float:
+        """Loop seconds the active recording spans (0 before its second sample)."""
+        t = self._columns.get("t") or [0.0]
+        return float(t[-1]) - float(t[0])
 
     def note_events(self, events: list[dict[str, Any]]) -> None:
         """Keep the loop's events (mode changes, throw results) for the run summary."""
@@ -171,9 +262,11 @@ class Recorder:
         if rec_id is None or self._file is None:
             return None
         try:
-            self._file.close()  # may raise (disk full): the recording ends all the same
+            self._flush()  # may raise (disk full): the recording ends all the same
         finally:
-            self._file = self._writer = None
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
             self.active = None
         self._meta["stopped"] = datetime.now(UTC).isoformat()
         criteria = (self._meta.get("preset") or {}).get("criteria", {})
@@ -212,3 +305,13 @@ class Recorder:
         if not path.is_file():
             raise KeyError(rec_id)
         return path
+
+
+def _write_all(file: BinaryIO, data: bytes) -> None:
+    """``data`` to an unbuffered file, looping over short writes (OSError when full)."""
+    view = memoryview(data)
+    while view:
+        n = file.write(view)
+        if not n:
+            raise OSError(28, "No space left on device")
+        view = view[n:]
