@@ -133,10 +133,11 @@ def run_for_life(
     on_trip: Callable[[str], None] | None = None,
     pause: float = 1.0,
     clock: Callable[[], float] = time.perf_counter,
+    idle: Callable[[], None] | None = None,
 ) -> None:
     """:func:`run_realtime` until ``stop`` is set; after a trip (the core already in its
-    safe state) tell ``on_trip``, wait ``pause`` seconds and go on at the loop time where
-    it stopped, never back at 0."""
+    safe state) tell ``on_trip``, rest ``pause`` seconds (calling ``idle`` every 20 ms)
+    and go on at the loop time where it stopped, never back at 0."""
     t_next = 0.0
     while not stop.is_set():
         stats = run_realtime(core, stop, on_tick, clock=clock, t0=t_next)
@@ -144,4 +145,7 @@ def run_for_life(
         if stats.tripped:
             if on_trip is not None:
                 on_trip(stats.tripped)
-            stop.wait(pause)
+            deadline = time.monotonic() + pause
+            while time.monotonic() < deadline and not stop.wait(min(0.02, pause)):
+                if idle is not None:
+                    idle()

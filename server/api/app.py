@@ -13,6 +13,7 @@ import contextlib
 import functools
 import json
 import math
+import os
 import time
 import tomllib
 from collections import deque
@@ -21,18 +22,27 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
 
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from server.api import calibration, models
 from server.api.auth import Auth, AuthError, load_password_hash
-from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_large
+from server.api.errors import BODY, COMMAND, GUARD, TEACHER, BodyLimit, responses, too_large
+from server.api.guard import (
+    COMMAND_RATE,
+    STATE_CHANGING,
+    Buckets,
+    RequestGuard,
+    default_allowed_hosts,
+    origin_allowed,
+)
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
@@ -48,6 +58,9 @@ _WS_RATE = 20.0  # messages/s a client may send on average
 _WS_BURST = 40.0
 _WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
 _IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
+ALLOWED_HOSTS_ENV = "FLYINGBALL_ALLOWED_HOSTS"  # more host names, comma-separated ("*": any)
+_PLANNERS = 2  # commands planned at once (worker threads); the rest wait their turn
+TELEMETRY_STALE = 1.0  # s without a batch from the loop (30 a second) before healthz fails
 
 
 @dataclass
@@ -61,9 +74,16 @@ class ServerConfig:
     seed: int = 0
     rate_hz: float = 200.0
     lease_timeout: float = 60.0
+    lease_idle: float = 600.0  # s without a command before any lease ends (teacher-set)
+    revoke_cooldown: float = 60.0  # s before a driver the teacher revoked may drive again
+    recording_max_s: float = 900.0  # s a recording may run before it is stopped
     presets_dir: Path | None = None  # default: lab_exercises/
     core_factory: Callable[[dict[str, Any]], Callable[[], Any]] | None = None  # tests
     ready_message: str = ""  # printed once the loop runs
+    #: host names requests may use (Host, Origin); None: localhost, this machine's names
+    #: and addresses, and FLYINGBALL_ALLOWED_HOSTS
+    allowed_hosts: list[str] | None = None
+    command_rate: float = COMMAND_RATE  # state-changing requests/s per client address
 
 
 def _bearer(request: Request) -> str | None:
@@ -84,7 +104,12 @@ class Lab:
     def __init__(self, config: ServerConfig) -> None:
         self.config = config
         config.data_dir.mkdir(parents=True, exist_ok=True)
-        self.auth = Auth(load_password_hash(config.data_dir), lease_timeout=config.lease_timeout)
+        self.auth = Auth(
+            load_password_hash(config.data_dir),
+            lease_timeout=config.lease_timeout,
+            idle_timeout=config.lease_idle,
+            revoke_cooldown=config.revoke_cooldown,
+        )
         self.hub = Hub()
         self.recorder = Recorder(config.data_dir)
         self.store = PresetStore(config.data_dir, config.presets_dir)
@@ -109,6 +134,13 @@ class Lab:
         self.lateness: deque[float] = deque(maxlen=12000)  # s, the loop's last 60 s at 200 Hz
         self.loop_counts = {"ticks": 0, "missed": 0, "dropped_batches": 0}
         self.program_run: tuple[str, float] | None = None  # recording id, loop time it ends
+        extra = [h.strip() for h in os.environ.get(ALLOWED_HOSTS_ENV, "").split(",") if h.strip()]
+        self.allowed_hosts = (
+            config.allowed_hosts
+            if config.allowed_hosts is not None
+            else default_allowed_hosts(extra)
+        )
+        self._planning = asyncio.Semaphore(_PLANNERS)  # a throw flood cannot take every worker
 
     # -- start / stop ---------------------------------------------------------------------
     def start(self) -> None:
@@ -164,7 +196,8 @@ class Lab:
                 trail = [(s["ball_x"], s["ball_y"]) for s in samples]
                 self.scene.update(samples[-1], trail)
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self._dispatch, batch)
+            with contextlib.suppress(RuntimeError):  # the event loop closed: shutting down
+                self.loop.call_soon_threadsafe(self._dispatch, batch)
 
     def _dispatch(self, batch: dict[str, Any]) -> None:
         self.batches += 1
@@ -182,6 +215,8 @@ class Lab:
                 with contextlib.suppress(OSError):  # closing it may fail the same way
                     self.recorder.stop()
                 self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            if self.recorder.active and self.recorder.length() >= self.config.recording_max_s:
+                self._stop_long_recording()
             clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
             self.hub.broadcast(
                 json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
@@ -194,6 +229,20 @@ class Lab:
                 self.end_program_run("the program was stopped by a command")
             elif samples and samples[-1]["t"] >= self.program_run[1]:
                 self.end_program_run("the program finished")
+
+    def _stop_long_recording(self) -> None:
+        """A recording that reached the length limit is stopped (a forgotten one would
+        fill the disk)."""
+        rec_id, limit = self.recorder.active, self.config.recording_max_s
+        if self.program_run is not None and self.program_run[0] == rec_id:
+            self.program_run = None
+        try:
+            self.recorder.stop()
+        except OSError as exc:
+            self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
+            return
+        message = f"recording {rec_id} stopped: it reached the length limit of {limit:g} s"
+        self.publish_event({"kind": "recording", "message": message})
 
     # -- the exercise's program as a graded run -------------------------------------------
     def recording_meta(self) -> dict[str, Any]:
@@ -248,6 +297,8 @@ class Lab:
             "loop_failure": self.runtime.failure if self.runtime else "",
             "sample": {k: _finite(v) for k, v in self.latest.items()},
             "driver": self.auth.driver_info(),
+            "driver_idle_minutes": self.auth.idle_timeout / 60.0,
+            "recording_max_s": self.config.recording_max_s,
             "preset": self.preset.name,
             "preset_title": self.preset.title,
             "limits": {
@@ -306,14 +357,26 @@ class Lab:
             raise AuthError(409, f"{cmd.type} works only on the simulated rig")
         return cmd.model_dump()
 
+    def emergency_stop(self, reason: str) -> dict[str, Any]:
+        """STOP on its own path (anyone, any time): written to shared memory, which the
+        loop reads every tick; no thread pool, lock, planner or reply is waited for."""
+        if self.runtime is None:
+            raise LoopUnavailable("the control loop is not running")
+        request = self.runtime.request_stop(reason)
+        self.runtime.status = {**self.runtime.status, "mode": "stop"}  # as the next batch will
+        return {"ok": True, "mode": "stop", "stop_request": request}
+
     async def command(self, cmd: Any, token: str | None) -> Any:
         """Authorise, validate and send one command; returns the loop's reply."""
-        role = "anyone" if isinstance(cmd, models.StopCommand) else self.auth.require_command(token)
+        if isinstance(cmd, models.StopCommand):
+            return self.emergency_stop(cmd.reason)
+        role = self.auth.require_command(token)
         loop_cmd = self.validate(cmd, role)
         if self.runtime is None:
             raise LoopUnavailable("the control loop is not running")
         try:  # heavy work (planning a throw) here, in a worker thread, never in the loop
-            loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
+            async with self._planning:
+                loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
         except CommandError as exc:
             raise PresetError(exc.field, exc.message) from None
         result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
@@ -352,12 +415,15 @@ class Lab:
         self.publish_event({"kind": "driver", "message": why, "driver": None})
         mode = self.runtime.status.get("mode") if self.runtime else None
         if self.runtime is not None and self.runtime.running and mode in ("throw", "revolve"):
-            self.runtime.submit({"type": "stop", "reason": f"{why} during {mode}"})
+            self.emergency_stop(f"{why} during {mode}")
 
     async def housekeeping(self) -> None:
-        """Lease expiry (1 Hz check) and a state message to every client at 2 Hz."""
+        """Lease expiry (1 Hz check), the loop reader kept alive, and a state message to
+        every client at 2 Hz."""
         while True:
             await asyncio.sleep(0.5)
+            if self.runtime is not None and self.runtime.ensure_reader():
+                self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
             if self.auth.expire() is not None:
                 self.driver_lost("the driver lease expired (inactivity)")
             self.hub.broadcast(json.dumps({"type": "state", **self.state()}, default=str))
@@ -413,7 +479,10 @@ def create_app(config: ServerConfig) -> FastAPI:
         description="REST and WebSocket API of the lab server. SI units: m, rad, s, N m.",
     )
     app.state.lab = lab
-    app.add_middleware(BodyLimit)
+    buckets = Buckets(config.command_rate)
+    app.add_middleware(RequestGuard, allowed_hosts=lab.allowed_hosts, buckets=buckets)
+    app.add_middleware(BodyLimit)  # before RequestGuard: an oversized body is a 413 first
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=lab.allowed_hosts)  # outermost
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -455,8 +524,13 @@ def create_app(config: ServerConfig) -> FastAPI:
     # -- status -----------------------------------------------------------------------
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
+        """``ok`` only while the loop runs and its telemetry is fresh (a batch within
+        ``TELEMETRY_STALE`` s): a stuck reader or a frozen loop shows here."""
         running = bool(lab.runtime and lab.runtime.running)
-        return {"ok": running, "loop": running, "batches": lab.batches}
+        age = time.monotonic() - lab.runtime.last_batch if lab.runtime else None
+        fresh = age is not None and age < TELEMETRY_STALE
+        return {"ok": running and fresh, "loop": running, "telemetry_fresh": fresh,
+                "telemetry_age": age, "batches": lab.batches}  # fmt: skip
 
     @app.get("/api/state")
     async def get_state() -> dict[str, Any]:
@@ -491,6 +565,14 @@ def create_app(config: ServerConfig) -> FastAPI:
         if released:
             lab.driver_lost("the driver lease was released")
         return {"released": released}
+
+    @app.put("/api/driver/idle", responses=responses(*BODY, 401, 403))
+    async def set_lease_idle(body: models.LeaseIdle, token: str | None = token_dep):
+        """Teacher: a lease ends after this many minutes without a command (even while
+        its WebSocket stays open)."""
+        lab.auth.require_teacher(token)
+        lab.auth.idle_timeout = body.minutes * 60.0
+        return {"ok": True, "minutes": body.minutes}
 
     @app.post("/api/login", responses=responses(*BODY, 401, 429, 503))
     async def login(body: models.LoginBody, request: Request) -> dict[str, Any]:
@@ -567,6 +649,8 @@ def create_app(config: ServerConfig) -> FastAPI:
             raise PresetError("toml", "the file is not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise PresetError("toml", f"not valid TOML: {exc}") from None
+        except RecursionError:  # tomllib recurses per nesting level (~500 is too many)
+            raise PresetError("toml", "not valid TOML: nested too deep") from None
         if name is not None:
             data["name"] = name
         if not isinstance(data.get("name"), str):
@@ -660,8 +744,8 @@ def create_app(config: ServerConfig) -> FastAPI:
     # -- WebSocket --------------------------------------------------------------------
     @app.websocket("/ws")
     async def ws_endpoint(websocket: WebSocket) -> None:
-        origin = websocket.headers.get("origin")
-        if origin and urlparse(origin).netloc != websocket.headers.get("host"):
+        host = websocket.headers.get("host")
+        if not origin_allowed(websocket.headers.get("origin"), host, lab.allowed_hosts):
             await websocket.close(code=1008, reason="cross-origin WebSocket refused")
             return
         await websocket.accept()
@@ -705,6 +789,9 @@ def create_app(config: ServerConfig) -> FastAPI:
         cache = {"Cache-Control": "public, max-age=86400"}  # 4.6 MB; changes only on upgrade
         return FileResponse(path, media_type="text/javascript", headers=cache)
 
+    for route in app.routes:  # RequestGuard's answers, declared where it can give them
+        if isinstance(route, APIRoute) and route.methods & STATE_CHANGING:
+            route.responses = {**responses(*GUARD), **route.responses}
     return app
 
 
