@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 
 from tests.test_browser import ARGS, CHROMIUM
-from tests.test_serve_emulated import _wait, served
+from tests.test_serve_emulated import _settled_at, _wait, served
 
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
@@ -72,12 +72,15 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         page.click("#mode-buttons button[data-mode=throw]")
         state = _wait(http, lambda s: s["mode"] == "throw", timeout=10.0)
         assert state["mode"] == "throw"
-        state = _wait(
-            http, lambda s: s["mode"] == "balance" and abs(s["sample"]["d"] - 0.05) < 0.005
+        # the balance after the catch keeps the reference: move it to the target meanwhile
+        page.eval_on_selector(
+            "#ref-slider", "el => { el.value = 50; el.dispatchEvent(new Event('change')); }"
         )
+        state = _wait(http, _settled_at(0.05))  # caught and balanced at the target
         sample = state["sample"]
         assert state["mode"] == "balance" and state["safety"]["ok"]
-        assert abs(sample["d"] - 0.05) < 0.005 and sample["contact"] == "flat"  # caught
+        said = [e["message"] for e in http.get("/api/events").json() if e["kind"] != "physics"]
+        assert abs(sample["d"] - 0.05) < 0.003 and sample["contact"] == "flat", said
         assert abs(sample["d_measured"] - sample["d"]) < 0.002  # and seen by the camera
 
         page.click("#stop-btn")
@@ -87,4 +90,4 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         events = [e["message"] for e in http.get("/api/events").json()]
         browser.close()
     assert errors == []
-    assert any("throw" in m for m in events)
+    assert any("throw finished" in m for m in events)  # caught, not failed or stopped
