@@ -82,12 +82,11 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         said = [e["message"] for e in http.get("/api/events").json() if e["kind"] != "physics"]
         assert abs(sample["d"] - 0.05) < 0.003 and sample["contact"] == "flat", said
         assert abs(sample["d_measured"] - sample["d"]) < 0.002  # and seen by the camera
+        assert any("throw finished" in m for m in said)  # caught, not failed or stopped
 
         page.click("#stop-btn")
         state = _wait(http, lambda s: s["mode"] == "stop")
         page.wait_for_selector("#mode:has-text('stop')")
         assert state["mode"] == "stop"
-        events = [e["message"] for e in http.get("/api/events").json()]
         browser.close()
     assert errors == []
-    assert any("throw finished" in m for m in events)  # caught, not failed or stopped
