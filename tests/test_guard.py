@@ -24,6 +24,8 @@ from server.api.guard import (
 )
 from tests.conftest import TEACHER_PASSWORD, LabServer
 
+_MANY = httpx.Limits(max_connections=200)  # every request of a flood at once
+
 
 def _port(lab_server: LabServer) -> int:
     return int(lab_server.url.rsplit(":", 1)[1])
@@ -86,8 +88,10 @@ def test_idle_and_dripping_connections_are_bounded_and_stop_still_answers(
 
 def test_commands_are_rate_limited_per_address_but_stop_is_not(lab_server: LabServer) -> None:
     async def flood() -> tuple[list[httpx.Response], float, int, int]:
-        transport = httpx.AsyncHTTPTransport(local_address="127.0.0.3")
-        async with httpx.AsyncClient(base_url=lab_server.url, transport=transport) as http:
+        transport = httpx.AsyncHTTPTransport(local_address="127.0.0.3", limits=_MANY)
+        async with httpx.AsyncClient(
+            base_url=lab_server.url, transport=transport, timeout=30
+        ) as http:
             many = (
                 http.put("/api/reference", json={"d": 0.01}) for _ in range(int(4 * COMMAND_RATE))
             )
@@ -96,7 +100,7 @@ def test_commands_are_rate_limited_per_address_but_stop_is_not(lab_server: LabSe
             elapsed = time.monotonic() - start
             stop = await http.post("/api/stop", json={})  # never limited
         other = httpx.AsyncHTTPTransport(local_address="127.0.0.4")
-        async with httpx.AsyncClient(base_url=lab_server.url, transport=other) as http:
+        async with httpx.AsyncClient(base_url=lab_server.url, transport=other, timeout=30) as http:
             elsewhere = await http.put("/api/reference", json={"d": 0.0})
         return answers, elapsed, stop.status_code, elsewhere.status_code
 
