@@ -52,10 +52,13 @@ SOLUTIONS_FILE = "solutions.toml"
 class PresetError(ValueError):
     """A preset or a command breaks a rule; ``field`` names what is wrong."""
 
-    def __init__(self, field: str, message: str) -> None:
+    def __init__(
+        self, field: str, message: str, bounds: tuple[float, float, str] | None = None
+    ) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
+        self.bounds = bounds  # (min, max, unit) when a number is out of its range
 
 
 @dataclass(frozen=True)
@@ -285,7 +288,9 @@ def _number(name: str, value: Any, lo: float, hi: float, unit: str = "") -> floa
         raise PresetError(name, f"must be a number, got {value!r}")
     if not math.isfinite(value) or not lo <= value <= hi:
         u = f" {unit}" if unit else ""
-        raise PresetError(name, f"must be within [{lo:g}, {hi:g}]{u}, got {value!r}")
+        raise PresetError(
+            name, f"must be within [{lo:g}, {hi:g}]{u}, got {value!r}", (lo, hi, unit)
+        )
     return float(value)
 
 

@@ -149,3 +149,52 @@ def test_teacher_presets_and_handout(lab_server):
         assert r.status_code in (404, 422)
         assert http.post("/api/presets/thesis-pid/activate").status_code == 401
         assert http.post("/api/presets/none/activate", headers=teacher).status_code == 404
+
+
+#: (raw JSON body, the field the 422 names) for PUT /api/gains and PUT /api/reference
+STRICT_GAINS = [
+    (b'{"kp": true}', "gains.kp"),  # a boolean is not a number
+    (b'{"kp": false}', "gains.kp"),
+    (b'{"kp": "0.004"}', "gains.kp"),  # nor is a string
+    (b'{"kp": NaN}', "gains.kp"),
+    (b'{"kp": Infinity}', "gains.kp"),
+    (b'{"kp": -Infinity}', "gains.kp"),
+    (b'{"kp": 1e309}', "gains.kp"),  # parses as infinity
+    (b'{"dead_zone": 1.0}', "gains.dead_zone"),  # a number is not a switch
+    (b'{"dead_zone": "false"}', "gains.dead_zone"),
+    (b"[0.004]", "body"),
+]
+STRICT_REFERENCE = [b'{"d": false}', b'{"d": true}', b'{"d": "0.02"}', b'{"d": NaN}',
+                    b'{"d": 1e309}', b'{"d": null}']  # fmt: skip
+
+
+def test_strict_types_are_a_422_naming_the_field(lab_server):
+    with lab_server.client() as http:
+        auth = {**_drive(http), "content-type": "application/json"}
+        before = http.get("/api/state").json()
+        for body, field in STRICT_GAINS:
+            r = http.put("/api/gains", content=body, headers=auth)
+            assert r.status_code == 422, body
+            assert r.json()["field"] == field, (body, r.json())
+            message = r.json()["message"]
+            assert message.startswith(f"{field}: ") and "Input should" not in message, message
+        for body in STRICT_REFERENCE:
+            r = http.put("/api/reference", content=body, headers=auth)
+            assert r.status_code == 422 and r.json()["field"] == "d", (body, r.json())
+        for body in (b'{"mode": "throw", "target": false}', b'{"mode": "throw", "target": "1"}'):
+            r = http.post("/api/mode", content=body, headers=auth)
+            assert r.status_code == 422 and r.json()["field"] == "target", (body, r.json())
+        r = http.put("/api/reference", json={"d": 0.07}, headers=auth)  # out of range:
+        limits = before["limits"]  # the range for the page to show in its units
+        assert r.json()["range"] == {"min": limits["d_min"], "max": limits["d_max"], "unit": "m"}
+        after = http.get("/api/state").json()
+        assert after["gains"] == before["gains"]  # nothing was taken
+        assert after["reference"] == before["reference"]
+        r = http.put("/api/gains", json={"dead_zone": False, "kp": 0.004}, headers=auth)
+        assert r.status_code == 200, r.json()
+        assert r.json()["result"]["gains"]["dead_zone"] is False
+        state = lab_server.wait_for(lambda s: s["gains"]["dead_zone"] is False)
+        assert state["gains"]["dead_zone"] is False and state["gains"]["kp"] == 0.004
+        r = http.put("/api/gains", json={"dead_zone": True, "kp": 0.006}, headers=auth)
+        assert r.status_code == 200 and r.json()["result"]["gains"]["kp"] == 0.006
+        http.delete("/api/driver", headers=auth)

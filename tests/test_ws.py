@@ -11,6 +11,7 @@ import pytest
 import websockets
 
 from server.api.recordings import COLUMNS
+from tests.conftest import TEACHER_PASSWORD
 
 
 def _ws_url(lab_server) -> str:
@@ -125,3 +126,45 @@ def test_flood_gets_rate_limited_and_the_loop_goes_on(lab_server):
     errors = asyncio.run(run())
     assert errors >= 30  # burst of 40 allowed, the rest refused
     assert httpx.get(f"{lab_server.url}/healthz").json()["ok"] is True
+
+
+def test_strict_types_on_the_websocket_name_the_field(lab_server):
+    """A boolean, a string, NaN or an infinity where a number goes (and a number for a
+    switch) is an error naming the API's field; a boolean for a switch is taken."""
+    login = {"password": TEACHER_PASSWORD}  # the teacher commands without the lease
+    token = httpx.post(f"{lab_server.url}/api/login", json=login).json()["token"]
+    frames = [
+        ('{"type": "gains", "values": {"kp": true}}', "gains.kp"),
+        ('{"type": "gains", "values": {"kp": "0.004"}}', "gains.kp"),
+        ('{"type": "gains", "values": {"kp": NaN}}', "gains.kp"),
+        ('{"type": "gains", "values": {"kp": 1e309}}', "gains.kp"),
+        ('{"type": "gains", "values": {"dead_zone": 0}}', "gains.dead_zone"),
+        ('{"type": "reference", "d": false}', "d"),
+        ('{"type": "reference", "d": "0.02"}', "d"),
+        ('{"type": "reference", "d": -Infinity}', "d"),
+        ('{"type": "mode", "mode": "throw", "release": true}', "release"),
+    ]
+
+    async def run():
+        async with websockets.connect(_ws_url(lab_server)) as ws:
+            await ws.send(json.dumps({"type": "auth", "id": "a", "token": token}))
+            await _reply(ws, "a")
+            replies = []
+            for i, (command, _) in enumerate(frames):
+                await ws.send(f'{{"type": "command", "id": {i}, "command": {command}}}')
+                replies.append(await _reply(ws, i))
+            await ws.send(json.dumps({"type": "command", "id": "ok", "command": {
+                "type": "gains", "values": {"dead_zone": False}}}))  # fmt: skip
+            ok = await _reply(ws, "ok")
+            await ws.send(json.dumps({"type": "command", "id": "back", "command": {
+                "type": "gains", "values": {"dead_zone": True}}}))  # fmt: skip
+            await _reply(ws, "back")
+            return replies, ok
+
+    replies, ok = asyncio.run(run())
+    for (command, field), reply in zip(frames, replies, strict=True):
+        assert reply["type"] == "error" and reply["status"] == 422, (command, reply)
+        assert reply["field"] == field, (command, reply)
+        assert reply["message"].startswith(f"{field}: "), reply
+        assert "Input should" not in reply["message"], reply
+    assert ok["type"] == "ack" and ok["result"]["gains"]["dead_zone"] is False

@@ -16,6 +16,7 @@ const app = {
   replay: null,
   plotDirty: false,
   gainsBuilt: "",
+  sliding: false, // the reference slider is being dragged
   presets: null, // GET /api/presets (teacher)
   editing: null, // the preset being edited: { name, base, fresh }
   shownResults: "",
@@ -30,10 +31,74 @@ async function command(method, path, body) {
   try {
     return await api(method, path, body);
   } catch (err) {
-    say(err.message);
+    if (err.status === 422 && err.body && err.body.field) {
+      showError(err.body.field, pageMessage(err.body, err.message));
+    } else say(err.message);
     if (err.status === 401 || err.status === 403) refreshRole();
     return null;
   }
+}
+
+// -- units, labels and messages next to their field ----------------------------------
+// SI on the wire; the page shows mm, degrees and mm/s.
+const PAGE_UNITS = { m: [1000, "mm"], rad: [DEG, "deg"], "m/s": [1000, "mm/s"] };
+const FIELD_LABELS = { d: "reference", release: "release point", target: "target point",
+  mode: "mode", velocity: "push" };
+
+function pageUnit(unit) { return PAGE_UNITS[unit] || [1, unit || ""]; }
+function fmt(v) { return String(Number(v.toPrecision(6))); }
+
+function fieldLabel(name) {
+  if (name.startsWith("gains.")) {
+    const g = app.state && app.state.limits.gains[name.slice(6)];
+    return (g && g.label) || name.slice(6);
+  }
+  return FIELD_LABELS[name] || name;
+}
+
+// A server's 422 as the page says it: the field's label, a range in the page's units.
+function pageMessage(body, fallback) {
+  if (!body || !body.field || !body.message) return fallback;
+  const label = fieldLabel(body.field);
+  if (body.range) {
+    const [k, u] = pageUnit(body.range.unit);
+    return `${label}: must be within [${fmt(body.range.min * k)}, ${fmt(body.range.max * k)}] ${u}`.trim();
+  }
+  const prefix = `${body.field}: `;
+  return `${label}: ${body.message.startsWith(prefix) ? body.message.slice(prefix.length) : body.message}`;
+}
+
+// A message next to the control it is about (its data-error-for); else in the status line.
+function showError(fieldName, text) {
+  const el = document.querySelector(`#controls [data-error-for="${CSS.escape(fieldName)}"]`);
+  if (!el) { say(text); return; }
+  el.textContent = text;
+  const input = document.querySelector(`#controls [data-field="${CSS.escape(fieldName)}"]`);
+  if (input) input.classList.add("invalid");
+}
+
+function clearControlErrors() {
+  for (const el of document.querySelectorAll("#controls .field-error")) el.textContent = "";
+  for (const el of document.querySelectorAll("#controls .invalid")) el.classList.remove("invalid");
+}
+
+// The number typed into `input` in SI units, within [lo, hi] (SI); null, with a message
+// next to the field, when it is empty, not a number or out of range.
+function readNumber(input, fieldName, lo, hi, unit) {
+  const [k, u] = pageUnit(unit);
+  const label = fieldLabel(fieldName);
+  const text = input.value.trim();
+  if (text === "" || !Number.isFinite(Number(text))) {
+    showError(fieldName, `${label}: enter a number${u ? ` in ${u}` : ""}`);
+    return null;
+  }
+  const si = Number(text) / k;
+  const tol = 1e-9 * Math.max(1, Math.abs(lo), Math.abs(hi)); // mm -> m rounding at a limit
+  if (si < lo - tol || si > hi + tol) {
+    showError(fieldName, `${label}: must be within [${fmt(lo * k)}, ${fmt(hi * k)}] ${u}`.trim());
+    return null;
+  }
+  return Math.min(hi, Math.max(lo, si));
 }
 
 // -- WebSocket ------------------------------------------------------------------------
@@ -55,7 +120,7 @@ function connect(delay = 500) {
     if (msg.type === "telemetry") onTelemetry(msg.samples);
     else if (msg.type === "state") onState(msg);
     else if (msg.type === "event") onEvent(msg);
-    else if (msg.type === "error") say(msg.message);
+    else if (msg.type === "error") showError(msg.field || "", pageMessage(msg, msg.message));
     else if (msg.type === "ack" && msg.id === "auth") {
       setRole(msg.result.role === "observer" && app.teacher ? "teacher" : msg.result.role);
     }
@@ -111,8 +176,15 @@ function onState(st) {
   const slider = $("ref-slider");
   slider.min = Math.round(st.limits.d_min * 1000);
   slider.max = Math.round(st.limits.d_max * 1000);
+  if (!app.sliding && st.reference) { // every page shows the reference the loop has
+    slider.value = Math.round(st.reference.d * 1000);
+    $("ref-value").textContent = `${slider.value} mm`;
+  }
   buildModes(st);
   buildGains(st);
+  syncGains(st);
+  $("mode-hint").textContent = modeHint(st);
+  enableControls();
   $("rec-start").disabled = !!st.recording || !canCommand();
   $("rec-stop").disabled = !st.recording || !canCommand();
 }
@@ -128,11 +200,31 @@ function setRole(role) {
   }
   setBadge("role", role, role === "observer" ? "" : "on");
   $("driver-btn").textContent = role === "driver" ? "Release driver" : "Request driver";
-  for (const el of document.querySelectorAll("#controls button, #controls input, #controls select")) {
-    el.disabled = !canCommand() || el.dataset.locked === "1";
-  }
+  enableControls();
   $("teacher-tools").hidden = !app.teacher;
   $("login-form").hidden = !!app.teacher;
+}
+
+// Controls work for the driver (and teacher); a mode button only when the loop may go there.
+function enableControls() {
+  const allowed = (app.state && app.state.allowed_modes) || null;
+  for (const el of document.querySelectorAll("#controls button, #controls input, #controls select")) {
+    let off = !canCommand() || el.dataset.locked === "1";
+    if (el.dataset.mode && allowed) off = off || !allowed.includes(el.dataset.mode);
+    el.disabled = off;
+  }
+}
+
+// What to do next, under the mode buttons: after a stop the way back to a running exercise.
+function modeHint(st) {
+  if (!st.loop_running) return "The control loop is not running: ask your teacher.";
+  if (st.mode === "stop") {
+    const why = st.safety && st.safety.reason ? ` (${st.safety.reason})` : "";
+    const sim = st.rig === "sim" ? "; on the simulator it also puts a fallen ball back" : "";
+    return `Stopped${why}. Press hold to re-arm the rig${sim}. Then choose a mode.`;
+  }
+  if (st.mode === "hold") return "The beam is level and the ball is not controlled: press balance.";
+  return "";
 }
 
 // Ask the server which role our token has; the ack answers (the WebSocket is authoritative).
@@ -332,7 +424,8 @@ $("preset-editor").onsubmit = async (ev) => {
   ev.preventDefault();
   clearErrors();
   const body = readEditor();
-  const res = await fetch(`/api/presets/${encodeURIComponent(body.name)}`, {
+  const restart = $("editor-restart").checked ? "?restart=true" : "";
+  const res = await fetch(`/api/presets/${encodeURIComponent(body.name)}${restart}`, {
     method: "PUT",
     headers: { "content-type": "application/json", authorization: `Bearer ${app.teacher}` },
     body: JSON.stringify(body),
@@ -364,7 +457,7 @@ $("import-btn").onclick = async () => {
 
 // -- controls -------------------------------------------------------------------------
 function buildModes(st) {
-  const key = st.limits.modes.join(",") + "|" + st.mode;
+  const key = `${st.limits.modes.join(",")}|${st.mode}`;
   const box = $("mode-buttons");
   if (box.dataset.key === key) return;
   box.dataset.key = key;
@@ -376,7 +469,6 @@ function buildModes(st) {
     b.textContent = mode.replace("_", " ");
     b.dataset.mode = mode;
     b.className = mode === st.mode ? "active" : "";
-    b.disabled = !canCommand();
     b.onclick = () => setMode(mode);
     box.append(b);
   }
@@ -384,10 +476,13 @@ function buildModes(st) {
 }
 
 function setMode(mode) {
+  clearControlErrors();
   const body = { mode };
   if (mode === "throw") {
-    body.release = Number($("throw-release").value) / 1000;
-    body.target = Number($("throw-target").value) / 1000;
+    const { d_min: lo, d_max: hi } = app.state.limits;
+    body.release = readNumber($("throw-release"), "release", lo, hi, "m");
+    body.target = readNumber($("throw-target"), "target", lo, hi, "m");
+    if (body.release === null || body.target === null) return null; // said next to the field
   }
   return command("POST", "/api/mode", body);
 }
@@ -401,46 +496,87 @@ function buildGains(st) {
   form.innerHTML = "";
   for (const [name, g] of Object.entries(gains)) {
     const label = document.createElement("label");
-    label.textContent = name;
+    label.textContent = g.label || name;
+    label.title = name; // the API's name
     label.htmlFor = `gain-${name}`;
     const input = document.createElement("input");
     input.id = `gain-${name}`;
     input.name = name;
+    input.dataset.field = `gains.${name}`;
+    const [k, u] = pageUnit(g.unit);
     if (typeof g.value === "boolean") {
       input.type = "checkbox";
-      input.checked = g.value;
+      input.onchange = () => { input.dataset.dirty = "1"; };
     } else {
       input.type = "number";
       input.step = "any";
-      input.min = g.min;
-      input.max = g.max;
-      input.value = (st.gains && st.gains[name] != null) ? st.gains[name] : g.value;
+      input.min = fmt(g.min * k);
+      input.max = fmt(g.max * k);
+      input.oninput = () => { input.dataset.dirty = "1"; };
     }
     input.dataset.locked = g.locked ? "1" : "0";
-    input.disabled = g.locked || !canCommand();
     const hint = document.createElement("small");
     hint.textContent = typeof g.value === "boolean"
       ? `${g.help || ""}${g.locked ? " (locked)" : ""}`
-      : `${g.min} … ${g.max} ${g.unit || ""}${g.locked ? " (locked)" : ""}`;
-    form.append(label, input, hint);
+      : `${fmt(g.min * k)} … ${fmt(g.max * k)} ${u}${g.locked ? " (locked)" : ""}`;
+    const err = document.createElement("small");
+    err.className = "field-error";
+    err.dataset.errorFor = `gains.${name}`;
+    form.append(label, input, hint, err);
   }
 }
 
-$("gains-apply").onclick = () => {
-  const values = {};
+// Gain fields show the loop's values (what the driver or the teacher set last), except the
+// ones being edited here.
+function syncGains(st) {
   for (const input of $("gains-form").querySelectorAll("input")) {
-    if (input.dataset.locked === "1") continue;
-    values[input.name] = input.type === "checkbox" ? input.checked : Number(input.value);
+    const g = st.limits.gains[input.name];
+    const value = st.gains && st.gains[input.name] != null ? st.gains[input.name] : g.value;
+    if (input.dataset.dirty === "1" || document.activeElement === input) continue;
+    if (input.type === "checkbox") input.checked = !!value;
+    else input.value = fmt(value * pageUnit(g.unit)[0]);
   }
-  return command("PUT", "/api/gains", values).then((r) => r && say("gains applied", "info"));
+}
+
+// Apply sends only the gains edited here, so it never undoes someone else's change.
+$("gains-apply").onclick = async () => {
+  clearControlErrors();
+  const values = {};
+  let bad = false;
+  const edited = [...$("gains-form").querySelectorAll("input")]
+    .filter((i) => i.dataset.locked !== "1" && i.dataset.dirty === "1");
+  for (const input of edited) {
+    const g = app.state.limits.gains[input.name];
+    if (input.type === "checkbox") values[input.name] = input.checked;
+    else {
+      const v = readNumber(input, `gains.${input.name}`, g.min, g.max, g.unit);
+      if (v === null) bad = true;
+      else values[input.name] = v;
+    }
+  }
+  if (bad) return null;
+  if (!edited.length) { say("no gain changed: edit a value first", "info"); return null; }
+  const r = await command("PUT", "/api/gains", values);
+  if (r) {
+    for (const input of edited) delete input.dataset.dirty;
+    say(`gains applied: ${edited.map((i) => fieldLabel(`gains.${i.name}`)).join(", ")}`, "info");
+  }
+  return r;
 };
 
 function setReference(mm) {
+  clearControlErrors();
   $("ref-value").textContent = `${mm.toFixed(0)} mm`;
   return command("PUT", "/api/reference", { d: mm / 1000 });
 }
-$("ref-slider").oninput = () => { $("ref-value").textContent = `${$("ref-slider").value} mm`; };
-$("ref-slider").onchange = () => setReference(Number($("ref-slider").value));
+$("ref-slider").oninput = () => {
+  app.sliding = true; // the state's reference does not move the slider under the hand
+  $("ref-value").textContent = `${$("ref-slider").value} mm`;
+};
+$("ref-slider").onchange = () => {
+  app.sliding = false;
+  setReference(Number($("ref-slider").value));
+};
 
 const HALF_BEAM_MM = 85.25; // d1 / 2
 $("beam-strip").onclick = (ev) => {

@@ -3,14 +3,16 @@
 
 const $ = (id) => document.getElementById(id);
 
-// -- messages -------------------------------------------------------------------------
+// -- messages: one status line under the top bar, its height fixed so nothing moves ------
+let sayTimer = 0;
 function say(text, kind = "error") {
-  const div = document.createElement("div");
-  div.className = kind;
-  div.textContent = text;
-  $("messages").prepend(div);
-  setTimeout(() => div.remove(), kind === "error" ? 8000 : 4000);
-  while ($("messages").children.length > 4) $("messages").lastChild.remove();
+  const box = $("messages");
+  box.textContent = text;
+  box.title = text; // the whole text when it is longer than the line
+  box.className = kind;
+  clearTimeout(sayTimer);
+  sayTimer = setTimeout(() => { box.textContent = ""; box.title = ""; box.className = ""; },
+    kind === "error" ? 10000 : 5000);
 }
 
 function errorText(body, status) {
@@ -35,6 +37,7 @@ async function request(method, path, body, token) {
   if (!res.ok) {
     const err = new Error(errorText(data, res.status));
     err.status = res.status;
+    err.body = data; // a 422's field and range, for a message next to the field
     throw err;
   }
   return data;

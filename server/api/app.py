@@ -273,7 +273,7 @@ class Lab:
                     try:
                         out[key] = p.check_reference(value)
                     except PresetError as exc:
-                        raise PresetError(key, exc.message) from None
+                        raise PresetError(key, exc.message, exc.bounds) from None
             return out
         if isinstance(cmd, models.SensorCommand):
             out = {"type": "sensor"}
@@ -310,17 +310,23 @@ class Lab:
             self.runtime.status = {**self.runtime.status, "mode": result["mode"]}
         return _jsonable(result)
 
-    async def activate(self, preset: Preset) -> None:
+    async def activate(self, preset: Preset, restart: bool = True) -> None:
+        """Make ``preset`` the exercise; ``restart=False`` (the active one, edited) keeps the
+        run going with the new gains and limits instead of starting it afresh."""
         assert self.runtime is not None
         cmd = await run_in_threadpool(
-            prepare, {"type": "preset", "preset": preset.to_dict()}, self.params
-        )
+            prepare, {"type": "preset", "preset": preset.to_dict(), "restart": restart},
+            self.params,
+        )  # fmt: skip
         fut = self.runtime.submit(cmd)
-        self.end_program_run("the exercise changed")
+        if restart:
+            self.end_program_run("the exercise changed")
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
-        self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})
-        self.start_program_run()
+        what = "activated" if restart else "updated by the teacher (the run goes on)"
+        self.publish_event({"kind": "preset", "message": f"exercise {preset.title} {what}"})
+        if restart:
+            self.start_program_run()
 
     # -- driver ---------------------------------------------------------------------------
     def driver_lost(self, why: str) -> None:
@@ -352,15 +358,18 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _unprocessable(field: str, message: str) -> JSONResponse:
-    return JSONResponse(
-        {
-            "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
-            "field": field,
-            "message": f"{field}: {message}",
-        },
-        status_code=422,
-    )
+def _unprocessable(
+    field: str, message: str, bounds: tuple[float, float, str] | None = None
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
+        "field": field,
+        "message": f"{field}: {message}",
+    }
+    if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
+        # the page shows the range in its own units (mm, deg)
+        body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
+    return JSONResponse(body, status_code=422)
 
 
 def create_app(config: ServerConfig) -> FastAPI:
@@ -398,10 +407,11 @@ def create_app(config: ServerConfig) -> FastAPI:
             {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
             for e in exc.errors()
         ]
-        first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
-        field = ".".join(str(p) for p in first["loc"][1:]) or "body"
+        field, words = models.field_error(exc.errors())
+        if request.url.path == "/api/gains" and field != "body":
+            field = f"gains.{field}"  # the body is the gains object itself
         return JSONResponse(
-            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {first['msg']}"},
+            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"},
             status_code=422,
         )
 
@@ -411,7 +421,7 @@ def create_app(config: ServerConfig) -> FastAPI:
 
     @app.exception_handler(PresetError)
     async def _preset_error(request: Request, exc: PresetError) -> JSONResponse:
-        return _unprocessable(exc.field, exc.message)
+        return _unprocessable(exc.field, exc.message, exc.bounds)
 
     @app.exception_handler(CommandRejected)
     async def _rejected(request: Request, exc: CommandRejected) -> JSONResponse:
@@ -485,7 +495,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         return {"ok": True, "result": await lab.command(body, token)}
 
     @app.put("/api/gains", responses=responses(*COMMAND))
-    async def put_gains(body: dict[str, float | bool], token: str | None = token_dep):
+    async def put_gains(body: models.GainValues, token: str | None = token_dep):
         cmd = models.GainsCommand(values=body)
         return {"ok": True, "result": await lab.command(cmd, token)}
 
@@ -556,18 +566,24 @@ def create_app(config: ServerConfig) -> FastAPI:
         return lab.store.get(name).to_dict()
 
     @app.put("/api/presets/{name}", responses=responses(*TEACHER, *BODY, 507))
-    async def put_preset(name: str, body: dict[str, Any], token: str | None = token_dep):
+    async def put_preset(
+        name: str, body: dict[str, Any], restart: bool = False, token: str | None = token_dep
+    ):
+        """Store a preset; the active one's edit applies to the running exercise at once
+        (``restart=true``: the exercise starts afresh with it)."""
         lab.auth.require_teacher(token)
-        return await _store_preset(name, body)
+        return await _store_preset(name, body, restart)
 
-    async def _store_preset(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    async def _store_preset(
+        name: str, data: dict[str, Any], restart: bool = True
+    ) -> dict[str, Any]:
         """Validate and store a teacher's preset; it takes effect at once if it is active."""
         try:
             preset = lab.store.save(name, data)
         except OSError as exc:  # the data dir's disk is full or gone: the old file stays
             raise HTTPException(507, f"cannot save the preset: {exc}") from None
         if preset.name == lab.preset.name:
-            await lab.activate(preset)
+            await lab.activate(preset, restart)
         return {"ok": True, "preset": preset.to_dict()}
 
     @app.post("/api/presets/{name}/activate", responses=responses(*TEACHER, 404))
@@ -722,9 +738,8 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
     try:
         msg = _WS_ADAPTER.validate_python(raw)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "message"
-        _ws_error(lab, client, msg_id, 422, field, f"{field}: {err['msg']}")
+        field, words = models.field_error(exc.errors(), "message")
+        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}")
         return
     if isinstance(msg, models.AuthMessage):
         if msg.token != client.token:  # a new token: the old one's binding ends

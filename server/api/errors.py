@@ -38,6 +38,15 @@ class FieldProblem(BaseModel):
     type: str
 
 
+class FieldRange(BaseModel):
+    """The allowed range of a number that was out of it, in the API's SI unit."""
+
+    model_config = ConfigDict(extra="forbid")
+    min: float
+    max: float
+    unit: str
+
+
 class FieldErrorBody(BaseModel):
     """422: the first offending field and a message naming it and its allowed range."""
 
@@ -45,6 +54,7 @@ class FieldErrorBody(BaseModel):
     detail: list[FieldProblem]
     field: str
     message: str
+    range: FieldRange | None = Field(None, description="present when a number was out of range")
 
 
 _ERRORS: dict[int, tuple[type[BaseModel], str]] = {

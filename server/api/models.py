@@ -1,38 +1,46 @@
 """Request models shared by REST and the WebSocket, so both validate the same way.
 
-These check types, finiteness and fixed physical bounds; the active preset's ranges are
-checked after (``server.presets.Preset.check_*``). Every failure becomes HTTP 422 (or a
-WebSocket ``error``) naming the field.
+These check types strictly (a JSON boolean is not a number, a string is not a number,
+NaN and infinities are refused), finiteness and fixed physical bounds; the active
+preset's ranges are checked after (``server.presets.Preset.check_*``). Every failure
+becomes HTTP 422 (or a WebSocket ``error``) naming the field: :func:`field_error` turns
+pydantic's errors into that field and a message in words.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from collections.abc import Sequence
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, StrictBool
 
 MODES = ("balance", "balance_round", "throw", "revolve", "hold", "stop")
 
+#: A finite JSON number (an integer is taken as a float); never a boolean or a string.
+Number = Annotated[float, Strict(), AllowInfNan(False)]
+#: A gain update: each gain's new value, a number or (for a switch) true/false.
+GainValues = dict[str, Number | StrictBool]
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class GainsCommand(_Strict):
     type: Literal["gains"] = "gains"
-    values: dict[str, float] = Field(description="gain name -> value, SI units")
+    values: GainValues = Field(description="gain name -> value (SI units) or true/false")
 
 
 class ReferenceCommand(_Strict):
     type: Literal["reference"] = "reference"
-    d: float = Field(description="ball reference position along the beam, m")
+    d: Number = Field(description="ball reference position along the beam, m")
 
 
 class ModeCommand(_Strict):
     type: Literal["mode"] = "mode"
     mode: Literal["balance", "balance_round", "throw", "revolve", "hold", "stop"]
-    release: float | None = Field(None, description="throw: release point on the beam, m")
-    target: float | None = Field(None, description="throw: landing point on the beam, m")
+    release: Number | None = Field(None, description="throw: release point on the beam, m")
+    target: Number | None = Field(None, description="throw: landing point on the beam, m")
 
 
 class StopCommand(_Strict):
@@ -42,19 +50,19 @@ class StopCommand(_Strict):
 
 class SimResetCommand(_Strict):
     type: Literal["sim_reset"] = "sim_reset"
-    d: float = Field(0.0, ge=-0.085, le=0.085, description="ball position after reset, m")
+    d: Number = Field(0.0, ge=-0.085, le=0.085, description="ball position after reset, m")
 
 
 class SimPushCommand(_Strict):
     type: Literal["sim_push"] = "sim_push"
-    velocity: float = Field(ge=-0.5, le=0.5, description="velocity added to the ball, m/s")
+    velocity: Number = Field(ge=-0.5, le=0.5, description="velocity added to the ball, m/s")
 
 
 class SensorCommand(_Strict):
     type: Literal["sensor"] = "sensor"
-    latency: float | None = Field(None, ge=0.0, le=0.5, description="camera latency, s")
-    noise: float | None = Field(None, ge=0.0, le=0.01, description="position noise, m")
-    frame_period: float | None = Field(None, ge=0.001, le=0.5, description="camera period, s")
+    latency: Number | None = Field(None, ge=0.0, le=0.5, description="camera latency, s")
+    noise: Number | None = Field(None, ge=0.0, le=0.01, description="position noise, m")
+    frame_period: Number | None = Field(None, ge=0.001, le=0.5, description="camera period, s")
 
 
 Command = Annotated[
@@ -94,3 +102,73 @@ class CommandMessage(_Strict):
 
 
 WsMessage = Annotated[AuthMessage | CommandMessage, Field(discriminator="type")]
+
+
+#: pydantic's names of a union's members, which it appends to an error's location
+_UNION_MEMBERS = {"float", "bool", "int", "str", "none"}
+_WORDS = {
+    "float_type": "must be a number",
+    "float_parsing": "must be a number",
+    "finite_number": "must be a finite number (not NaN or infinity)",
+    "bool_type": "must be true or false",
+    "string_type": "must be text",
+    "int_type": "must be a whole number",
+    "dict_type": "must be an object",
+    "model_type": "must be an object",
+    "model_attributes_type": "must be an object",
+    "missing": "is required",
+    "extra_forbidden": "unknown field",
+    "json_invalid": "not valid JSON",
+}
+
+
+def field_error(errors: Sequence[dict[str, Any]], whole: str = "body") -> tuple[str, str]:
+    """The field and a message in words for pydantic's ``errors()`` (the first error).
+
+    The field is the API's name: ``d``, ``release``, ``gains.kp`` whether it came in a
+    REST body (``body.kp``) or a WebSocket command (``command.gains.values.kp``). A union
+    (number or true/false) is one field, so its members' errors merge into one message.
+    ``whole`` names the message itself (its type is wrong, it is not an object).
+    """
+    if not errors:
+        return whole, "invalid request"
+    first = errors[0]
+    loc = [str(p) for p in first.get("loc", ())]
+    if loc[:1] == ["body"]:
+        loc = loc[1:]
+    if loc[:1] in (["command"], ["auth"]):
+        loc = loc[1:]  # a WebSocket message's type tag
+    if loc[:1] == ["command"]:
+        loc = loc[2:] if len(loc) > 2 else loc  # the command and its type tag
+    if loc[:1] == ["values"]:
+        loc[0] = "gains"
+    union = bool(loc) and loc[-1] in _UNION_MEMBERS
+    while loc and loc[-1] in _UNION_MEMBERS:
+        loc = loc[:-1]
+    field = ".".join(loc) or whole
+    kinds = {e.get("type") for e in errors}
+    kind = first.get("type", "")
+    ctx = first.get("ctx") or {}
+    if union and kinds <= {"float_type", "bool_type"}:
+        words = "must be a number, or true/false for a switch"
+    elif kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        words = f"must be {_BOUND[kind]} {ctx.get(_CTX[kind])}"
+    elif kind == "literal_error":
+        words = f"must be one of {ctx.get('expected')}"
+    elif kind == "union_tag_invalid":
+        words = f"unknown type; valid: {ctx.get('expected_tags')}"
+    elif kind == "union_tag_not_found":
+        words = f"give the {ctx.get('discriminator')} field"
+    elif kind == "string_too_long":
+        words = f"must be at most {ctx.get('max_length')} characters"
+    elif kind == "string_pattern_mismatch":
+        words = f"must match {ctx.get('pattern')}"
+    else:
+        words = _WORDS.get(kind, "is not valid")
+    return field, words
+
+
+_BOUND = {"greater_than_equal": ">=", "less_than_equal": "<=", "greater_than": ">",
+          "less_than": "<"}  # fmt: skip
+_CTX = {"greater_than_equal": "ge", "less_than_equal": "le", "greater_than": "gt",
+        "less_than": "lt"}  # fmt: skip
