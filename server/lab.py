@@ -174,6 +174,7 @@ class LabCore:
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
+        self._phase = ""  # the last tick's manoeuvre phase (status and telemetry agree)
         self.configure(preset, revolve=revolve)
 
     # -- configuration ----------------------------------------------------------------------
@@ -232,6 +233,7 @@ class LabCore:
             self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
+        self._phase = tk.action.phase
         est = tk.estimate
         sample: dict[str, Any] = {
             "t": t, "mode": tk.mode.value, "phase": tk.action.phase, "contact": "unknown",
@@ -342,6 +344,13 @@ class LabCore:
             self.safety = {"ok": True, "reason": ""}
             if hasattr(self.rig, "clear_fault"):  # a latched motor fault is re-armed here
                 self.rig.clear_fault()
+            if isinstance(self.rig, SimRig) and self.rig.truth().contact == "lost":
+                # the motor was off and the ball rolled away: hold would stop again at once
+                self.rig.reset(initial_state(self.preset))
+                self._events.append(
+                    {"kind": "sim", "t": self.t, "message": "the ball was off the beam: the "
+                     "simulator put it back where the exercise starts"}
+                )  # fmt: skip
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
 
@@ -456,14 +465,39 @@ class LabCore:
         preset = c.get("preset")
         if not isinstance(preset, Preset):
             preset = Preset.from_dict(preset or {})
-        self.configure(preset, c.get("plans"), c.get("revolve"))
-        return {"preset": preset.name}
+        if c.get("restart", True) or (preset.name, preset.pipeline) != (
+            self.preset.name,
+            self.preset.pipeline,
+        ):
+            self.configure(preset, c.get("plans"), c.get("revolve"))
+            return {"preset": preset.name, "restarted": True}
+        self._update(preset, c.get("plans"), c.get("revolve"))
+        return {"preset": preset.name, "restarted": False}
+
+    def _update(self, preset: Preset, plans: dict | None, revolve: TrackerFamily | None) -> None:
+        """The teacher's edit of the running exercise, without restarting it: changed gain
+        values, the ranges, locks, modes and sensor apply; ball, mode and program run on."""
+        old, sup = self.preset, self.supervisor
+        self.preset = preset
+        changed = {k: g.value for k, g in preset.gains.items() if g.value != old.gains[k].value}
+        if changed:
+            sup.set_gains(changed, self.t)
+        sup.machine.enabled = {Mode(m) for m in preset.modes} & (
+            set(sup.factories) | {Mode.STOP}
+        ) | {Mode.HOLD, Mode.STOP}
+        sup.set_reference(min(max(sup.d_ref, preset.d_min), preset.d_max))
+        if isinstance(self.rig, SimRig) and preset.sensor != old.sensor:
+            self.rig.set_sensor(**preset.sensor)
+            sup.camera_period = preset.sensor["frame_period"]
+        self.plans = throw_plans(preset, self.params) if plans is None else plans
+        if revolve is not None:
+            adopt(revolve)
 
     # -- views ------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         sup = self.supervisor
         return {
-            "t": self.t, "mode": sup.mode.value, "phase": "", "gains": dict(sup.gains),
+            "t": self.t, "mode": sup.mode.value, "phase": self._phase, "gains": dict(sup.gains),
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
             "calibrating": self.calibration is not None,

@@ -92,3 +92,62 @@ def test_command_checks():
         p.check_reference(0.08)
     with pytest.raises(PresetError, match="balance, hold, stop"):
         p.check_mode("throw")
+
+
+def _sim_core(preset: Preset):
+    from server.lab import LabCore, make_rig
+    from sim.params import Params
+
+    return LabCore(preset, make_rig("sim", preset, Params.thesis(), compiled=False))
+
+
+def _run(core, seconds: float) -> None:
+    for _ in range(round(seconds / core.period)):
+        core.tick(core.t + core.period)
+
+
+def test_hold_after_a_stop_on_the_sim_puts_the_fallen_ball_back():
+    """After STOP the motor is off and the ball rolls away; hold (what the page says to
+    press) re-arms and the simulator puts the ball back, instead of stopping again."""
+    preset = Preset.from_dict({"name": "x", "modes": ["hold", "balance"],
+                               "reference": {"ball": 0.03}})  # fmt: skip
+    core = _sim_core(preset)
+    _run(core, 0.5)
+    core.apply({"type": "mode", "mode": "stop"})
+    _run(core, 1.0)
+    assert core.rig.truth().contact == "lost"
+    core.apply({"type": "mode", "mode": "hold"})
+    assert core.rig.truth().contact == "flat" and core.rig.truth().d == 0.03
+    _run(core, 1.0)
+    assert core.status()["mode"] == "hold" and core.safety["ok"] is True
+    core.apply({"type": "mode", "mode": "balance"})
+    _run(core, 2.0)
+    assert core.status()["mode"] == "balance" and core.rig.truth().contact == "flat"
+    assert any("put it back" in e["message"] for e in core.drain_events())
+
+
+def test_the_teachers_edit_of_the_running_preset_does_not_restart_it():
+    """A preset command with restart=False keeps the ball, the mode and the program, and
+    applies the edited gain values, ranges and modes."""
+    data = {"name": "x", "modes": ["hold", "balance"],
+            "program": {"steps": [0.0, 0.02, 0.0], "step_duration": 2.0}}  # fmt: skip
+    core = _sim_core(Preset.from_dict(data))
+    _run(core, 3.0)  # the program moved the reference to 0.02
+    d_before, t_before = core.rig.truth().d, core.t
+    edited = {**data, "modes": ["hold", "balance", "balance_round"],
+              "gains": {"kp": {"value": 0.005, "max": 0.02}}}  # fmt: skip
+    reply = core.apply({"type": "preset", "preset": edited, "restart": False})
+    assert reply["restarted"] is False
+    status = core.status()
+    assert status["gains"]["kp"] == 0.005  # the teacher's new value
+    assert status["mode"] == "balance" and core.t == t_before
+    assert status["reference"]["d"] == 0.02
+    assert core.rig.truth().d == d_before  # the ball was not put back
+    assert len(core.program) == 1  # the program plays on (one step left)
+    assert "balance_round" in status["allowed_modes"]
+    core.apply({"type": "reference", "d": 0.05})
+    narrower = {**edited, "program": {}, "reference": {"min": -0.03, "max": 0.03}}
+    core.apply({"type": "preset", "preset": narrower, "restart": False})
+    assert core.status()["reference"]["d"] == 0.03  # clipped into the new range
+    reply = core.apply({"type": "preset", "preset": edited, "restart": True})
+    assert reply["restarted"] is True and len(core.program) == 3
