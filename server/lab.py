@@ -351,6 +351,8 @@ class LabCore:
                     {"kind": "sim", "t": self.t, "message": "the ball was off the beam: the "
                      "simulator put it back where the exercise starts"}
                 )  # fmt: skip
+                if self.preset.initial_mode == "balance_round":  # on the tip, beam upright:
+                    mode = "balance_round"  # levelling it in hold would drop the ball
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
 
@@ -367,7 +369,8 @@ class LabCore:
 
     def _cmd_sim_reset(self, c: dict[str, Any]) -> dict[str, Any]:
         d = c.get("d")
-        if d is None:  # back to where the exercise starts
+        if d is None or self.preset.initial_mode == "balance_round":
+            # back to where the exercise starts (on the tip, the beam upright: no d there)
             self._sim().reset(initial_state(self.preset))
         elif isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
             raise CommandError("d", f"must be within [-0.085, 0.085] m, got {d!r}")
@@ -376,6 +379,10 @@ class LabCore:
         self.safety = {"ok": True, "reason": ""}
         if self.supervisor.mode == Mode.STOP:
             self.supervisor.request_mode("hold", self.t, "ball reset")
+        if self.preset.initial_mode == "balance_round":  # hold would level the beam: drop it
+            if self.supervisor.mode != Mode.BALANCE_ROUND:
+                self.supervisor.request_mode("balance_round", self.t, "ball reset on the tip")
+            return {"d": None, "mode": "balance_round"}
         return {"d": d}
 
     def _cmd_sim_push(self, c: dict[str, Any]) -> dict[str, Any]:

@@ -223,7 +223,13 @@ function modeHint(st) {
     const sim = st.rig === "sim" ? "; on the simulator it also puts a fallen ball back" : "";
     return `Stopped${why}. Press hold to re-arm the rig${sim}. Then choose a mode.`;
   }
-  if (st.mode === "hold") return "The beam is level and the ball is not controlled: press balance.";
+  const next = st.limits.modes.find((m) => m !== "hold" && m !== "stop");
+  if (st.mode === "hold" && next === "balance_round" && st.rig === "sim") {
+    return "The ball is off the tip: press Reset ball to put it back there and balance it.";
+  }
+  if (st.mode === "hold" && next) {
+    return `The beam is level and the ball is not controlled: press ${next.replace("_", " ")}.`;
+  }
   return "";
 }
 
@@ -457,8 +463,9 @@ $("import-btn").onclick = async () => {
 
 // -- controls -------------------------------------------------------------------------
 function buildModes(st) {
-  const key = `${st.limits.modes.join(",")}|${st.mode}`;
+  const key = st.limits.modes.join(",");
   const box = $("mode-buttons");
+  for (const b of box.children) b.className = b.dataset.mode === st.mode ? "active" : "";
   if (box.dataset.key === key) return;
   box.dataset.key = key;
   box.innerHTML = "";
