@@ -327,3 +327,26 @@ def _throw(student, observer, lab: str, preset) -> None:
     phases = {s.split(" / ", 1)[1] for s in seen if s.startswith("mode throw / ")}
     assert phases, seen  # the observer saw the throw's phases
     assert phases <= {"approach", "wind-up", "launch", "flight", "catch", "balance"}, phases
+
+
+def test_the_teacher_edits_the_running_preset_while_a_student_drives(lab, pages):
+    teacher, student = pages["teacher"], pages["student"]
+    teacher.select_option("#preset-select", "thesis-pid")
+    teacher.click("#preset-activate")
+    _wait(lab, lambda s: s["preset"] == "thesis-pid")
+    student.wait_for_selector("#gain-kp")
+    assert _follow_the_page(student, lab) == "balance"
+    recordings = len(httpx.get(f"{lab}/api/recordings").json())
+    before = _state(lab)
+    teacher.click("#preset-edit")
+    teacher.fill('#preset-editor [data-field="gains.kp.value"]', "0.005")
+    teacher.click("#editor-save")
+    state = _wait(lab, lambda s: s["gains"]["kp"] == 0.005)
+    assert state["gains"]["kp"] == 0.005 and state["limits"]["gains"]["kp"]["value"] == 0.005
+    student.wait_for_function("document.querySelector('#gain-kp').value === '0.005'")
+    assert state["mode"] == before["mode"] == "balance"  # the run goes on
+    assert state["t"] > before["t"]
+    assert len(httpx.get(f"{lab}/api/recordings").json()) == recordings  # no program restart
+    events = [e["message"] for e in httpx.get(f"{lab}/api/events").json()]
+    assert any("updated by the teacher (the run goes on)" in m for m in events), events[-3:]
+    assert student.inner_text("#role") == "driver"
