@@ -7,11 +7,14 @@ file is reported in :attr:`PresetStore.errors` and skipped; the server still sta
 
 from __future__ import annotations
 
+import html
 import os
+import re
 from pathlib import Path
 from typing import Any
 
 import markdown
+from latex2mathml.converter import convert as latex_to_mathml
 
 from server.presets import Preset, PresetError, load_presets, shipped_presets_dir
 
@@ -60,5 +63,33 @@ class PresetStore:
         for folder in (self.folder, self.shipped):
             path = folder / preset.handout
             if path.is_file():
-                return markdown.markdown(path.read_text(), extensions=["tables", "fenced_code"])
+                return render_markdown(path.read_text())
         return f"<p>The handout {preset.handout} is missing.</p>"
+
+
+#: code (left as it is), display math $$...$$, inline math $...$
+_MATH = re.compile(
+    r"(```.*?```|`[^`\n]*`)|\$\$(.+?)\$\$"
+    r"|(?<![\\$])\$([^\s$](?:(?:(?!\n\n)[^$])*?[^\s$])?)\$",  # inline: within a paragraph
+    re.S,
+)
+
+
+def render_markdown(text: str) -> str:
+    """A handout as HTML, its LaTeX math as MathML (rendered here: no script, no CDN)."""
+    maths: dict[str, str] = {}
+
+    def stash(m: re.Match) -> str:
+        if m.group(1) is not None:
+            return m.group(1)
+        display = m.group(2) is not None
+        tex = (m.group(2) if display else m.group(3)).strip()
+        key = f"MATH{len(maths)}PLACEHOLDER"
+        try:
+            maths[key] = latex_to_mathml(tex, display="block" if display else "inline")
+        except Exception:  # noqa: BLE001 (the converter raises many kinds): show the source
+            maths[key] = f"<code>{html.escape(m.group(0))}</code>"
+        return key
+
+    out = markdown.markdown(_MATH.sub(stash, text), extensions=["tables", "fenced_code"])
+    return re.sub(r"MATH\d+PLACEHOLDER", lambda m: maths[m.group(0)], out)
