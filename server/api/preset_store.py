@@ -87,7 +87,7 @@ def render_markdown(text: str) -> str:
         key = f"MATH{len(maths)}PLACEHOLDER"
         try:
             maths[key] = latex_to_mathml(tex, display="block" if display else "inline")
-        except Exception:  # noqa: BLE001 (the converter raises many kinds): show the source
+        except Exception:  # the converter raises many kinds: show the source instead
             maths[key] = f"<code>{html.escape(m.group(0))}</code>"
         return key
 
