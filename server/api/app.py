@@ -11,8 +11,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import gzip
+import hashlib
 import json
 import math
+import re
 import time
 import tomllib
 from collections import deque
@@ -29,6 +32,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.middleware.gzip import GZipMiddleware
 
 from server.api import calibration, models
 from server.api.auth import Auth, AuthError, load_password_hash
@@ -683,21 +687,70 @@ def create_app(config: ServerConfig) -> FastAPI:
             _unbind(lab, client)
 
     if WEBUI.is_dir():
-        app.mount("/static", StaticFiles(directory=WEBUI), name="static")
+        app.mount("/static", _VersionedStatic(directory=WEBUI), name="static")
 
     @app.get("/", response_class=HTMLResponse)
-    async def index():
-        return FileResponse(WEBUI / "index.html", media_type="text/html")
+    async def index(request: Request):
+        return _page(request, "index.html")
 
     @app.get("/vendor/plotly.min.js")
-    async def plotly_js():
-        import plotly
+    async def plotly_js(request: Request):
+        """plotly's bundle (4.6 MB), gzipped once (1.4 MB); versioned URLs cache a year."""
+        body, gzipped = _plotly_bundle()
+        headers = {"Cache-Control": _IMMUTABLE if request.query_params.get("v") else
+                   "public, max-age=86400", "Vary": "Accept-Encoding"}  # fmt: skip
+        if "gzip" in request.headers.get("accept-encoding", ""):
+            return Response(gzipped, media_type="text/javascript",
+                            headers={**headers, "Content-Encoding": "gzip"})  # fmt: skip
+        return Response(body, media_type="text/javascript", headers=headers)
 
-        path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
-        cache = {"Cache-Control": "public, max-age=86400"}  # 4.6 MB; changes only on upgrade
-        return FileResponse(path, media_type="text/javascript", headers=cache)
-
+    app.add_middleware(GZipMiddleware, minimum_size=1024, compresslevel=6)
     return app
+
+
+_IMMUTABLE = "public, max-age=31536000, immutable"
+_ASSET = re.compile(r'(src|href)="(/static/[\w.-]+|/vendor/plotly\.min\.js)"')
+
+
+class _VersionedStatic(StaticFiles):
+    """webui/ files; a URL with ``?v=`` (what the pages link) is cached for a year."""
+
+    def file_response(self, full_path: Any, stat_result: Any, scope: Any, status_code: int = 200):
+        response = super().file_response(full_path, stat_result, scope, status_code)
+        if b"v=" in scope.get("query_string", b""):
+            response.headers["Cache-Control"] = _IMMUTABLE
+        return response
+
+
+@functools.cache
+def asset_version() -> str:
+    """A hash of the page's files and the plotly version: changes when any of them does."""
+    import plotly
+
+    digest = hashlib.sha256(plotly.__version__.encode())
+    for path in sorted(WEBUI.glob("*")):
+        digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def _page(request: Request, name: str) -> Response:
+    """A page with its assets' URLs versioned; revalidated on every load (ETag, 304)."""
+    version = asset_version()
+    etag = f'"{version}"'
+    headers = {"Cache-Control": "no-cache", "ETag": etag}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    text = (WEBUI / name).read_text()
+    text = _ASSET.sub(lambda m: f'{m.group(1)}="{m.group(2)}?v={version}"', text)
+    return HTMLResponse(text, headers=headers)
+
+
+@functools.cache
+def _plotly_bundle() -> tuple[bytes, bytes]:
+    import plotly
+
+    body = (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_bytes()
+    return body, gzip.compress(body, compresslevel=9, mtime=0)
 
 
 def _params_dict() -> dict[str, Any]:

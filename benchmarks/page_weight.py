@@ -1,0 +1,89 @@
+"""Bytes a student's browser transfers to open the lab page: first load and reload.
+
+Starts ``flyingball serve`` on the sim, opens the page in Debian's Chromium twice in one
+browser profile (the second time is a reload, with the first load's cache) and sums the
+bytes on the wire (compressed bodies and headers, Chrome's ``encodedDataLength``) per
+server: the lab's own port and the 3D view's (viser) port. Targets, on the lab's port: the
+first load under 2 MB, the reload under 50 kB. The 3D view's client comes from viser's
+own server (uncompressed, without cache headers); its bytes are printed beside, outside
+the targets. Prints each figure with its target and one summary line; exits 1 on a miss.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+from collections import defaultdict
+from urllib.parse import urlparse
+
+from playwright.sync_api import sync_playwright
+
+from benchmarks.serve_process import start_server, wait_ready
+
+FIRST_TARGET = 2_000_000  # bytes
+RELOAD_TARGET = 50_000
+
+
+def load(page, cdp, url: str) -> dict[str, int]:
+    """Bytes per host:port for one navigation to ``url`` (until the network is idle)."""
+    sizes: dict[str, int] = defaultdict(int)
+    urls: dict[str, str] = {}
+    cdp.on(
+        "Network.requestWillBeSent", lambda e: urls.__setitem__(e["requestId"], e["request"]["url"])
+    )
+
+    def done(e):
+        host = urlparse(urls.get(e["requestId"], "")).netloc or "?"
+        sizes[host] += int(e["encodedDataLength"])
+
+    cdp.on("Network.loadingFinished", done)
+    page.goto(url, wait_until="networkidle")
+    page.wait_for_function("document.querySelector('#viser').src")  # set by the first state
+    page.wait_for_load_state("networkidle")
+    page.wait_for_timeout(2000)  # the 3D view's client loads inside its iframe
+    cdp.remove_listener("Network.loadingFinished", done)
+    return dict(sizes)
+
+
+def main() -> int:
+    with tempfile.TemporaryDirectory() as data:
+        proc, base = start_server(data)
+        try:
+            if wait_ready(base, proc) is None:
+                print("the server did not start")
+                return 1
+            with sync_playwright() as p:
+                browser = p.chromium.launch(
+                    executable_path=shutil.which("chromium"), headless=True,
+                    args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+                )  # fmt: skip
+                page = browser.new_page(viewport={"width": 1366, "height": 768})
+                cdp = page.context.new_cdp_session(page)
+                cdp.send("Network.enable")
+                first = load(page, cdp, base)
+                again = load(page, cdp, base)
+                browser.close()
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    lab = urlparse(base).netloc
+    ok = True
+    summary = []
+    for name, sizes, target in (
+        ("first load", first, FIRST_TARGET),
+        ("reload", again, RELOAD_TARGET),
+    ):
+        own = sizes.get(lab, 0)
+        view = sum(n for h, n in sizes.items() if h != lab)
+        ok &= own < target
+        verdict = "ok" if own < target else "MISS"
+        print(f"{name}: lab port {own} bytes, target < {target}: {verdict}; "
+              f"3D view (viser's port, not in the target) {view} bytes")  # fmt: skip
+        summary.append(f"{name} {own} B (+{view} B 3D view)")
+    print(f"page weight: {', '.join(summary)}: {'all targets met' if ok else 'target missed'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
