@@ -508,6 +508,7 @@ class LabCore:
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
             "calibrating": self.calibration is not None,
+            "run_start": self._program_start,  # loop time the exercise (re)started, s
         }  # fmt: skip
 
     def drain_events(self) -> list[dict[str, Any]]:

@@ -15,6 +15,7 @@ const app = {
   buf: { t: [], d: [], d_ref: [], theta: [], theta_ref: [], tau: [], alpha: [] },
   replay: null,
   plotDirty: false,
+  received: 0, // telemetry samples received since the page opened
   gainsBuilt: "",
   sliding: false, // the reference slider is being dragged
   presets: null, // GET /api/presets (teacher)
@@ -144,6 +145,7 @@ function onTelemetry(samples) {
     b.tau.push(s.tau);
     b.alpha.push(s.alpha == null ? null : s.alpha * DEG);
   }
+  app.received += samples.length;
   const extra = b.t.length - MAX_POINTS;
   if (extra > 0) for (const k in b) b[k].splice(0, extra);
   const last = samples[samples.length - 1];
@@ -609,45 +611,70 @@ $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity:
 
 // -- plots ----------------------------------------------------------------------------
 const PLOTS = [
-  ["plot-d", "ball position d, mm", [["d", "d"], ["d_ref", "d_ref"]]],
-  ["plot-theta", "beam angle θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
-  ["plot-tau", "torque τ, N m", [["tau", "τ"]]],
-  ["plot-alpha", "α on the rounded end, deg", [["alpha", "α"]]],
+  ["plot-d", "ball position", "d, mm", [["d", "d"], ["d_ref", "d_ref"]]],
+  ["plot-theta", "beam angle", "θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
+  ["plot-tau", "motor torque", "τ, N m", [["tau", "τ"]]],
+  ["plot-alpha", "ball on the rounded end", "α, deg", [["alpha", "α"]]],
 ];
+//: points drawn per trace: the 15 s window at 40 Hz, about 2 px apart at 1366 px
+const MAX_DRAWN = 600;
 
 function initPlots() {
-  for (const [id, title, traces] of PLOTS) {
+  for (const [id, title, unit, traces] of PLOTS) {
     Plotly.newPlot(id, traces.map(([, name]) => ({ x: [], y: [], name, mode: "lines", line: { width: 1.5 } })), {
-      title: { text: title, font: { size: 12 } },
-      margin: { l: 40, r: 8, t: 24, b: 24 },
+      title: { text: title, font: { size: 12 }, x: 0.01, xanchor: "left" },
+      margin: { l: 52, r: 64, t: 22, b: 34 },
       showlegend: traces.length > 1,
-      legend: { orientation: "h", x: 1, xanchor: "right", y: 1.15 },
-      xaxis: { title: { text: "" } },
+      legend: { x: 1.01, xanchor: "left", y: 1, yanchor: "top", font: { size: 11 } }, // beside the data
+      hovermode: "x unified", // the cursor readout: every trace's value at the cursor's time
+      xaxis: { title: { text: "time since the start, s", font: { size: 11 }, standoff: 2 } },
+      yaxis: { title: { text: unit, font: { size: 11 } } },
     }, { displayModeBar: false, responsive: true });
   }
 }
 
+// Every `step`-th sample (counted from the first ever received, so the drawn points stay
+// the same ones as the window slides), with the times from the run's start.
+function decimate(src, total, t0) {
+  const n = src.t.length;
+  const step = Math.max(1, Math.ceil(n / MAX_DRAWN));
+  const first = (step - ((total - n) % step)) % step;
+  const out = { t: [] };
+  for (const k of Object.keys(src)) if (k !== "t") out[k] = [];
+  for (let i = first; i < n; i += step) {
+    out.t.push(src.t[i] - t0);
+    for (const k in out) if (k !== "t") out[k].push(src[k][i]);
+  }
+  return out;
+}
+
+// Redraws only when something changed: new samples, a replay's cursor, back to live.
 function drawPlots() {
-  const src = app.replay ? app.replay.data : app.buf;
-  if (!app.replay && !app.plotDirty) return;
+  if (!app.plotDirty) return;
   app.plotDirty = false;
-  for (const [id, , traces] of PLOTS) {
-    const layout = {};
+  const live = !app.replay;
+  const src = live ? app.buf : app.replay.data;
+  const t0 = live ? (app.state && app.state.run_start) || 0 : 0;
+  const data = decimate(src, live ? app.received : src.t.length, t0);
+  const tEnd = data.t.length ? data.t[data.t.length - 1] : 0;
+  const range = live ? [Math.max(0, tEnd - WINDOW_S), Math.max(tEnd, WINDOW_S)] : [0, tEnd];
+  const cursor = live ? [] : [{ type: "line", x0: app.replay.cursor, x1: app.replay.cursor,
+    yref: "paper", y0: 0, y1: 1, line: { color: "#dc2626" } }];
+  for (const [id, , , traces] of PLOTS) {
     const el = $(id);
     // new arrays each time: Plotly.react skips data arrays it has already seen
-    Plotly.react(el, traces.map(([key, name], i) => ({
-      ...el.data[i], x: src.t.slice(), y: src[key].slice(), name,
-    })), el.layout);
-    if (app.replay) {
-      const t = app.replay.cursor;
-      layout.shapes = [{ type: "line", x0: t, x1: t, yref: "paper", y0: 0, y1: 1, line: { color: "#dc2626" } }];
-      Plotly.relayout(el, layout);
-    }
+    Plotly.react(el, traces.map(([key, name], i) => ({ ...el.data[i], x: data.t, y: data[key], name })),
+      { ...el.layout, xaxis: { ...el.layout.xaxis, range, autorange: false }, shapes: cursor });
   }
-  const plotted = $("plot-d");
-  plotted.dataset.points = String(src.t.length);
+  $("plot-d").dataset.points = String(src.t.length);
 }
-setInterval(drawPlots, 100);
+// At most 10 redraws a second, and less when they are slow (software rendering, a busy
+// laptop): the plots take at most a quarter of the page's time, so clicks stay prompt.
+function plotLoop() {
+  const t0 = performance.now();
+  drawPlots();
+  setTimeout(plotLoop, Math.max(100, 3 * (performance.now() - t0)));
+}
 
 // -- recordings and replay ------------------------------------------------------------
 $("rec-start").onclick = () => command("POST", "/api/recordings", {}).then(loadRecordings);
@@ -734,6 +761,7 @@ async function startReplay(id) {
   const t0 = data.t[0] || 0;
   data.t = data.t.map((t) => t - t0);
   app.replay = { id, data, cursor: 0 };
+  app.plotDirty = true;
   const slider = $("replay-slider");
   slider.max = data.t[data.t.length - 1] || 0;
   slider.value = 0;
@@ -745,6 +773,7 @@ $("replay-slider").oninput = () => {
   if (!app.replay) return;
   app.replay.cursor = Number($("replay-slider").value);
   $("replay-time").textContent = `${app.replay.cursor.toFixed(2)} s`;
+  app.plotDirty = true;
 };
 $("replay-live").onclick = () => {
   app.replay = null;
@@ -760,6 +789,7 @@ async function loadHandout() {
 }
 
 initPlots();
+plotLoop();
 connect();
 loadHandout().catch((e) => say(e.message));
 setRole(app.token ? "driver" : app.teacher ? "teacher" : "observer");
