@@ -17,6 +17,7 @@ import math
 import re
 import shutil
 import tomllib
+from pathlib import Path
 
 import httpx
 import pytest
@@ -33,6 +34,7 @@ ARGS = ["--no-sandbox", "--disable-background-networking"]
 #: the observer's and the teacher's plots are not under test: no software drawing there
 PLOTLY_STUB = "window.Plotly = {newPlot() {}, react() {}, relayout() {}};"
 SHIPPED, _ = load_presets(shipped_presets_dir())
+IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
 SOLUTIONS = tomllib.loads((shipped_presets_dir() / "solutions.toml").read_text())
 DEG = 180 / math.pi
 #: the page's units for the API's (SI) ones
@@ -55,12 +57,15 @@ def _presets() -> list:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    """The real server on the shipped presets (no 3D view: software WebGL is slow here)."""
+    """The real server on the shipped presets, with the 3D view (only the screenshots load
+    it: software WebGL is slow here)."""
     from server.api.app import ServerConfig, create_app
 
     mp = pytest.MonkeyPatch()
     mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
-    config = ServerConfig(data_dir=tmp_path_factory.mktemp("journeys"), viser_port=None)
+    config = ServerConfig(
+        data_dir=tmp_path_factory.mktemp("journeys"), viser_host="127.0.0.1", viser_port=0
+    )
     app = create_app(config)
     mp.undo()
     with serving(app) as port:
@@ -79,6 +84,7 @@ def pages(lab):
             context = browser.new_context(viewport={"width": 1366, "height": 768})
             page = context.new_page()
             page.route("**/vendor/plotly*.js", lambda r: r.fulfill(body=PLOTLY_STUB))
+            page.route("**/?hideViserLogo*", lambda r: r.abort())  # no 3D view
             page.goto(lab)
             page.wait_for_selector("#conn.on")
             out[who] = page
@@ -185,10 +191,14 @@ def test_journey_through_the_preset(lab, pages, name):
         first, spec = numbers[0], limits[numbers[0]]
         scale = PAGE_SCALE.get(spec.get("unit", ""), 1.0)
         student.fill(f"#gain-{first}", f"{spec['max'] * scale * 2 + 1:.9g}")
+        layout = [student.locator(s).bounding_box() for s in ("#messages", "#controls")]
         student.click("#gains-apply")
         error = student.inner_text(f'[data-error-for="gains.{first}"]')
         assert "must be within" in error and (spec.get("label") or first) in error, error
         assert _state(lab)["gains"] == state["gains"]  # nothing was sent
+        student.click("#gains-apply")  # a second press: still one message, nothing moves
+        assert student.locator("#gains-form .field-error:not(:empty)").count() == 1
+        assert [student.locator(s).bounding_box() for s in ("#messages", "#controls")] == layout
         student.fill(f"#gain-{first}", f"{expected[first] * scale:.9g}")
     if expected:
         t_apply = _state(lab)["t"]
@@ -350,3 +360,36 @@ def test_the_teacher_edits_the_running_preset_while_a_student_drives(lab, pages)
     events = [e["message"] for e in httpx.get(f"{lab}/api/events").json()]
     assert any("updated by the teacher (the run goes on)" in m for m in events), events[-3:]
     assert student.inner_text("#role") == "driver"
+
+
+def test_goal_line_controls_above_the_fold_and_screenshots(lab, pages):
+    """Each size's screenshot goes to docs/img/; at 1366x768 the goal, the mode buttons,
+    the reference, every unlocked gain with Apply, and STOP need no scrolling."""
+    teacher = pages["teacher"]
+    teacher.select_option("#preset-select", "thesis-pid")  # the most unlocked gains
+    teacher.click("#preset-activate")
+    _wait(lab, lambda s: s["preset"] == "thesis-pid")
+    browser = teacher.context.browser
+    for width, height in ((1366, 768), (1920, 1080), (390, 844)):
+        context = browser.new_context(viewport={"width": width, "height": height})
+        page = context.new_page()
+        page.route("**/?hideViserLogo*", lambda r: r.abort())  # first the page alone
+        page.goto(lab)
+        page.wait_for_selector("#conn.on")
+        page.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
+        assert page.inner_text("#goal") == f"Goal: {SHIPPED['thesis-pid'].description}"
+        labels = page.eval_on_selector_all("#gains-form label", "ls => ls.map(l => l.textContent)")
+        assert "Kp, proportional" in labels and not any("_" in text for text in labels)
+        if (width, height) == (1366, 768):
+            for selector in ("#goal", "#mode-buttons button", "#ref-slider", "#gains-apply",
+                             "#stop-btn", "#gain-kp", "#gain-position_mode"):  # fmt: skip
+                box = page.locator(selector).first.bounding_box()
+                assert box and box["y"] >= 0 and box["y"] + box["height"] <= height, (
+                    selector, box)  # fmt: skip
+        page.unroute("**/?hideViserLogo*")  # then with the 3D view, for the screenshot
+        page.reload()
+        page.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
+        page.frame_locator("#viser").locator("canvas").first.wait_for(timeout=60000)
+        page.wait_for_timeout(1500)  # the 3D view's first frames
+        page.screenshot(path=str(IMG / f"lab-{width}x{height}.png"), timeout=60000)
+        context.close()

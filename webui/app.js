@@ -48,6 +48,7 @@ const FIELD_LABELS = { d: "reference", release: "release point", target: "target
 
 function pageUnit(unit) { return PAGE_UNITS[unit] || [1, unit || ""]; }
 function fmt(v) { return String(Number(v.toPrecision(6))); }
+function short(v) { return String(Number(v.toPrecision(3))); } // a range's ends, for reading
 
 function fieldLabel(name) {
   if (name.startsWith("gains.")) {
@@ -169,6 +170,7 @@ function onState(st) {
   setBadge("safety", ok ? "safe" : `stopped: ${st.safety.reason}`, ok ? "on" : "off");
   if (!st.loop_running) setBadge("safety", `loop down: ${st.loop_failure}`, "off");
   $("preset-title").textContent = st.preset_title ? `— ${st.preset_title}` : "";
+  $("goal").textContent = st.preset_goal ? `Goal: ${st.preset_goal}` : "";
   for (const el of document.querySelectorAll(".sim-only")) el.hidden = st.rig !== "sim";
   const frame = $("viser");
   if (st.viser_port && !frame.src) {
@@ -503,10 +505,19 @@ function buildGains(st) {
   app.gainsBuilt = key;
   const form = $("gains-form");
   form.innerHTML = "";
-  for (const [name, g] of Object.entries(gains)) {
+  const locked = document.createElement("details");
+  locked.className = "locked-gains";
+  const entries = Object.entries(gains);
+  const nLocked = entries.filter(([, g]) => g.locked).length;
+  locked.append(Object.assign(document.createElement("summary"),
+    { textContent: `${nLocked} more, fixed by the teacher for this exercise` }));
+  const grid = document.createElement("div");
+  grid.className = "gain-grid";
+  locked.append(grid);
+  for (const [name, g] of entries) {
+    const parent = g.locked ? grid : form;
     const label = document.createElement("label");
     label.textContent = g.label || name;
-    label.title = name; // the API's name
     label.htmlFor = `gain-${name}`;
     const input = document.createElement("input");
     input.id = `gain-${name}`;
@@ -526,13 +537,15 @@ function buildGains(st) {
     input.dataset.locked = g.locked ? "1" : "0";
     const hint = document.createElement("small");
     hint.textContent = typeof g.value === "boolean"
-      ? `${g.help || ""}${g.locked ? " (locked)" : ""}`
-      : `${fmt(g.min * k)} … ${fmt(g.max * k)} ${u}${g.locked ? " (locked)" : ""}`;
+      ? (g.locked ? "locked" : "")
+      : `${short(g.min * k)} … ${short(g.max * k)} ${u}${g.locked ? ", locked" : ""}`;
+    label.title = `${name}: ${g.help || ""}`; // the API's name and what the gain does
     const err = document.createElement("small");
     err.className = "field-error";
     err.dataset.errorFor = `gains.${name}`;
-    form.append(label, input, hint, err);
+    parent.append(label, input, hint, err);
   }
+  if (nLocked) form.append(locked);
 }
 
 // Gain fields show the loop's values (what the driver or the teacher set last), except the

@@ -40,6 +40,7 @@ from server.api.errors import BODY, COMMAND, TEACHER, BodyLimit, responses, too_
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
+from server.control.gains import LABELS as GAIN_LABELS
 from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
@@ -242,11 +243,15 @@ class Lab:
             "driver": self.auth.driver_info(),
             "preset": self.preset.name,
             "preset_title": self.preset.title,
+            "preset_goal": self.preset.description,
             "limits": {
                 "d_min": self.preset.d_min,
                 "d_max": self.preset.d_max,
                 "modes": list(self.preset.modes),
-                "gains": {k: v for k, v in self.preset.to_dict()["gains"].items()},
+                "gains": {
+                    k: {**v, "label": GAIN_LABELS.get(k, k)}
+                    for k, v in self.preset.to_dict()["gains"].items()
+                },
             },
             "recording": self.recorder.active,
             "teacher_enabled": self.auth.teacher_enabled,
