@@ -202,6 +202,7 @@ class LabCore:
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
+        self._phase = ""  # the last tick's manoeuvre phase (status and telemetry agree)
         self.configure(preset, revolve=revolve)
 
     # -- configuration ----------------------------------------------------------------------
@@ -267,6 +268,7 @@ class LabCore:
             self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
+        self._phase = tk.action.phase
         est = tk.estimate
         sample: dict[str, Any] = {
             "t": t, "mode": tk.mode.value, "phase": tk.action.phase, "contact": "unknown",
@@ -377,6 +379,15 @@ class LabCore:
             self.safety = {"ok": True, "reason": ""}
             if hasattr(self.rig, "clear_fault"):  # a latched motor fault is re-armed here
                 self.rig.clear_fault()
+            if isinstance(self.rig, SimRig) and self.rig.truth().contact == "lost":
+                # the motor was off and the ball rolled away: hold would stop again at once
+                self.rig.reset(initial_state(self.preset))
+                self._events.append(
+                    {"kind": "sim", "t": self.t, "message": "the ball was off the beam: the "
+                     "simulator put it back where the exercise starts"}
+                )  # fmt: skip
+                if self.preset.initial_mode == "balance_round":  # on the tip, beam upright:
+                    mode = "balance_round"  # levelling it in hold would drop the ball
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
 
@@ -393,7 +404,8 @@ class LabCore:
 
     def _cmd_sim_reset(self, c: dict[str, Any]) -> dict[str, Any]:
         d = c.get("d")
-        if d is None:  # back to where the exercise starts
+        if d is None or self.preset.initial_mode == "balance_round":
+            # back to where the exercise starts (on the tip, the beam upright: no d there)
             self._sim().reset(initial_state(self.preset))
         elif isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
             raise CommandError("d", f"must be within [-0.085, 0.085] m, got {d!r}")
@@ -402,6 +414,10 @@ class LabCore:
         self.safety = {"ok": True, "reason": ""}
         if self.supervisor.mode == Mode.STOP:
             self.supervisor.request_mode("hold", self.t, "ball reset")
+        if self.preset.initial_mode == "balance_round":  # hold would level the beam: drop it
+            if self.supervisor.mode != Mode.BALANCE_ROUND:
+                self.supervisor.request_mode("balance_round", self.t, "ball reset on the tip")
+            return {"d": None, "mode": "balance_round"}
         return {"d": d}
 
     def _cmd_sim_push(self, c: dict[str, Any]) -> dict[str, Any]:
@@ -491,17 +507,47 @@ class LabCore:
         preset = c.get("preset")
         if not isinstance(preset, Preset):
             preset = Preset.from_dict(preset or {})
-        self.configure(preset, c.get("plans"), c.get("revolve"))
-        return {"preset": preset.name}
+        if c.get("restart", True) or (preset.name, preset.pipeline) != (
+            self.preset.name,
+            self.preset.pipeline,
+        ):
+            self.configure(preset, c.get("plans"), c.get("revolve"))
+            return {"preset": preset.name, "restarted": True}
+        self._update(preset, c.get("plans"), c.get("revolve"))
+        return {"preset": preset.name, "restarted": False}
+
+    def _update(
+        self, preset: Preset, plans: dict | None, revolve: TrackerFamily | PlanNotFound | None
+    ) -> None:
+        """The teacher's edit of the running exercise, without restarting it: changed gain
+        values, the ranges, locks, modes and sensor apply; ball, mode and program run on."""
+        old, sup = self.preset, self.supervisor
+        self.preset = preset
+        changed = {k: g.value for k, g in preset.gains.items() if g.value != old.gains[k].value}
+        if changed:
+            sup.set_gains(changed, self.t)
+        sup.machine.enabled = {Mode(m) for m in preset.modes} & (
+            set(sup.factories) | {Mode.STOP}
+        ) | {Mode.HOLD, Mode.STOP}
+        sup.set_reference(min(max(sup.d_ref, preset.d_min), preset.d_max))
+        if isinstance(self.rig, SimRig) and preset.sensor != old.sensor:
+            self.rig.set_sensor(**preset.sensor)
+            sup.camera_period = preset.sensor["frame_period"]
+        self.plans = throw_plans(preset, self.params) if plans is None else plans
+        if revolve is not None:  # the revolve's trackers (or why there are none) as sent
+            self.revolve = revolve
+            factories = manoeuvre_factories(self.params, self.period, revolve)
+            sup.factories[Mode.REVOLVE] = factories[Mode.REVOLVE]
 
     # -- views ------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         sup = self.supervisor
         return {
-            "t": self.t, "mode": sup.mode.value, "phase": "", "gains": dict(sup.gains),
+            "t": self.t, "mode": sup.mode.value, "phase": self._phase, "gains": dict(sup.gains),
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
             "calibrating": self.calibration is not None,
+            "run_start": self._program_start,  # loop time the exercise (re)started, s
         }  # fmt: skip
 
     def drain_events(self) -> list[dict[str, Any]]:

@@ -15,7 +15,9 @@ const app = {
   buf: { t: [], d: [], d_ref: [], theta: [], theta_ref: [], tau: [], alpha: [] },
   replay: null,
   plotDirty: false,
+  received: 0, // telemetry samples received since the page opened
   gainsBuilt: "",
+  sliding: false, // the reference slider is being dragged
   presets: null, // GET /api/presets (teacher)
   editing: null, // the preset being edited: { name, base, fresh }
   shownResults: "",
@@ -30,10 +32,75 @@ async function command(method, path, body) {
   try {
     return await api(method, path, body);
   } catch (err) {
-    say(err.message);
+    if (err.status === 422 && err.body && err.body.field) {
+      showError(err.body.field, pageMessage(err.body, err.message));
+    } else say(err.message);
     if (err.status === 401 || err.status === 403) refreshRole();
     return null;
   }
+}
+
+// -- units, labels and messages next to their field ----------------------------------
+// SI on the wire; the page shows mm, degrees and mm/s.
+const PAGE_UNITS = { m: [1000, "mm"], rad: [DEG, "deg"], "m/s": [1000, "mm/s"] };
+const FIELD_LABELS = { d: "reference", release: "release point", target: "target point",
+  mode: "mode", velocity: "push" };
+
+function pageUnit(unit) { return PAGE_UNITS[unit] || [1, unit || ""]; }
+function fmt(v) { return String(Number(v.toPrecision(6))); }
+function short(v) { return String(Number(v.toPrecision(3))); } // a range's ends, for reading
+
+function fieldLabel(name) {
+  if (name.startsWith("gains.")) {
+    const g = app.state && app.state.limits.gains[name.slice(6)];
+    return (g && g.label) || name.slice(6);
+  }
+  return FIELD_LABELS[name] || name;
+}
+
+// A server's 422 as the page says it: the field's label, a range in the page's units.
+function pageMessage(body, fallback) {
+  if (!body || !body.field || !body.message) return fallback;
+  const label = fieldLabel(body.field);
+  if (body.range) {
+    const [k, u] = pageUnit(body.range.unit);
+    return `${label}: must be within [${fmt(body.range.min * k)}, ${fmt(body.range.max * k)}] ${u}`.trim();
+  }
+  const prefix = `${body.field}: `;
+  return `${label}: ${body.message.startsWith(prefix) ? body.message.slice(prefix.length) : body.message}`;
+}
+
+// A message next to the control it is about (its data-error-for); else in the status line.
+function showError(fieldName, text) {
+  const el = document.querySelector(`#controls [data-error-for="${CSS.escape(fieldName)}"]`);
+  if (!el) { say(text); return; }
+  el.textContent = text;
+  const input = document.querySelector(`#controls [data-field="${CSS.escape(fieldName)}"]`);
+  if (input) input.classList.add("invalid");
+}
+
+function clearControlErrors() {
+  for (const el of document.querySelectorAll("#controls .field-error")) el.textContent = "";
+  for (const el of document.querySelectorAll("#controls .invalid")) el.classList.remove("invalid");
+}
+
+// The number typed into `input` in SI units, within [lo, hi] (SI); null, with a message
+// next to the field, when it is empty, not a number or out of range.
+function readNumber(input, fieldName, lo, hi, unit) {
+  const [k, u] = pageUnit(unit);
+  const label = fieldLabel(fieldName);
+  const text = input.value.trim();
+  if (text === "" || !Number.isFinite(Number(text))) {
+    showError(fieldName, `${label}: enter a number${u ? ` in ${u}` : ""}`);
+    return null;
+  }
+  const si = Number(text) / k;
+  const tol = 1e-9 * Math.max(1, Math.abs(lo), Math.abs(hi)); // mm -> m rounding at a limit
+  if (si < lo - tol || si > hi + tol) {
+    showError(fieldName, `${label}: must be within [${fmt(lo * k)}, ${fmt(hi * k)}] ${u}`.trim());
+    return null;
+  }
+  return Math.min(hi, Math.max(lo, si));
 }
 
 // -- WebSocket ------------------------------------------------------------------------
@@ -55,7 +122,7 @@ function connect(delay = 500) {
     if (msg.type === "telemetry") onTelemetry(msg.samples);
     else if (msg.type === "state") onState(msg);
     else if (msg.type === "event") onEvent(msg);
-    else if (msg.type === "error") say(msg.message);
+    else if (msg.type === "error") showError(msg.field || "", pageMessage(msg, msg.message));
     else if (msg.type === "ack" && msg.id === "auth") {
       setRole(msg.result.role === "observer" && app.teacher ? "teacher" : msg.result.role);
     }
@@ -79,6 +146,7 @@ function onTelemetry(samples) {
     b.tau.push(s.tau);
     b.alpha.push(s.alpha == null ? null : s.alpha * DEG);
   }
+  app.received += samples.length;
   const extra = b.t.length - MAX_POINTS;
   if (extra > 0) for (const k in b) b[k].splice(0, extra);
   const last = samples[samples.length - 1];
@@ -103,6 +171,7 @@ function onState(st) {
   if (!st.loop_running) setBadge("safety", `loop down: ${st.loop_failure}`, "off");
   $("preset-title").textContent = st.preset_title ? `— ${st.preset_title}` : "";
   $("rig").textContent = rigLabel(st);
+  $("goal").textContent = st.preset_goal ? `Goal: ${st.preset_goal}` : "";
   for (const el of document.querySelectorAll(".sim-only")) el.hidden = st.rig !== "sim";
   const frame = $("viser");
   if (st.viser_port && !frame.src) {
@@ -112,8 +181,15 @@ function onState(st) {
   const slider = $("ref-slider");
   slider.min = Math.round(st.limits.d_min * 1000);
   slider.max = Math.round(st.limits.d_max * 1000);
+  if (!app.sliding && st.reference) { // every page shows the reference the loop has
+    slider.value = Math.round(st.reference.d * 1000);
+    $("ref-value").textContent = `${slider.value} mm`;
+  }
   buildModes(st);
   buildGains(st);
+  syncGains(st);
+  $("mode-hint").textContent = modeHint(st);
+  enableControls();
   $("rec-start").disabled = !!st.recording || !canCommand();
   $("rec-stop").disabled = !st.recording || !canCommand();
 }
@@ -129,11 +205,37 @@ function setRole(role) {
   }
   setBadge("role", role, role === "observer" ? "" : "on");
   $("driver-btn").textContent = role === "driver" ? "Release driver" : "Request driver";
-  for (const el of document.querySelectorAll("#controls button, #controls input, #controls select")) {
-    el.disabled = !canCommand() || el.dataset.locked === "1";
-  }
+  enableControls();
   $("teacher-tools").hidden = !app.teacher;
   $("login-form").hidden = !!app.teacher;
+}
+
+// Controls work for the driver (and teacher); a mode button only when the loop may go there.
+function enableControls() {
+  const allowed = (app.state && app.state.allowed_modes) || null;
+  for (const el of document.querySelectorAll("#controls button, #controls input, #controls select")) {
+    let off = !canCommand() || el.dataset.locked === "1";
+    if (el.dataset.mode && allowed) off = off || !allowed.includes(el.dataset.mode);
+    el.disabled = off;
+  }
+}
+
+// What to do next, under the mode buttons: after a stop the way back to a running exercise.
+function modeHint(st) {
+  if (!st.loop_running) return "The control loop is not running: ask your teacher.";
+  if (st.mode === "stop") {
+    const why = st.safety && st.safety.reason ? ` (${st.safety.reason})` : "";
+    const sim = st.rig === "sim" ? "; on the simulator it also puts a fallen ball back" : "";
+    return `Stopped${why}. Press hold to re-arm the rig${sim}. Then choose a mode.`;
+  }
+  const next = st.limits.modes.find((m) => m !== "hold" && m !== "stop");
+  if (st.mode === "hold" && next === "balance_round" && st.rig === "sim") {
+    return "The ball is off the tip: press Reset ball to put it back there and balance it.";
+  }
+  if (st.mode === "hold" && next) {
+    return `The beam is level and the ball is not controlled: press ${next.replace("_", " ")}.`;
+  }
+  return "";
 }
 
 // Ask the server which role our token has; the ack answers (the WebSocket is authoritative).
@@ -334,7 +436,8 @@ $("preset-editor").onsubmit = async (ev) => {
   ev.preventDefault();
   clearErrors();
   const body = readEditor();
-  const res = await fetch(`/api/presets/${encodeURIComponent(body.name)}`, {
+  const restart = $("editor-restart").checked ? "?restart=true" : "";
+  const res = await fetch(`/api/presets/${encodeURIComponent(body.name)}${restart}`, {
     method: "PUT",
     headers: { "content-type": "application/json", authorization: `Bearer ${app.teacher}` },
     body: JSON.stringify(body),
@@ -366,8 +469,9 @@ $("import-btn").onclick = async () => {
 
 // -- controls -------------------------------------------------------------------------
 function buildModes(st) {
-  const key = st.limits.modes.join(",") + "|" + st.mode;
+  const key = st.limits.modes.join(",");
   const box = $("mode-buttons");
+  for (const b of box.children) b.className = b.dataset.mode === st.mode ? "active" : "";
   if (box.dataset.key === key) return;
   box.dataset.key = key;
   box.innerHTML = "";
@@ -378,7 +482,6 @@ function buildModes(st) {
     b.textContent = mode.replace("_", " ");
     b.dataset.mode = mode;
     b.className = mode === st.mode ? "active" : "";
-    b.disabled = !canCommand();
     b.onclick = () => setMode(mode);
     box.append(b);
   }
@@ -386,10 +489,13 @@ function buildModes(st) {
 }
 
 function setMode(mode) {
+  clearControlErrors();
   const body = { mode };
   if (mode === "throw") {
-    body.release = Number($("throw-release").value) / 1000;
-    body.target = Number($("throw-target").value) / 1000;
+    const { d_min: lo, d_max: hi } = app.state.limits;
+    body.release = readNumber($("throw-release"), "release", lo, hi, "m");
+    body.target = readNumber($("throw-target"), "target", lo, hi, "m");
+    if (body.release === null || body.target === null) return null; // said next to the field
   }
   return command("POST", "/api/mode", body);
 }
@@ -401,48 +507,100 @@ function buildGains(st) {
   app.gainsBuilt = key;
   const form = $("gains-form");
   form.innerHTML = "";
-  for (const [name, g] of Object.entries(gains)) {
+  const locked = document.createElement("details");
+  locked.className = "locked-gains";
+  const entries = Object.entries(gains);
+  const nLocked = entries.filter(([, g]) => g.locked).length;
+  locked.append(Object.assign(document.createElement("summary"),
+    { textContent: `${nLocked} more, fixed by the teacher for this exercise` }));
+  const grid = document.createElement("div");
+  grid.className = "gain-grid";
+  locked.append(grid);
+  for (const [name, g] of entries) {
+    const parent = g.locked ? grid : form;
     const label = document.createElement("label");
-    label.textContent = name;
+    label.textContent = g.label || name;
     label.htmlFor = `gain-${name}`;
     const input = document.createElement("input");
     input.id = `gain-${name}`;
     input.name = name;
+    input.dataset.field = `gains.${name}`;
+    const [k, u] = pageUnit(g.unit);
     if (typeof g.value === "boolean") {
       input.type = "checkbox";
-      input.checked = g.value;
+      input.onchange = () => { input.dataset.dirty = "1"; };
     } else {
       input.type = "number";
       input.step = "any";
-      input.min = g.min;
-      input.max = g.max;
-      input.value = (st.gains && st.gains[name] != null) ? st.gains[name] : g.value;
+      input.min = fmt(g.min * k);
+      input.max = fmt(g.max * k);
+      input.oninput = () => { input.dataset.dirty = "1"; };
     }
     input.dataset.locked = g.locked ? "1" : "0";
-    input.disabled = g.locked || !canCommand();
     const hint = document.createElement("small");
     hint.textContent = typeof g.value === "boolean"
-      ? `${g.help || ""}${g.locked ? " (locked)" : ""}`
-      : `${g.min} … ${g.max} ${g.unit || ""}${g.locked ? " (locked)" : ""}`;
-    form.append(label, input, hint);
+      ? (g.locked ? "locked" : "")
+      : `${short(g.min * k)} … ${short(g.max * k)} ${u}${g.locked ? ", locked" : ""}`;
+    label.title = `${name}: ${g.help || ""}`; // the API's name and what the gain does
+    const err = document.createElement("small");
+    err.className = "field-error";
+    err.dataset.errorFor = `gains.${name}`;
+    parent.append(label, input, hint, err);
+  }
+  if (nLocked) form.append(locked);
+}
+
+// Gain fields show the loop's values (what the driver or the teacher set last), except the
+// ones being edited here.
+function syncGains(st) {
+  for (const input of $("gains-form").querySelectorAll("input")) {
+    const g = st.limits.gains[input.name];
+    const value = st.gains && st.gains[input.name] != null ? st.gains[input.name] : g.value;
+    if (input.dataset.dirty === "1" || document.activeElement === input) continue;
+    if (input.type === "checkbox") input.checked = !!value;
+    else input.value = fmt(value * pageUnit(g.unit)[0]);
   }
 }
 
-$("gains-apply").onclick = () => {
+// Apply sends only the gains edited here, so it never undoes someone else's change.
+$("gains-apply").onclick = async () => {
+  clearControlErrors();
   const values = {};
-  for (const input of $("gains-form").querySelectorAll("input")) {
-    if (input.dataset.locked === "1") continue;
-    values[input.name] = input.type === "checkbox" ? input.checked : Number(input.value);
+  let bad = false;
+  const edited = [...$("gains-form").querySelectorAll("input")]
+    .filter((i) => i.dataset.locked !== "1" && i.dataset.dirty === "1");
+  for (const input of edited) {
+    const g = app.state.limits.gains[input.name];
+    if (input.type === "checkbox") values[input.name] = input.checked;
+    else {
+      const v = readNumber(input, `gains.${input.name}`, g.min, g.max, g.unit);
+      if (v === null) bad = true;
+      else values[input.name] = v;
+    }
   }
-  return command("PUT", "/api/gains", values).then((r) => r && say("gains applied", "info"));
+  if (bad) return null;
+  if (!edited.length) { say("no gain changed: edit a value first", "info"); return null; }
+  const r = await command("PUT", "/api/gains", values);
+  if (r) {
+    for (const input of edited) delete input.dataset.dirty;
+    say(`gains applied: ${edited.map((i) => fieldLabel(`gains.${i.name}`)).join(", ")}`, "info");
+  }
+  return r;
 };
 
 function setReference(mm) {
+  clearControlErrors();
   $("ref-value").textContent = `${mm.toFixed(0)} mm`;
   return command("PUT", "/api/reference", { d: mm / 1000 });
 }
-$("ref-slider").oninput = () => { $("ref-value").textContent = `${$("ref-slider").value} mm`; };
-$("ref-slider").onchange = () => setReference(Number($("ref-slider").value));
+$("ref-slider").oninput = () => {
+  app.sliding = true; // the state's reference does not move the slider under the hand
+  $("ref-value").textContent = `${$("ref-slider").value} mm`;
+};
+$("ref-slider").onchange = () => {
+  app.sliding = false;
+  setReference(Number($("ref-slider").value));
+};
 
 const HALF_BEAM_MM = 85.25; // d1 / 2
 $("beam-strip").onclick = (ev) => {
@@ -468,45 +626,70 @@ $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity:
 
 // -- plots ----------------------------------------------------------------------------
 const PLOTS = [
-  ["plot-d", "ball position d, mm", [["d", "d"], ["d_ref", "d_ref"]]],
-  ["plot-theta", "beam angle θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
-  ["plot-tau", "torque τ, N m", [["tau", "τ"]]],
-  ["plot-alpha", "α on the rounded end, deg", [["alpha", "α"]]],
+  ["plot-d", "ball position", "d, mm", [["d", "d"], ["d_ref", "d_ref"]]],
+  ["plot-theta", "beam angle", "θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
+  ["plot-tau", "motor torque", "τ, N m", [["tau", "τ"]]],
+  ["plot-alpha", "ball on the rounded end", "α, deg", [["alpha", "α"]]],
 ];
+//: points drawn per trace: the 15 s window at 40 Hz, about 2 px apart at 1366 px
+const MAX_DRAWN = 600;
 
 function initPlots() {
-  for (const [id, title, traces] of PLOTS) {
+  for (const [id, title, unit, traces] of PLOTS) {
     Plotly.newPlot(id, traces.map(([, name]) => ({ x: [], y: [], name, mode: "lines", line: { width: 1.5 } })), {
-      title: { text: title, font: { size: 12 } },
-      margin: { l: 40, r: 8, t: 24, b: 24 },
+      title: { text: title, font: { size: 12 }, x: 0.01, xanchor: "left" },
+      margin: { l: 52, r: 64, t: 22, b: 34 },
       showlegend: traces.length > 1,
-      legend: { orientation: "h", x: 1, xanchor: "right", y: 1.15 },
-      xaxis: { title: { text: "" } },
+      legend: { x: 1.01, xanchor: "left", y: 1, yanchor: "top", font: { size: 11 } }, // beside the data
+      hovermode: "x unified", // the cursor readout: every trace's value at the cursor's time
+      xaxis: { title: { text: "time since the start, s", font: { size: 11 }, standoff: 2 } },
+      yaxis: { title: { text: unit, font: { size: 11 } } },
     }, { displayModeBar: false, responsive: true });
   }
 }
 
+// Every `step`-th sample (counted from the first ever received, so the drawn points stay
+// the same ones as the window slides), with the times from the run's start.
+function decimate(src, total, t0) {
+  const n = src.t.length;
+  const step = Math.max(1, Math.ceil(n / MAX_DRAWN));
+  const first = (step - ((total - n) % step)) % step;
+  const out = { t: [] };
+  for (const k of Object.keys(src)) if (k !== "t") out[k] = [];
+  for (let i = first; i < n; i += step) {
+    out.t.push(src.t[i] - t0);
+    for (const k in out) if (k !== "t") out[k].push(src[k][i]);
+  }
+  return out;
+}
+
+// Redraws only when something changed: new samples, a replay's cursor, back to live.
 function drawPlots() {
-  const src = app.replay ? app.replay.data : app.buf;
-  if (!app.replay && !app.plotDirty) return;
+  if (!app.plotDirty) return;
   app.plotDirty = false;
-  for (const [id, , traces] of PLOTS) {
-    const layout = {};
+  const live = !app.replay;
+  const src = live ? app.buf : app.replay.data;
+  const t0 = live ? (app.state && app.state.run_start) || 0 : 0;
+  const data = decimate(src, live ? app.received : src.t.length, t0);
+  const tEnd = data.t.length ? data.t[data.t.length - 1] : 0;
+  const range = live ? [Math.max(0, tEnd - WINDOW_S), Math.max(tEnd, WINDOW_S)] : [0, tEnd];
+  const cursor = live ? [] : [{ type: "line", x0: app.replay.cursor, x1: app.replay.cursor,
+    yref: "paper", y0: 0, y1: 1, line: { color: "#dc2626" } }];
+  for (const [id, , , traces] of PLOTS) {
     const el = $(id);
     // new arrays each time: Plotly.react skips data arrays it has already seen
-    Plotly.react(el, traces.map(([key, name], i) => ({
-      ...el.data[i], x: src.t.slice(), y: src[key].slice(), name,
-    })), el.layout);
-    if (app.replay) {
-      const t = app.replay.cursor;
-      layout.shapes = [{ type: "line", x0: t, x1: t, yref: "paper", y0: 0, y1: 1, line: { color: "#dc2626" } }];
-      Plotly.relayout(el, layout);
-    }
+    Plotly.react(el, traces.map(([key, name], i) => ({ ...el.data[i], x: data.t, y: data[key], name })),
+      { ...el.layout, xaxis: { ...el.layout.xaxis, range, autorange: false }, shapes: cursor });
   }
-  const plotted = $("plot-d");
-  plotted.dataset.points = String(src.t.length);
+  $("plot-d").dataset.points = String(src.t.length);
 }
-setInterval(drawPlots, 100);
+// At most 10 redraws a second, and less when they are slow (software rendering, a busy
+// laptop): the plots take at most a quarter of the page's time, so clicks stay prompt.
+function plotLoop() {
+  const t0 = performance.now();
+  drawPlots();
+  setTimeout(plotLoop, Math.max(100, 3 * (performance.now() - t0)));
+}
 
 // -- recordings and replay ------------------------------------------------------------
 $("rec-start").onclick = () => command("POST", "/api/recordings", {}).then(loadRecordings);
@@ -593,6 +776,7 @@ async function startReplay(id) {
   const t0 = data.t[0] || 0;
   data.t = data.t.map((t) => t - t0);
   app.replay = { id, data, cursor: 0 };
+  app.plotDirty = true;
   const slider = $("replay-slider");
   slider.max = data.t[data.t.length - 1] || 0;
   slider.value = 0;
@@ -604,6 +788,7 @@ $("replay-slider").oninput = () => {
   if (!app.replay) return;
   app.replay.cursor = Number($("replay-slider").value);
   $("replay-time").textContent = `${app.replay.cursor.toFixed(2)} s`;
+  app.plotDirty = true;
 };
 $("replay-live").onclick = () => {
   app.replay = null;
@@ -622,6 +807,7 @@ async function loadHandout() {
 }
 
 initPlots();
+plotLoop();
 connect();
 loadHandout().catch((e) => say(e.message));
 setRole(app.token ? "driver" : app.teacher ? "teacher" : "observer");

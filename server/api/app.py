@@ -11,9 +11,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import gzip
+import hashlib
 import json
 import math
 import os
+import re
 import time
 import tomllib
 from collections import deque
@@ -30,6 +33,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.middleware.gzip import GZipMiddleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from server.api import calibration, models
@@ -46,6 +50,7 @@ from server.api.guard import (
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
+from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
 from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
@@ -301,11 +306,15 @@ class Lab:
             "recording_max_s": self.config.recording_max_s,
             "preset": self.preset.name,
             "preset_title": self.preset.title,
+            "preset_goal": self.preset.description,
             "limits": {
                 "d_min": self.preset.d_min,
                 "d_max": self.preset.d_max,
                 "modes": list(self.preset.modes),
-                "gains": {k: v for k, v in self.preset.to_dict()["gains"].items()},
+                "gains": {
+                    k: {**v, "label": GAIN_LABELS.get(k, k)}
+                    for k, v in self.preset.to_dict()["gains"].items()
+                },
             },
             "recording": self.recorder.active,
             "teacher_enabled": self.auth.teacher_enabled,
@@ -336,7 +345,7 @@ class Lab:
                     try:
                         out[key] = p.check_reference(value)
                     except PresetError as exc:
-                        raise PresetError(key, exc.message) from None
+                        raise PresetError(key, exc.message, exc.bounds) from None
             return out
         if isinstance(cmd, models.SensorCommand):
             out = {"type": "sensor"}
@@ -392,20 +401,24 @@ class Lab:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self.publish_event, event)
 
-    async def activate(self, preset: Preset) -> str:
-        """Make ``preset`` the running exercise; returns a warning for the teacher ("" if
-        none): a revolve with no plan is disabled, and why."""
+    async def activate(self, preset: Preset, restart: bool = True) -> str:
+        """Make ``preset`` the exercise; ``restart=False`` (the active one, edited) keeps the
+        run going with the new gains and limits instead of starting it afresh. Returns a
+        warning for the teacher ("" if none): a revolve with no plan is disabled, and why."""
         assert self.runtime is not None
         cmd = await run_in_threadpool(
-            prepare, {"type": "preset", "preset": preset.to_dict()}, self.params,
-            self._planning_progress,
+            prepare, {"type": "preset", "preset": preset.to_dict(), "restart": restart},
+            self.params, self._planning_progress,
         )  # fmt: skip
         fut = self.runtime.submit(cmd)
-        self.end_program_run("the exercise changed")
+        if restart:
+            self.end_program_run("the exercise changed")
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
-        self.publish_event({"kind": "preset", "message": f"exercise {preset.title} activated"})
-        self.start_program_run()
+        what = "activated" if restart else "updated by the teacher (the run goes on)"
+        self.publish_event({"kind": "preset", "message": f"exercise {preset.title} {what}"})
+        if restart:
+            self.start_program_run()
         revolve = cmd.get("revolve")
         return f"{revolve}: the revolve is disabled" if isinstance(revolve, PlanNotFound) else ""
 
@@ -442,15 +455,18 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _unprocessable(field: str, message: str) -> JSONResponse:
-    return JSONResponse(
-        {
-            "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
-            "field": field,
-            "message": f"{field}: {message}",
-        },
-        status_code=422,
-    )
+def _unprocessable(
+    field: str, message: str, bounds: tuple[float, float, str] | None = None
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
+        "field": field,
+        "message": f"{field}: {message}",
+    }
+    if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
+        # the page shows the range in its own units (mm, deg)
+        body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
+    return JSONResponse(body, status_code=422)
 
 
 def create_app(config: ServerConfig) -> FastAPI:
@@ -480,6 +496,7 @@ def create_app(config: ServerConfig) -> FastAPI:
     )
     app.state.lab = lab
     buckets = Buckets(config.command_rate)
+    app.add_middleware(GZipMiddleware, minimum_size=1024, compresslevel=6)
     app.add_middleware(RequestGuard, allowed_hosts=lab.allowed_hosts, buckets=buckets)
     app.add_middleware(BodyLimit)  # before RequestGuard: an oversized body is a 413 first
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=lab.allowed_hosts)  # outermost
@@ -491,10 +508,11 @@ def create_app(config: ServerConfig) -> FastAPI:
             {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
             for e in exc.errors()
         ]
-        first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
-        field = ".".join(str(p) for p in first["loc"][1:]) or "body"
+        field, words = models.field_error(exc.errors())
+        if request.url.path == "/api/gains" and field != "body":
+            field = f"gains.{field}"  # the body is the gains object itself
         return JSONResponse(
-            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {first['msg']}"},
+            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"},
             status_code=422,
         )
 
@@ -504,7 +522,7 @@ def create_app(config: ServerConfig) -> FastAPI:
 
     @app.exception_handler(PresetError)
     async def _preset_error(request: Request, exc: PresetError) -> JSONResponse:
-        return _unprocessable(exc.field, exc.message)
+        return _unprocessable(exc.field, exc.message, exc.bounds)
 
     @app.exception_handler(CommandRejected)
     async def _rejected(request: Request, exc: CommandRejected) -> JSONResponse:
@@ -591,7 +609,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         return {"ok": True, "result": await lab.command(body, token)}
 
     @app.put("/api/gains", responses=responses(*COMMAND))
-    async def put_gains(body: dict[str, float | bool], token: str | None = token_dep):
+    async def put_gains(body: models.GainValues, token: str | None = token_dep):
         cmd = models.GainsCommand(values=body)
         return {"ok": True, "result": await lab.command(cmd, token)}
 
@@ -664,18 +682,24 @@ def create_app(config: ServerConfig) -> FastAPI:
         return lab.store.get(name).to_dict()
 
     @app.put("/api/presets/{name}", responses=responses(*TEACHER, *BODY, 507))
-    async def put_preset(name: str, body: dict[str, Any], token: str | None = token_dep):
+    async def put_preset(
+        name: str, body: dict[str, Any], restart: bool = False, token: str | None = token_dep
+    ):
+        """Store a preset; the active one's edit applies to the running exercise at once
+        (``restart=true``: the exercise starts afresh with it)."""
         lab.auth.require_teacher(token)
-        return await _store_preset(name, body)
+        return await _store_preset(name, body, restart)
 
-    async def _store_preset(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    async def _store_preset(
+        name: str, data: dict[str, Any], restart: bool = True
+    ) -> dict[str, Any]:
         """Validate and store a teacher's preset; it takes effect at once if it is active."""
         try:
             preset = lab.store.save(name, data)
         except OSError as exc:  # the data dir's disk is full or gone: the old file stays
             raise HTTPException(507, f"cannot save the preset: {exc}") from None
         if preset.name == lab.preset.name:
-            await lab.activate(preset)
+            await lab.activate(preset, restart)
         return {"ok": True, "preset": preset.to_dict()}
 
     @app.post("/api/presets/{name}/activate", responses=responses(*TEACHER, 404))
@@ -775,24 +799,72 @@ def create_app(config: ServerConfig) -> FastAPI:
             _unbind(lab, client)
 
     if WEBUI.is_dir():
-        app.mount("/static", StaticFiles(directory=WEBUI), name="static")
+        app.mount("/static", _VersionedStatic(directory=WEBUI), name="static")
 
     @app.get("/", response_class=HTMLResponse)
-    async def index():
-        return FileResponse(WEBUI / "index.html", media_type="text/html")
+    async def index(request: Request):
+        return _page(request, "index.html")
 
     @app.get("/vendor/plotly.min.js")
-    async def plotly_js():
-        import plotly
-
-        path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
-        cache = {"Cache-Control": "public, max-age=86400"}  # 4.6 MB; changes only on upgrade
-        return FileResponse(path, media_type="text/javascript", headers=cache)
+    async def plotly_js(request: Request):
+        """plotly's bundle (4.6 MB), gzipped once (1.4 MB); versioned URLs cache a year."""
+        body, gzipped = _plotly_bundle()
+        headers = {"Cache-Control": _IMMUTABLE if request.query_params.get("v") else
+                   "public, max-age=86400", "Vary": "Accept-Encoding"}  # fmt: skip
+        if "gzip" in request.headers.get("accept-encoding", ""):
+            return Response(gzipped, media_type="text/javascript",
+                            headers={**headers, "Content-Encoding": "gzip"})  # fmt: skip
+        return Response(body, media_type="text/javascript", headers=headers)
 
     for route in app.routes:  # RequestGuard's answers, declared where it can give them
         if isinstance(route, APIRoute) and route.methods & STATE_CHANGING:
             route.responses = {**responses(*GUARD), **route.responses}
     return app
+
+
+_IMMUTABLE = "public, max-age=31536000, immutable"
+_ASSET = re.compile(r'(src|href)="(/static/[\w.-]+|/vendor/plotly\.min\.js)"')
+
+
+class _VersionedStatic(StaticFiles):
+    """webui/ files; a URL with ``?v=`` (what the pages link) is cached for a year."""
+
+    def file_response(self, full_path: Any, stat_result: Any, scope: Any, status_code: int = 200):
+        response = super().file_response(full_path, stat_result, scope, status_code)
+        if b"v=" in scope.get("query_string", b""):
+            response.headers["Cache-Control"] = _IMMUTABLE
+        return response
+
+
+@functools.cache
+def asset_version() -> str:
+    """A hash of the page's files and the plotly version: changes when any of them does."""
+    import plotly
+
+    digest = hashlib.sha256(plotly.__version__.encode())
+    for path in sorted(WEBUI.glob("*")):
+        digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def _page(request: Request, name: str) -> Response:
+    """A page with its assets' URLs versioned; revalidated on every load (ETag, 304)."""
+    version = asset_version()
+    etag = f'"{version}"'
+    headers = {"Cache-Control": "no-cache", "ETag": etag}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    text = (WEBUI / name).read_text()
+    text = _ASSET.sub(lambda m: f'{m.group(1)}="{m.group(2)}?v={version}"', text)
+    return HTMLResponse(text, headers=headers)
+
+
+@functools.cache
+def _plotly_bundle() -> tuple[bytes, bytes]:
+    import plotly
+
+    body = (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_bytes()
+    return body, gzip.compress(body, compresslevel=9, mtime=0)
 
 
 def _params_dict() -> dict[str, Any]:
@@ -833,9 +905,8 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
     try:
         msg = _WS_ADAPTER.validate_python(raw)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "message"
-        _ws_error(lab, client, msg_id, 422, field, f"{field}: {err['msg']}")
+        field, words = models.field_error(exc.errors(), "message")
+        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}")
         return
     if isinstance(msg, models.AuthMessage):
         if msg.token != client.token:  # a new token: the old one's binding ends
