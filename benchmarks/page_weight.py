@@ -11,15 +11,13 @@ the targets. Prints each figure with its target and one summary line; exits 1 on
 
 from __future__ import annotations
 
-import shutil
 import sys
-import tempfile
 from collections import defaultdict
 from urllib.parse import urlparse
 
 from playwright.sync_api import sync_playwright
 
-from benchmarks.serve_process import start_server, wait_ready
+from benchmarks.serve_process import chromium, served
 
 FIRST_TARGET = 2_000_000  # bytes
 RELOAD_TARGET = 50_000
@@ -47,26 +45,17 @@ def load(page, cdp, url: str) -> dict[str, int]:
 
 
 def main() -> int:
-    with tempfile.TemporaryDirectory() as data:
-        proc, base = start_server(data)
-        try:
-            if wait_ready(base, proc) is None:
-                print("the server did not start")
-                return 1
-            with sync_playwright() as p:
-                browser = p.chromium.launch(
-                    executable_path=shutil.which("chromium"), headless=True,
-                    args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
-                )  # fmt: skip
-                page = browser.new_page(viewport={"width": 1366, "height": 768})
-                cdp = page.context.new_cdp_session(page)
-                cdp.send("Network.enable")
-                first = load(page, cdp, base)
-                again = load(page, cdp, base)
-                browser.close()
-        finally:
-            proc.terminate()
-            proc.wait(10)
+    with served() as base, sync_playwright() as p:
+        if base is None:
+            print("the server did not start")
+            return 1
+        browser = chromium(p, webgl=True)
+        page = browser.new_page(viewport={"width": 1366, "height": 768})
+        cdp = page.context.new_cdp_session(page)
+        cdp.send("Network.enable")
+        first = load(page, cdp, base)
+        again = load(page, cdp, base)
+        browser.close()
     lab = urlparse(base).netloc
     ok = True
     summary = []

@@ -10,14 +10,12 @@ Prints each figure with its target and one summary line; exits 1 on a miss.
 
 from __future__ import annotations
 
-import shutil
 import statistics
 import sys
-import tempfile
 
 from playwright.sync_api import sync_playwright
 
-from benchmarks.serve_process import start_server, wait_ready
+from benchmarks.serve_process import chromium, served
 
 TARGET_MS = 3.0
 FILL = """() => {
@@ -56,31 +54,22 @@ COUNT_IDLE = """async () => {
 
 
 def main() -> int:
-    with tempfile.TemporaryDirectory() as data:
-        proc, base = start_server(data)
-        try:
-            if wait_ready(base, proc) is None:
-                print("the server did not start")
-                return 1
-            with sync_playwright() as p:
-                browser = p.chromium.launch(
-                    executable_path=shutil.which("chromium"), headless=True,
-                    args=["--no-sandbox", "--disable-background-networking"],
-                )  # fmt: skip
-                page = browser.new_page(viewport={"width": 1366, "height": 768})
-                page.route("**:*/?hideViserLogo*", lambda r: r.abort())  # no 3D view
-                page.goto(base)
-                page.wait_for_selector("#conn.on")
-                page.wait_for_function("app.buf.t.length > 10")
-                page.evaluate("() => { app.ws.onmessage = null; }")  # no live batches now
-                page.evaluate(FILL)
-                page.evaluate(TIME, 5)  # warm-up
-                times = page.evaluate(TIME, 40)
-                idle = page.evaluate(COUNT_IDLE)
-                browser.close()
-        finally:
-            proc.terminate()
-            proc.wait(10)
+    with served() as base, sync_playwright() as p:
+        if base is None:
+            print("the server did not start")
+            return 1
+        browser = chromium(p)
+        page = browser.new_page(viewport={"width": 1366, "height": 768})
+        page.route("**/?hideViserLogo*", lambda r: r.abort())  # no 3D view
+        page.goto(base)
+        page.wait_for_selector("#conn.on")
+        page.wait_for_function("app.buf.t.length > 10")
+        page.evaluate("() => { app.ws.onmessage = null; }")  # no live batches now
+        page.evaluate(FILL)
+        page.evaluate(TIME, 5)  # warm-up
+        times = page.evaluate(TIME, 40)
+        idle = page.evaluate(COUNT_IDLE)
+        browser.close()
     median, worst = statistics.median(times), max(times)
     ok = median < TARGET_MS and idle == 0
     print(f"live redraw per plot (3000 samples each): median {median:.2f} ms, max {worst:.2f} ms; "

@@ -3,12 +3,17 @@ wait until it answers, and read a process's memory."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -51,3 +56,26 @@ def wait_ready(base: str, proc: subprocess.Popen, timeout: float = 30.0) -> floa
             pass
         time.sleep(0.1)
     return None
+
+
+@contextlib.contextmanager
+def served() -> Iterator[str | None]:
+    """``flyingball serve`` on the sim in a temporary data dir: its URL once it answers
+    (None if it did not start); stopped on exit."""
+    with tempfile.TemporaryDirectory() as data:
+        proc, base = start_server(data)
+        try:
+            yield base if wait_ready(base, proc) is not None else None
+        finally:
+            proc.terminate()
+            proc.wait(10)
+
+
+def chromium(playwright: Any, webgl: bool = False) -> Any:
+    """Debian's Chromium, headless (software WebGL when ``webgl``)."""
+    args = ["--no-sandbox", "--disable-background-networking"]
+    if webgl:
+        args += ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+    return playwright.chromium.launch(
+        executable_path=shutil.which("chromium"), headless=True, args=args
+    )
