@@ -57,8 +57,8 @@ def _presets() -> list:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    """The real server on the shipped presets, with the 3D view (only the screenshots load
-    it: software WebGL is slow here)."""
+    """The real server on the shipped presets with its 3D view running (the pages here do
+    not load it: software WebGL is slow here)."""
     from server.api.app import ServerConfig, create_app
 
     mp = pytest.MonkeyPatch()
@@ -373,7 +373,7 @@ def test_goal_line_controls_above_the_fold_and_screenshots(lab, pages):
     for width, height in ((1366, 768), (1920, 1080), (390, 844)):
         context = browser.new_context(viewport={"width": width, "height": height})
         page = context.new_page()
-        page.route("**/?hideViserLogo*", lambda r: r.abort())  # first the page alone
+        page.route("**/?hideViserLogo*", lambda r: r.abort())
         page.goto(lab)
         page.wait_for_selector("#conn.on")
         page.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
@@ -386,13 +386,7 @@ def test_goal_line_controls_above_the_fold_and_screenshots(lab, pages):
                 box = page.locator(selector).first.bounding_box()
                 assert box and box["y"] >= 0 and box["y"] + box["height"] <= height, (
                     selector, box)  # fmt: skip
-        page.unroute("**/?hideViserLogo*")  # then with the 3D view, for the screenshot
-        page.reload()
-        page.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
-        try:  # the 3D view itself is tested in test_browser.py; here it is only pictured
-            page.frame_locator("#viser").locator("canvas").first.wait_for(timeout=60000)
-            page.wait_for_timeout(1500)  # its first frames
-        except PlaywrightTimeout:
-            print(f"{width}x{height}: the 3D view did not render in 60 s; pictured without")
-        page.screenshot(path=str(IMG / f"lab-{width}x{height}.png"), timeout=60000)
+        # without the 3D view: software WebGL starves the page here (fonts, clicks wait a
+        # minute); test_browser.py pictures and tests the 3D view (docs/img/lab-page.png)
+        page.screenshot(path=str(IMG / f"lab-{width}x{height}.png"))
         context.close()
