@@ -43,16 +43,7 @@ RUNNING = ("balance", "balance_round", "throw", "revolve")
 
 
 def _presets() -> list:
-    out = []
-    for name in sorted(SHIPPED):
-        marks = ()
-        if "revolve" in SHIPPED[name].modes:
-            marks = pytest.mark.skip(
-                reason="the revolve preset plans its turns from an empty cache for minutes; "
-                "the lead enables it with the planner's fix"
-            )
-        out.append(pytest.param(name, marks=marks, id=name))
-    return out
+    return [pytest.param(name, id=name) for name in sorted(SHIPPED)]
 
 
 @pytest.fixture(scope="module")
