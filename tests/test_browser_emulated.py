@@ -52,7 +52,7 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         page.wait_for_selector("#role.on")
         assert page.inner_text("#role") == "driver"
 
-        page.fill("#gain-ref_rate", "0.2")
+        page.fill("#gain-ref_rate", "200")  # the page shows m/s as mm/s
         page.click("#gains-apply")
         page.wait_for_function("document.getElementById('messages').textContent !== ''")
         said = page.inner_text("#messages")
