@@ -90,3 +90,37 @@ def test_throw_journey_on_the_emulated_rig(tmp_path):
         assert state["mode"] == "stop"
         browser.close()
     assert errors == []
+
+
+def test_the_teacher_page_says_why_a_revolve_is_disabled(tmp_path, monkeypatch):
+    """A rig whose ball friction no turn can carry (twice the model's): the teacher presses
+    Activate on the revolve preset and the page's status line says the revolve is
+    disabled and why; the exercise runs on."""
+    from playwright.sync_api import sync_playwright
+
+    from tests.conftest import TEACHER_PASSWORD
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    config = tmp_path / "rig.toml"
+    config.write_text("[model]\nb2 = 2e-4\n")
+    with served(tmp_path / "data", "--config", str(config)) as (http, _), sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 1100})
+        viser = http.get("/api/state").json()["viser_port"]
+        page.route(f"**:{viser}/**", lambda route: route.abort())
+        page.goto(str(http.base_url))
+        page.wait_for_selector("#conn.on")
+        page.fill("#password", TEACHER_PASSWORD)
+        page.click("#login-form button")
+        page.wait_for_selector("#teacher-tools:not([hidden])")
+        page.select_option("#preset-select", "revolve")
+        page.click("#preset-activate")
+        page.wait_for_function(
+            "document.getElementById('messages').textContent.includes('revolve is disabled')",
+            timeout=120_000,
+        )
+        said = page.inner_text("#messages")
+        assert "no half turn for b2=0.0002" in said
+        state = http.get("/api/state").json()
+        assert state["preset"] == "revolve" and state["loop_running"]
+        browser.close()
