@@ -161,7 +161,8 @@ def _loop_main(
             except queue.Empty:
                 break
             try:
-                reply = {"kind": "reply", "id": cmd_id, "ok": True, "result": core.apply(cmd)}
+                reply = {"kind": "reply", "id": cmd_id, "ok": True, "result": core.apply(cmd),
+                         "status": core.status()}  # fmt: skip
             except Exception as exc:  # CommandError names a field; anything else is "command"
                 field = getattr(exc, "field", "command")
                 message = getattr(exc, "message", str(exc))
@@ -331,6 +332,8 @@ class LoopRuntime:
         kind = msg["kind"]
         if kind == "reply":
             fut = self._pending.pop(msg["id"], None)
+            if "status" in msg:  # a reader of the state after the reply sees the command
+                self.status = msg["status"]
             if msg["ok"]:
                 _resolve(fut, result=msg["result"])
             else:

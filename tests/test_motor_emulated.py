@@ -60,7 +60,9 @@ def test_torque_mode_moves_the_beam_as_the_plant_does(pair):
 
 
 def test_torque_mode_frame_decodes_to_the_command():
-    cfg = MotorConfig(watchdog_timeout=0.04, torque_limit=0.3, direction=-1)
+    cfg = MotorConfig(
+        watchdog_timeout=0.04, torque_limit=0.3, direction=-1, reply_timeout=REPLY_TIMEOUT
+    )
     emu = EmulatedMoteus(f"emu-{uuid.uuid4().hex}")
     motor = SyncMoteusMotor(cfg, emu.make_transport)
     try:
@@ -110,7 +112,7 @@ def test_reply_frame_format_follows_the_firmware():
         emu.close()
 
 
-POSITION_CFG = MotorConfig(direction=-1, zero_offset=1.0)
+POSITION_CFG = MotorConfig(direction=-1, zero_offset=1.0, reply_timeout=REPLY_TIMEOUT)
 
 
 @pytest.mark.parametrize(
@@ -181,7 +183,9 @@ def test_can_timeout_raises_a_clear_error(pair):
         motor.cycle(MotorCommand(torque=0.0))
 
 
-@pytest.mark.parametrize("pair", [(MotorConfig(angle_max=0.2), {})], indirect=True)
+@pytest.mark.parametrize(
+    "pair", [(MotorConfig(angle_max=0.2, reply_timeout=REPLY_TIMEOUT), {})], indirect=True
+)
 def test_angle_limit_trips_a_stop(pair):
     emu, motor = pair
     with pytest.raises(MotorFault, match=r"beam angle 0\.\d+ rad outside the limits"):

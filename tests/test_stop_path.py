@@ -151,3 +151,23 @@ def test_healthz_is_false_while_telemetry_is_stale(
         release.set()
         monkeypatch.setattr(runtime, "_on_batch", on_batch)
     assert _wait(lambda: health()["ok"] is True)
+
+
+def test_the_state_read_after_a_command_reply_shows_the_command() -> None:
+    """Read your writes: a client that reads ``/api/state`` after its command was answered
+    sees that command, even when no telemetry batch came in between (on a loaded machine
+    the 2 Hz state and the 20 Hz batches lag the reply; the clean-clone CI run saw a
+    preset's mode still at the old one right after its activation)."""
+    import functools
+
+    from server.headless import find_preset
+    from server.runtime import LoopRuntime, make_lab_core
+
+    factory = functools.partial(make_lab_core, find_preset("thesis-pid").to_dict(), "sim", 0, 200.0)
+    runtime = LoopRuntime(factory, on_batch=lambda _msg: None, batch_period=3600.0)
+    try:
+        assert runtime.start(60.0)["mode"] == "balance"  # the exercise starts balancing
+        runtime.call({"type": "mode", "mode": "hold"}, timeout=10.0)
+        assert runtime.status["mode"] == "hold"
+    finally:
+        runtime.stop()
