@@ -18,9 +18,10 @@ import uuid
 
 import numpy as np
 
-from server.rig.base import MotorCommand
 from server.rig.moteus_emu import EmulatedMoteus
-from server.rig.motor import MotorConfig, SyncMoteusMotor
+from server.rig.motor import SyncMoteusMotor
+from server.rig.motor_config import MotorConfig
+from server.rig_io import MotorCommand
 
 N = 3000
 TARGET_MS = 2.0

@@ -93,7 +93,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from server.rig.config import RigConfig
     from server.rig.identify import DEFAULT_LEVELS, MoteusIO, PlantIO, run_identification
     from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
-    from server.rig.motor import MotorConfig, SyncMoteusMotor
+    from server.rig.motor import SyncMoteusMotor
+    from server.rig.motor_config import MotorConfig
     from sim import Params
 
     dt = 0.005  # s, the thesis's sample period

@@ -21,8 +21,9 @@ from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
 from server.plans import Progress, family_for
 from server.presets import SENSOR_LIMITS, Preset, PresetError
-from server.rig.base import MotorCommand, Rig
+from server.rig.base import Rig
 from server.rig.simrig import SimRig
+from server.rig_io import CommandRefused, MotorCommand
 from sim.params import Params
 from sim.sensors import SensorSettings
 
@@ -220,23 +221,12 @@ class LabCore:
 
         On the simulated rig the preset's sensor settings apply and the ball is put
         back where the exercise starts it (so activating an exercise starts it afresh).
+        Gains the rig's motor could not run are refused (:class:`CommandError` naming the
+        field) before anything changes.
         """
-        if hasattr(self, "preset") and isinstance(self.rig, SimRig):
-            self.rig.set_sensor(**preset.sensor)
-            self.rig.reset(initial_state(preset))
-            self.safety = {"ok": True, "reason": ""}
-        self.preset = preset
-        self.plans = throw_plans(preset, self.params) if plans is None else plans
         if revolve is None:
             revolve = warm_revolve(preset, self.params)
-        self.revolve = revolve
-        if isinstance(revolve, PlanNotFound):
-            self._events.append(
-                {"kind": "error", "t": self.t, "message": f"{revolve}: the revolve is disabled"}
-            )
-        self.program = list(preset.program)
-        self._program_start = self.t
-        self.supervisor = Supervisor(
+        supervisor = Supervisor(
             preset.pipeline,
             preset.gain_values(),
             self.params,
@@ -245,9 +235,41 @@ class LabCore:
             modes={Mode(m) for m in preset.modes},
             behaviours=manoeuvre_factories(self.params, self.period, revolve),
         )
-        self.supervisor.set_reference(preset.d_initial)
+        self._check_rig_takes(supervisor)  # refused before anything changes
+        if hasattr(self, "preset") and isinstance(self.rig, SimRig):
+            self.rig.set_sensor(**preset.sensor)
+            self.rig.reset(initial_state(preset))
+            self.safety = {"ok": True, "reason": ""}
+        self.preset = preset
+        self.plans = throw_plans(preset, self.params) if plans is None else plans
+        self.revolve = revolve
+        if isinstance(revolve, PlanNotFound):
+            self._events.append(
+                {"kind": "error", "t": self.t, "message": f"{revolve}: the revolve is disabled"}
+            )
+        self.program = list(preset.program)
+        self._program_start = self.t
+        self.supervisor = supervisor
+        supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
-            self.supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
+            supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
+
+    def _check_rig_takes(self, supervisor: Supervisor, gains: dict[str, Any] | None = None) -> None:
+        """Refuse gains whose position-mode command this rig's motor would refuse (the
+        rig's :class:`~server.rig_io.CommandLimits`), naming the field, before they run."""
+        probe = supervisor.position_command(gains)
+        if probe is None:
+            return
+        try:
+            self.rig.limits.check(probe)
+        except CommandRefused as exc:
+            how = {"kp": "angle_kp x rate_kp", "kd": "rate_kp x (1 + angle_kd)"}.get(exc.field)
+            made = f" (position mode's {exc.field} = {how})" if how else ""
+            raise CommandError(
+                "gains.position_mode",
+                f"this rig's motor cannot run these gains in position mode: {exc.field} "
+                f"{exc.message}{made}; lower the gains or turn position mode off",
+            ) from exc
 
     # -- the tick ---------------------------------------------------------------------------
     def tick(self, t: float) -> dict[str, Any]:
@@ -266,6 +288,11 @@ class LabCore:
             cmd = MotorCommand(stop=True)
         elif tk.mode == Mode.BALANCE and abs(r.theta) > ANGLE_LIMIT:
             self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
+            cmd = MotorCommand(stop=True)
+        try:  # the Rig contract: the same check before every rig commands
+            self.rig.limits.check(cmd)
+        except CommandRefused as exc:
+            self._trip(f"the motor would refuse the command: {exc}")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
         self._phase = tk.action.phase
@@ -355,6 +382,7 @@ class LabCore:
 
     def _cmd_gains(self, c: dict[str, Any]) -> dict[str, Any]:
         values = self.preset.check_gains(c.get("values"), teacher=bool(c.get("teacher")))
+        self._check_rig_takes(self.supervisor, values)
         self.supervisor.set_gains(values, self.t)
         return {"gains": self.supervisor.gains}
 
@@ -522,8 +550,9 @@ class LabCore:
         """The teacher's edit of the running exercise, without restarting it: changed gain
         values, the ranges, locks, modes and sensor apply; ball, mode and program run on."""
         old, sup = self.preset, self.supervisor
-        self.preset = preset
         changed = {k: g.value for k, g in preset.gains.items() if g.value != old.gains[k].value}
+        self._check_rig_takes(sup, changed)
+        self.preset = preset
         if changed:
             sup.set_gains(changed, self.t)
         sup.machine.enabled = {Mode(m) for m in preset.modes} & (

@@ -156,7 +156,7 @@ class Encoder:
 class Actuator:
     """Motor controller model: delayed commands, torque or position mode, torque limit.
 
-    A command is any object with the attributes of ``server.rig.base.MotorCommand``
+    A command is any object with the attributes of ``server.rig_io.MotorCommand``
     (``torque, position, velocity, kp, kd, max_torque, stop``).
     """
 

@@ -17,7 +17,7 @@ import pytest
 from server.lab import LabCore
 from server.loop import run_for_life, run_realtime
 from server.presets import Preset
-from server.rig.base import MotorCommand, RigFault
+from server.rig.base import RigFault
 from server.rig.camera import RenderedCameraSource
 from server.rig.detect import BallDetector
 from server.rig.emulated import EXACT, CameraEffects, build_emulated_rig
@@ -25,6 +25,7 @@ from server.rig.hardware import HardwareRig
 from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import MotorConfig, SyncMoteusMotor
 from server.rig.simrig import SimRig
+from server.rig_io import MotorCommand
 from sim.camera import CameraModel
 from sim.params import Params
 from sim.plant import Plant

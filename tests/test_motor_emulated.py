@@ -11,7 +11,7 @@ import moteus
 import numpy as np
 import pytest
 
-from server.rig.base import MotorCommand, RigFault
+from server.rig.base import RigFault
 from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
 from server.rig.motor import (
     MoteusMotor,
@@ -23,6 +23,7 @@ from server.rig.motor import (
     fault_name,
     mode_name,
 )
+from server.rig_io import MotorCommand
 from server.tomlio import read_table
 
 R = moteus.Register
@@ -262,7 +263,7 @@ def test_si_gains_become_kp_kd_scales():
 @pytest.mark.parametrize(
     ("cmd", "message"),
     [
-        (MotorCommand(position=0.0, kp=5.0), r"kp: must be within \[0, 1.592\]"),
+        (MotorCommand(position=0.0, kp=7.0), r"kp: must be within \[0, 6.366\] N m/rad \(servo"),
         (MotorCommand(position=0.0, kp=0.1, kd=0.1), r"kd: moteus limits kd_scale to kp_scale"),
         (MotorCommand(position=4.0, kp=0.1), r"position: must be within \[-3.5, 3.5\]"),
         (MotorCommand(torque=math.inf), r"torque: must be finite"),

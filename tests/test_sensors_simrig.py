@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from server.rig.base import MotorCommand
 from server.rig.simrig import SimRig
+from server.rig_io import MotorCommand
 from sim.camera import CameraModel
 from sim.sensors import Actuator, CameraSensor, SensorSettings
 

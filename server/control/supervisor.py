@@ -22,7 +22,7 @@ from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
 from server.control.modes import Mode, ModeMachine, Transition
 from server.control.transforms import end_angle, signed_distance
-from server.rig.base import MotorCommand, RigReading
+from server.rig_io import MotorCommand, RigReading
 from sim.params import Params
 
 #: A ball-controlling mode that has not seen the ball for this long levels the beam.
@@ -39,6 +39,29 @@ class Tick:
     estimate: Estimate
     theta_ref: float
     mode: Mode
+
+
+def cascade_gains(gains: dict[str, Any], params: Params) -> CascadeGains:
+    """The cascade's gains for a preset's gain values (defaults where one is not set)."""
+    base = CascadeGains.default(params)
+    return replace(
+        base,
+        kp_angle=gains.get("angle_kp", base.kp_angle),
+        kd_angle=gains.get("angle_kd", base.kd_angle),
+        kp_velocity=gains.get("rate_kp", base.kp_velocity),
+        kd_velocity=gains.get("rate_kd", base.kd_velocity),
+    )
+
+
+def position_mode_command(
+    gains: CascadeGains, theta_ref: float, theta_dot_ref: float, torque_ff: float
+) -> MotorCommand:
+    """The cascade as the motor controller's own position loop (``position_mode``)."""
+    pm = position_mode_gains(gains)
+    return MotorCommand(
+        torque=torque_ff, position=theta_ref, velocity=pm.velocity_scale * theta_dot_ref,
+        kp=pm.kp, kd=pm.kd, max_torque=gains.torque_limit,
+    )  # fmt: skip
 
 
 class Supervisor:
@@ -83,17 +106,16 @@ class Supervisor:
 
     # -- configuration ----------------------------------------------------------------------
     def _build(self) -> None:
-        g = self.gains
-        base = CascadeGains.default(self.params)
-        self.cascade = CascadeController(
-            replace(
-                base,
-                kp_angle=g.get("angle_kp", base.kp_angle),
-                kd_angle=g.get("angle_kd", base.kd_angle),
-                kp_velocity=g.get("rate_kp", base.kp_velocity),
-                kd_velocity=g.get("rate_kd", base.kd_velocity),
-            )
-        )
+        self.cascade = CascadeController(cascade_gains(self.gains, self.params))
+
+    def position_command(self, gains: dict[str, Any] | None = None) -> MotorCommand | None:
+        """The position-mode command ``gains`` (default: the current ones, updated with
+        ``gains``) make at a level reference, or None when they are not in position mode:
+        the command whose gains a rig's limits must take before the gains may run."""
+        merged = {**self.gains, **(gains or {})}
+        if not merged.get("position_mode"):
+            return None
+        return position_mode_command(cascade_gains(merged, self.params), 0.0, 0.0, 0.0)
 
     def _balance(self) -> Behaviour:
         if self.pipeline == "thesis":
@@ -214,12 +236,9 @@ class Supervisor:
             theta_ref = math.nan if action.theta_ref is None else action.theta_ref
         elif self.gains.get("position_mode"):  # the motor controller closes the angle loop
             theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
-            pm = position_mode_gains(self.cascade.gains)
-            cmd = MotorCommand(
-                torque=action.torque_ff, position=theta_ref,
-                velocity=pm.velocity_scale * action.theta_dot_ref, kp=pm.kp, kd=pm.kd,
-                max_torque=self.cascade.gains.torque_limit,
-            )  # fmt: skip
+            cmd = position_mode_command(
+                self.cascade.gains, theta_ref, action.theta_dot_ref, action.torque_ff
+            )
             return Tick(cmd, action, est, theta_ref, mode)
         else:
             theta_ref = 0.0 if action.theta_ref is None else action.theta_ref

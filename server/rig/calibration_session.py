@@ -33,7 +33,6 @@ import numpy as np
 
 from server.control.balance import Hold
 from server.control.modes import Mode
-from server.rig.base import RigReading
 from server.rig.calibration import (
     Calibration,
     calibrate,
@@ -42,6 +41,7 @@ from server.rig.calibration import (
 )
 from server.rig.detect import BallDetector, DetectorConfig
 from server.rig.hardware import HardwareRig
+from server.rig_io import RigReading
 
 #: slider -> (low, high): detector threshold (grey levels), colour gains (ratio to green)
 SETTING_LIMITS: dict[str, tuple[float, float]] = {

@@ -27,13 +27,14 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from server.rig.base import CameraMeasurement, MotorCommand
 from server.rig.calibration import Calibration
 from server.rig.config import RigConfig
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig, config_options
 from server.rig.hardware import HardwareRig
-from server.rig.motor import MotorConfig, MotorFault, MotorState, SyncMoteusMotor
+from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
+from server.rig.motor_config import MotorConfig
+from server.rig_io import CameraMeasurement, MotorCommand
 from sim.camera import CameraModel
 
 MIN_FRAME_RATE = 25.0  # Hz; the thesis's camera ran at 33 Hz (30 ms)

@@ -42,7 +42,8 @@ from server.rig.calibration import Calibration
 from server.rig.camera import CameraSource, OpenCVSource, Picamera2Source, VideoFileSource
 from server.rig.detect import BallDetector, DetectorConfig
 from server.rig.hardware import HardwareRig
-from server.rig.motor import MotorConfig, SyncMoteusMotor, make_transport
+from server.rig.motor import SyncMoteusMotor, make_transport
+from server.rig.motor_config import MotorConfig
 from sim.params import Params
 
 TABLES = (

@@ -25,12 +25,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from server.rig.base import CameraMeasurement, MotorCommand, RigReading
 from server.rig.camera import Frame, RenderedCameraSource
 from server.rig.detect import BallDetector
 from server.rig.hardware import HardwareRig
 from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus
-from server.rig.motor import MotorConfig, SyncMoteusMotor
+from server.rig.motor import SyncMoteusMotor
+from server.rig.motor_config import MotorConfig
+from server.rig_io import CameraMeasurement, MotorCommand, RigReading
 from sim.camera import CameraModel
 from sim.params import Params
 from sim.plant import Plant
@@ -109,6 +110,7 @@ class EmulatedRig:
         self.hardware = HardwareRig(
             motor, self.source, detector, camera_model, clock=lambda: emulator.t, threaded=False
         )
+        self.limits = self.hardware.limits
         self.camera_stalled = False  # fault injection: True stops new frames
         #: calibration: a marker on the beam's axis this far from the pivot (m) is what the
         #: camera shows in place of the ball; None: the ball as the plant has it

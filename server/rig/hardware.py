@@ -28,10 +28,11 @@ import threading
 import time
 from collections.abc import Callable
 
-from server.rig.base import CameraMeasurement, MotorCommand, RigFault, RigReading
+from server.rig.base import RigFault
 from server.rig.camera import CameraSource, Frame
 from server.rig.detect import BallDetector
 from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
+from server.rig_io import CameraMeasurement, MotorCommand, RigReading
 from sim.camera import CameraModel
 
 NAN = math.nan
@@ -60,6 +61,7 @@ class HardwareRig:
         if isinstance(fault_ticks, bool) or not isinstance(fault_ticks, int) or fault_ticks < 1:
             raise ValueError(f"fault_ticks: must be an integer >= 1, got {fault_ticks!r}")
         self.motor = motor
+        self.limits = motor.config.command_limits()
         self.camera = camera
         self.detector = detector
         self.camera_model = camera_model

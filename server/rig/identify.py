@@ -26,8 +26,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from server import tomlio
-from server.rig.base import MotorCommand
 from server.rig.motor import SyncMoteusMotor
+from server.rig_io import MotorCommand
 from sim import Plant
 
 #: Section 4.1's limit on the identification torques, N m.

@@ -43,6 +43,7 @@ import moteus
 from moteus import multiplex as mp
 from moteus.protocol import Writer
 
+from server.rig.motor_config import MotorConfig
 from sim import Params, Plant
 
 TWO_PI = 2.0 * math.pi
@@ -87,8 +88,8 @@ class EmulatedMoteus:
         plant: Plant | None = None,
         *,
         controller_id: int = 1,
-        kp: float = 10.0,  # servo.pid_position.kp, N m/rev
-        kd: float = 1.0,  # servo.pid_position.kd, N m s/rev
+        kp: float = MotorConfig.moteus_kp,  # servo.pid_position.kp, N m/rev
+        kd: float = MotorConfig.moteus_kd,  # servo.pid_position.kd, N m s/rev
         torque_limit: float = 1.0,  # largest torque the controller delivers, N m
         default_timeout: float = 0.1,  # servo.default_timeout_s, s
         timeout_max_torque: float = 0.2,  # servo.timeout_max_torque_Nm, N m

@@ -19,20 +19,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, fields
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import moteus
 from moteus import multiplex as mp
 
-from server import tomlio
-from server.rig.base import MotorCommand, RigFault
-
-TWO_PI = 2.0 * math.pi
+from server.rig.base import RigFault
+from server.rig.motor_config import TWO_PI, MotorConfig
+from server.rig_io import MotorCommand
 
 #: moteus fault codes (register 0x00f) and their names, from the moteus register
 #: reference (docs/protocol/registers.md, "0x00f - Fault code") and fw/error.h.
@@ -79,131 +76,6 @@ def mode_name(mode: int) -> str:
         return moteus.Mode(mode).name.lower()
     except ValueError:
         return "preparing" if mode in (2, 3, 4) else f"mode {mode}"
-
-
-# -- configuration -------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MotorConfig:
-    """How our beam maps onto the moteus controller, and the limits the driver enforces.
-
-    ``theta = direction * (motor_angle - zero_offset)`` where ``motor_angle`` is the
-    controller's position in rad. ``moteus_kp`` / ``moteus_kd`` must equal the
-    controller's ``servo.pid_position.kp`` / ``kd`` (moteus units): the driver turns SI
-    position-mode gains into ``kp_scale`` / ``kd_scale`` with them.
-    """
-
-    controller_id: int = 1  # CAN id of the moteus controller
-    direction: int = 1  # +1: motor positive = beam counter-clockwise; -1: reversed
-    zero_offset: float = 0.0  # motor angle with the beam level, rad
-    watchdog_timeout: float = 0.05  # s; the controller enters TIMEOUT after this silence
-    reply_timeout: float = 0.05  # s; no reply within this is a CAN timeout
-    torque_limit: float = 1.0  # largest torque the driver commands, N m
-    angle_min: float = -3.5  # beam angle limits, rad (outside: stop and fault)
-    angle_max: float = 3.5
-    velocity_limit: float = 50.0  # |theta_dot| limit, rad/s (above: stop and fault)
-    moteus_kp: float = 10.0  # servo.pid_position.kp, N m per revolution
-    moteus_kd: float = 1.0  # servo.pid_position.kd, N m s per revolution
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("controller_id", "direction"):
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ValueError(f"MotorConfig.{f.name}: expected an integer, got {value!r}")
-            elif isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"MotorConfig.{f.name}: expected a number, got {value!r}")
-            if f.name == "direction":
-                if value not in (-1, 1):
-                    raise ValueError(f"MotorConfig.direction: must be +1 or -1, got {value!r}")
-                continue
-            low, high, unit = _BOUNDS[f.name]
-            if not (math.isfinite(value) and low <= value <= high) or (
-                f.name in _POSITIVE and value <= 0
-            ):
-                lo = "> 0" if f.name in _POSITIVE else f">= {low:g}"
-                raise ValueError(
-                    f"MotorConfig.{f.name}: must be {lo} and <= {high:g} {unit}, got {value!r}"
-                )
-        if self.angle_min >= self.angle_max:
-            raise ValueError(
-                f"MotorConfig.angle_min: must be below angle_max = {self.angle_max:g} rad, "
-                f"got {self.angle_min!r}"
-            )
-
-    @property
-    def kp_max(self) -> float:
-        """Largest SI position gain the controller's configured kp allows, N m/rad."""
-        return self.moteus_kp / TWO_PI
-
-    @property
-    def kd_max(self) -> float:
-        """Largest SI damping gain the controller's configured kd allows, N m s/rad."""
-        return self.moteus_kd / TWO_PI
-
-    def limit_error(self, theta: float, theta_dot: float) -> str:
-        """Why a reading breaks the angle or velocity limit ("" when it does not)."""
-        if not self.angle_min <= theta <= self.angle_max:
-            return (
-                f"beam angle {theta:.3f} rad outside the limits "
-                f"[{self.angle_min:g}, {self.angle_max:g}] rad"
-            )
-        if abs(theta_dot) > self.velocity_limit:
-            return (
-                f"beam velocity {theta_dot:.2f} rad/s beyond the limit "
-                f"{self.velocity_limit:g} rad/s"
-            )
-        return ""
-
-    def replace(self, **changes: Any) -> MotorConfig:
-        """A copy with some fields changed (validated like the constructor)."""
-        _check_keys(changes)
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, int | float]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> MotorConfig:
-        """Build from a mapping; unknown keys and bad values raise ``ValueError``."""
-        _check_keys(data)
-        return cls(**data)
-
-    @classmethod
-    def load(cls, path: str | Path) -> MotorConfig:
-        """Read the ``[motor]`` table of a rig config TOML (defaults if it has none)."""
-        return cls.from_dict(tomlio.read_table(path, "motor"))
-
-    def save(self, path: str | Path) -> None:
-        """Write the ``[motor]`` table into the rig config, keeping its other tables."""
-        tomlio.update_table(path, "motor", self.to_dict())
-
-
-#: field -> (low, high, unit); fields in _POSITIVE must also be > 0.
-_BOUNDS: dict[str, tuple[float, float, str]] = {
-    "controller_id": (1, 126, ""),
-    "zero_offset": (-1e4, 1e4, "rad"),
-    "watchdog_timeout": (0.0, 10.0, "s"),
-    "reply_timeout": (0.0, 1.0, "s"),
-    "torque_limit": (0.0, 5.0, "N m"),
-    "angle_min": (-1e4, 1e4, "rad"),
-    "angle_max": (-1e4, 1e4, "rad"),
-    "velocity_limit": (0.0, 500.0, "rad/s"),
-    "moteus_kp": (0.0, 1000.0, "N m/rev"),
-    "moteus_kd": (0.0, 100.0, "N m s/rev"),
-}
-_POSITIVE = {
-    "watchdog_timeout", "reply_timeout", "torque_limit", "velocity_limit", "moteus_kp",
-    "moteus_kd",
-}  # fmt: skip
-
-
-def _check_keys(data: Mapping[str, Any]) -> None:
-    known = {f.name for f in fields(MotorConfig)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"MotorConfig: unknown field(s) {unknown}; known: {sorted(known)}")
 
 
 # -- zero and direction calibration ----------------------------------------------------------
@@ -319,6 +191,7 @@ class MoteusMotor:
             raise ValueError("transport: pass a moteus transport (it is never auto-detected)")
         self.transport = transport
         self.config = config or MotorConfig()
+        self.limits = self.config.command_limits()
         self.controller = moteus.Controller(
             id=self.config.controller_id, transport=transport, query_resolution=_query_resolution()
         )
@@ -327,15 +200,12 @@ class MoteusMotor:
 
     # -- command translation (no I/O) -----------------------------------------------------
     def make_command(self, cmd: MotorCommand) -> moteus.Command:
-        """The moteus command (with query) for one tick; ValueError on bad input."""
+        """The moteus command (with query) for one tick; :class:`CommandRefused` (a
+        ``ValueError``) when the motor would not take it (its config's limits)."""
         if cmd.stop:
             return self.controller.make_stop(query=True)
         cfg = self.config
-        for name in ("torque", "velocity", "kp", "kd"):
-            if not math.isfinite(getattr(cmd, name)):
-                raise ValueError(f"MotorCommand.{name}: must be finite, got {getattr(cmd, name)!r}")
-        if not cmd.max_torque > 0:
-            raise ValueError(f"MotorCommand.max_torque: must be > 0 N m, got {cmd.max_torque!r}")
+        self.limits.check(cmd)
         limit = min(cmd.max_torque, cfg.torque_limit)
         d = cfg.direction
         ff = d * min(max(cmd.torque, -limit), limit)
@@ -349,29 +219,8 @@ class MoteusMotor:
             return self.controller.make_position(
                 position=math.nan, kp_scale=0.0, kd_scale=0.0, **common
             )
-        if not (math.isfinite(cmd.position) and cfg.angle_min <= cmd.position <= cfg.angle_max):
-            raise ValueError(
-                f"MotorCommand.position: must be within [{cfg.angle_min:g}, {cfg.angle_max:g}] "
-                f"rad, got {cmd.position!r}"
-            )
-        if not 0.0 <= cmd.kp <= cfg.kp_max:
-            raise ValueError(
-                f"MotorCommand.kp: must be within [0, {cfg.kp_max:.4g}] N m/rad "
-                f"(servo.pid_position.kp = {cfg.moteus_kp:g} N m/rev), got {cmd.kp!r}"
-            )
-        if not 0.0 <= cmd.kd <= cfg.kd_max:
-            raise ValueError(
-                f"MotorCommand.kd: must be within [0, {cfg.kd_max:.4g}] N m s/rad "
-                f"(servo.pid_position.kd = {cfg.moteus_kd:g} N m s/rev), got {cmd.kd!r}"
-            )
         kp_scale = cmd.kp / cfg.kp_max
         kd_scale = cmd.kd / cfg.kd_max
-        if kd_scale > kp_scale:
-            raise ValueError(
-                f"MotorCommand.kd: moteus limits kd_scale to kp_scale, so kd must be <= "
-                f"{kp_scale * cfg.kd_max:.4g} N m s/rad for kp = {cmd.kp:g} "
-                f"(raise servo.pid_position.kd), got {cmd.kd!r}"
-            )
         return self.controller.make_position(
             position=(cfg.zero_offset + d * cmd.position) / TWO_PI,
             velocity=d * cmd.velocity / TWO_PI,

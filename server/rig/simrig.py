@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from server.rig.base import MotorCommand, RigReading
+from server.rig.motor_config import MotorConfig
+from server.rig_io import MotorCommand, RigReading
 from sim.params import Params
 from sim.plant import Plant
 from sim.sensors import Actuator, CameraSensor, Encoder, SensorSettings
@@ -47,6 +48,8 @@ class SimRig:
     ) -> None:
         self.params = params or Params.thesis()
         self.settings = settings or SensorSettings(torque_limit=self.params.torque_limit)
+        #: the default moteus motor's limits, so the simulation refuses what it would
+        self.limits = MotorConfig().command_limits()
         self.rng = np.random.default_rng(seed)
         kernel = "numba" if compiled else "python"
         self.plant = Plant(self.params, model=model, x0=x0, max_step=physics_step, kernel=kernel)
