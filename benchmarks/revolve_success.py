@@ -82,8 +82,9 @@ def trial(
                     fitted = core.supervisor.behaviour.friction_scale
                     fit_error = fitted / truth - 1 if fitted is not None else fit_error
                 n_turn.append(sample["normal_force"])
-            messages = [e["message"] for e in core.drain_events() if e["kind"] != "physics"]
-            if any("revolve finished" in m for m in messages):
+            events = [e for e in core.drain_events() if e["kind"] != "physics"]
+            messages = [e["message"] for e in events]
+            if any(e.get("finished") == "revolve" for e in events):
                 outcome = "done"
                 break
             failed = [m.partition("revolve failed: ")[2] for m in messages if "revolve failed" in m]

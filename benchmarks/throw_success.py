@@ -59,27 +59,27 @@ def trial(seed: int, duration: float | None = None) -> dict[str, Any]:
     rig = make_rig("sim", preset, perturbed(seed), seed)
     core = LabCore(preset, rig=rig, seed=seed, params=Params.thesis())
     rows: list[tuple[float, str, float]] = []
-    events: list[tuple[float, str]] = []
+    events: list[tuple[float, str, str | None]] = []  # (t, message, manoeuvre finished)
     phases: dict[str, None] = {}  # the throw's phases in order
 
     def collect(sample: dict[str, Any]) -> None:
         rows.append((sample["t"], sample["contact"], sample["d"]))
         if sample["mode"] == "throw":
             phases.setdefault(sample["phase"])
-        events.extend((e["t"], e["message"]) for e in core.drain_events())
+        events.extend((e["t"], e["message"], e.get("finished")) for e in core.drain_events())
 
     try:
         run_virtual(core, duration, collect)
     finally:
         core.close()
-    events.extend((e["t"], e["message"]) for e in core.drain_events())
-    messages = [m for _, m in events]
+    events.extend((e["t"], e["message"], e.get("finished")) for e in core.drain_events())
+    messages = [m for _, m, _ in events]
     t = np.array([r[0] for r in rows])
     contact = np.array([r[1] for r in rows])
     d = np.array([r[2] for r in rows])
     tail = t >= t[-1] - SETTLED
     landed = any(m.startswith("impact:") for m in messages)
-    finished = [t for t, m in events if "throw finished" in m]
+    finished = [t for t, _, done in events if done == "throw"]
     caught = bool(finished)
     lost = bool(np.any(contact == "lost"))
     on_face = bool(np.all(contact[tail] == "flat"))

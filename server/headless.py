@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from server.lab import COLUMNS, LabCore, csv_cell
+from server.lab import LabCore
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
 from server.presets import (
@@ -22,6 +22,7 @@ from server.presets import (
     load_presets,
     shipped_presets_dir,
 )
+from server.telemetry import COLUMNS, csv_cell
 from sim.params import Params
 
 

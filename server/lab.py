@@ -24,25 +24,9 @@ from server.presets import SENSOR_LIMITS, Preset, PresetError
 from server.rig.base import Rig
 from server.rig.simrig import SimRig
 from server.rig_io import CommandRefused, MotorCommand
+from server.telemetry import make_sample
 from sim.params import Params
 from sim.sensors import SensorSettings
-
-#: Telemetry columns, in this order (run.csv, recordings, the WebSocket ``samples``).
-COLUMNS = (
-    "t", "mode", "phase", "contact", "theta", "theta_ref", "theta_dot", "ball_x", "ball_y",
-    "d", "d_ref", "d_measured", "alpha", "tau", "normal_force", "ball_found",
-)  # fmt: skip
-
-
-def csv_cell(value: Any) -> Any:
-    """One telemetry value as run.csv and recordings write it: NaN empty, booleans 0/1,
-    floats to 9 significant digits (0.1 ms of time resolution after a day of uptime)."""
-    if isinstance(value, bool):
-        return int(value)
-    if isinstance(value, float):
-        return "" if math.isnan(value) else f"{value:.9g}"
-    return value
-
 
 #: Beyond this beam angle in a flat mode the rig stops, rad.
 ANGLE_LIMIT = 1.2
@@ -195,6 +179,7 @@ class LabCore:
         self.seed = seed
         self._events: list[dict[str, Any]] = []
         self.t = 0.0
+        self.t_next = 0.0  # loop time of the next tick, s
         self.safety = {"ok": True, "reason": ""}
         if isinstance(rig, str):
             rig = make_rig(rig, preset, self.params, seed)
@@ -273,7 +258,7 @@ class LabCore:
 
     # -- the tick ---------------------------------------------------------------------------
     def tick(self, t: float) -> dict[str, Any]:
-        self.t = t
+        self.t, self.t_next = t, t + self.period
         self._play_program(t)
         r = self.rig.read(t)
         if self.calibration is not None and self.calibration.observe(
@@ -296,23 +281,16 @@ class LabCore:
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
         self._phase = tk.action.phase
-        est = tk.estimate
-        sample: dict[str, Any] = {
-            "t": t, "mode": tk.mode.value, "phase": tk.action.phase, "contact": "unknown",
-            "theta": r.theta, "theta_ref": tk.theta_ref, "theta_dot": r.theta_dot,
-            "ball_x": est.x, "ball_y": est.y, "d": est.d_measured,
-            "d_ref": tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref,
-            "d_measured": est.d_measured, "alpha": est.alpha_measured, "tau": cmd.torque,
-            "normal_force": math.nan, "ball_found": est.ball_found,
-        }  # fmt: skip
+        truth = None
         if self._truth is not None:
-            truth = self._truth.truth()
-            sample.update(
-                contact=truth.contact, ball_x=truth.x, ball_y=truth.y, d=truth.d,
-                alpha=truth.alpha, normal_force=self.rig.normal_force(), tau=self.rig.tau,
-            )  # fmt: skip
-            if truth.contact == "lost" and self.safety["ok"] and self.calibration is None:
+            world = self._truth.truth()
+            truth = {"contact": world.contact, "ball_x": world.x, "ball_y": world.y, "d": world.d,
+                     "alpha": world.alpha, "normal_force": self.rig.normal_force()}  # fmt: skip
+            if world.contact == "lost" and self.safety["ok"] and self.calibration is None:
                 self._trip(BALL_FELL_OFF)
+        d_ref = tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref
+        sample = make_sample(t, tk.mode.value, r, tk.estimate, tk.action, tk.theta_ref, d_ref,
+                             cmd, truth)  # fmt: skip
         self.rig.advance(t + self.period)
         return sample
 

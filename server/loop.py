@@ -27,6 +27,7 @@ from typing import Any, Protocol
 
 class Core(Protocol):
     period: float
+    t_next: float  # loop time of the next tick, s (0 before the first)
 
     def tick(self, t: float) -> dict[str, Any]: ...
 
@@ -39,15 +40,17 @@ def run_virtual(
     on_sample: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = False,
 ) -> int:
-    """Run ``duration`` seconds of loop time; returns the number of ticks."""
+    """Run ``duration`` seconds of loop time from the core's next tick (a core run again
+    goes on where it stopped: its time never goes back); returns the number of ticks."""
     n = round(duration / core.period)
+    t0 = core.t_next
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="tick", desc="simulating", mininterval=0.5)
     for k in range(n):
-        sample = core.tick(k * core.period)
+        sample = core.tick(t0 + k * core.period)
         if on_sample is not None:
             on_sample(sample)
         if bar is not None:

@@ -27,6 +27,7 @@ import numpy as np
 import viser
 from viser import _messages
 
+from server.telemetry import ball_position
 from sim import Params
 
 CONTACT_COLOURS = {
@@ -99,9 +100,12 @@ def read_recording(path: Path) -> dict[str, np.ndarray]:
     with path.open(newline="") as f:
         rows = list(csv.DictReader(f))
     out: dict[str, np.ndarray] = {}
-    for key in ("t", "theta", "ball_x", "ball_y", "d_ref"):
+    for key in ("t", "theta", "ball_x", "ball_y", "ball_x_measured", "ball_y_measured", "d_ref"):
         out[key] = np.array([float(r[key]) if r.get(key) else math.nan for r in rows])
     out["contact"] = np.array([r.get("contact", "flat") for r in rows])
+    camera = ~(np.isfinite(out["ball_x"]) & np.isfinite(out["ball_y"]))  # a real rig's run
+    for axis in ("ball_x", "ball_y"):  # draw the ball where the camera saw it
+        out[axis] = np.where(camera, out[f"{axis}_measured"], out[axis])
     return out
 
 
@@ -180,7 +184,7 @@ class Scene:
             self.ref.visible = math.isfinite(d_ref)
             if math.isfinite(d_ref):
                 self.ref.position = (d_ref, 0.0, self.params.r1 + 0.003)
-            x, y = float(s.get("ball_x", math.nan)), float(s.get("ball_y", math.nan))
+            x, y = ball_position(s)
             self.ball.visible = math.isfinite(x) and math.isfinite(y)
             if self.ball.visible:
                 self.ball.position = (x, 0.0, y)

@@ -8,7 +8,7 @@ import itertools
 import math
 import time
 
-from server.api.recordings import COLUMNS
+from server.telemetry import COLUMNS
 from tests.conftest import TEACHER_PASSWORD
 
 

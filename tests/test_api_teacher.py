@@ -8,8 +8,8 @@ import math
 import time
 import tomllib
 
-from server.api.recordings import COLUMNS
 from server.presets import Preset
+from server.telemetry import COLUMNS
 from tests.conftest import TEACHER_PASSWORD
 
 CRITERIA_TOML = """

@@ -27,9 +27,9 @@ import pytest
 import websockets
 
 from server.api.app import ServerConfig, create_app
-from server.api.recordings import COLUMNS
 from server.lab import LabCore
 from server.presets import Preset
+from server.telemetry import COLUMNS
 from tests.conftest import LabServer, _presets, serving
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.api.recordings import COLUMNS
+from server.telemetry import COLUMNS
 from tests.conftest import TEACHER_PASSWORD
 from tests.test_faults import ROOT, _assert_contiguous, _drive, _events, _rows, _server
 
@@ -101,10 +101,10 @@ def test_a_killed_server_leaves_a_readable_recording_missing_at_most_1_s(tmp_pat
 # -- the data directory's disk is full ----------------------------------------------------
 @pytest.fixture
 def tiny_disk(tmp_path) -> Iterator[Path]:
-    """A 24 KiB tmpfs (needs root; skipped elsewhere)."""
+    """A 64 KiB tmpfs (needs root; skipped elsewhere): a few flushes of a recording fit."""
     mount = tmp_path / "tiny"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24k", "tmpfs", str(mount)],
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)],
                           capture_output=True)  # fmt: skip
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")

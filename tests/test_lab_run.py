@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from server.cli import main
-from server.lab import COLUMNS, CommandError, LabCore
+from server.lab import CommandError, LabCore
 from server.loop import run_virtual
 from server.presets import Preset
+from server.telemetry import COLUMNS
 
 REQUIRED = "t mode contact theta theta_ref ball_x ball_y d d_ref d_measured alpha tau normal_force"
 

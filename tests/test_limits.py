@@ -22,8 +22,8 @@ import pytest
 
 from server.api.auth import Auth, AuthError
 from server.api.recordings import Recorder, check_id
-from server.lab import COLUMNS
 from server.presets import Preset, PresetError
+from server.telemetry import COLUMNS
 from tests.conftest import TEACHER_PASSWORD, LabServer, _lab
 
 

@@ -168,7 +168,7 @@ def _lab_run(seed: int) -> dict:
                     out["switch"] = e["t"]
                 if e["message"].startswith("liftoff"):
                     out["liftoff"].append(e["t"])
-                out["done"] |= e["message"].startswith("revolve finished")
+                out["done"] |= e.get("finished") == "revolve"
             if out["done"] or not core.safety["ok"] or sample["mode"] == "hold":
                 break
     finally:

@@ -168,6 +168,10 @@ def test_a_measured_ball_plans_its_revolve_in_a_worker_with_progress_and_keeps_i
             assert [(e["done"], e["total"]) for e in planning] == [(k, 7) for k in range(8)]
             assert planning[0]["message"] == "revolve: planning the turn for 1 b2 (0/7)"
             assert "revolve" in http.get("/api/state").json()["allowed_modes"]
+            if start == "first":  # a recording's sidecar keeps the rig's model, not the thesis's
+                rec = http.get("/api/state").json()["recording"]  # the program's run
+                assert rec and http.post("/api/recordings/stop", headers=teacher).is_success
+                assert http.get(f"/api/recordings/{rec}.json").json()["params"]["r2"] == 0.0101
         files = sorted((tmp_path / "cache" / "flyingball").glob("revolve_plan_*.json"))
         if start == "first":
             assert len(files) == 7  # the whole family, solved here

@@ -10,7 +10,7 @@ import httpx
 import pytest
 import websockets
 
-from server.api.recordings import COLUMNS
+from server.telemetry import COLUMNS
 from tests.conftest import TEACHER_PASSWORD
 
 

@@ -5,6 +5,10 @@
 const WINDOW_S = 15; // plot history, s
 const MAX_POINTS = 200 * WINDOW_S;
 const DEG = 180 / Math.PI;
+//: the plotted telemetry columns and their display scale (SI -> mm, degrees)
+const PLOTTED = { t: 1, d: 1000, d_measured: 1000, d_ref: 1000, theta: DEG, theta_ref: DEG,
+  tau: 1, alpha: DEG, alpha_measured: DEG };
+const noColumns = () => Object.fromEntries(Object.keys(PLOTTED).map((k) => [k, []]));
 
 const app = {
   token: sessionStorage.getItem("fbb-token"),
@@ -12,7 +16,7 @@ const app = {
   role: "observer",
   state: null,
   ws: null,
-  buf: { t: [], d: [], d_ref: [], theta: [], theta_ref: [], tau: [], alpha: [] },
+  buf: noColumns(),
   replay: null,
   plotDirty: false,
   received: 0, // telemetry samples received since the page opened
@@ -138,13 +142,7 @@ function setBadge(id, text, cls = "") {
 function onTelemetry(samples) {
   const b = app.buf;
   for (const s of samples) {
-    b.t.push(s.t);
-    b.d.push(s.d == null ? null : s.d * 1000);
-    b.d_ref.push(s.d_ref == null ? null : s.d_ref * 1000);
-    b.theta.push(s.theta == null ? null : s.theta * DEG);
-    b.theta_ref.push(s.theta_ref == null ? null : s.theta_ref * DEG);
-    b.tau.push(s.tau);
-    b.alpha.push(s.alpha == null ? null : s.alpha * DEG);
+    for (const k in PLOTTED) b[k].push(s[k] == null ? null : s[k] * PLOTTED[k]);
   }
   app.received += samples.length;
   const extra = b.t.length - MAX_POINTS;
@@ -616,8 +614,9 @@ function drawStrip(s) {
   const pct = (m) => `${50 + (m * 1000 / HALF_BEAM_MM) * 50}%`;
   if (s.d_ref != null) $("strip-ref").style.left = pct(s.d_ref);
   const ball = $("strip-ball");
-  ball.hidden = s.d == null;
-  if (s.d != null) ball.style.left = pct(Math.max(-0.09, Math.min(0.09, s.d)));
+  const d = s.d != null ? s.d : s.d_measured; // the truth on a simulation, else the camera
+  ball.hidden = d == null;
+  if (d != null) ball.style.left = pct(Math.max(-0.09, Math.min(0.09, d)));
 }
 
 $("sim-reset").onclick = () => command("POST", "/api/sim/reset", { d: 0.0 });
@@ -626,10 +625,12 @@ $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity:
 
 // -- plots ----------------------------------------------------------------------------
 const PLOTS = [
-  ["plot-d", "ball position", "d, mm", [["d", "d"], ["d_ref", "d_ref"]]],
+  ["plot-d", "ball position", "d, mm",
+    [["d_measured", "d camera"], ["d", "d true (sim)"], ["d_ref", "d_ref"]]],
   ["plot-theta", "beam angle", "θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
-  ["plot-tau", "motor torque", "τ, N m", [["tau", "τ"]]],
-  ["plot-alpha", "ball on the rounded end", "α, deg", [["alpha", "α"]]],
+  ["plot-tau", "motor torque (reported)", "τ, N m", [["tau", "τ"]]],
+  ["plot-alpha", "ball on the rounded end", "α, deg",
+    [["alpha_measured", "α camera"], ["alpha", "α true (sim)"]]],
 ];
 //: points drawn per trace: the 15 s window at 40 Hz, about 2 px apart at 1366 px
 const MAX_DRAWN = 600;
@@ -749,10 +750,13 @@ function showResults(r) {
     const sign = compare === "max" ? "≤ " : compare === "min" ? "≥ " : "";
     const tr = document.createElement("tr");
     tr.dataset.criterion = c.name;
+    const verdict = c.measurable === false ? "NOT MEASURABLE" : c.pass ? "PASS" : "FAIL";
     for (const text of [c.name.replaceAll("_", " "), sign + criterionText(c.limit, c.unit),
-      criterionText(c.value, c.unit), c.pass ? "PASS" : "FAIL"]) {
+      c.measurable === false ? c.note : criterionText(c.value, c.unit) + (c.source ? " (camera)" : ""),
+      verdict]) {
       tr.append(Object.assign(document.createElement("td"), { textContent: text }));
     }
+    if (c.note) tr.title = c.note;
     tr.lastChild.className = c.pass ? "pass" : "fail";
     tbody.append(tr);
   }
@@ -767,11 +771,10 @@ async function startReplay(id) {
   const head = lines.shift().split(",");
   const col = (name) => head.indexOf(name);
   const num = (v, scale) => (v === "" || v === undefined ? null : Number(v) * scale);
-  const data = { t: [], d: [], d_ref: [], theta: [], theta_ref: [], tau: [], alpha: [] };
-  const scales = { t: 1, d: 1000, d_ref: 1000, theta: DEG, theta_ref: DEG, tau: 1, alpha: DEG };
+  const data = noColumns();
   for (const line of lines) {
     const cells = line.split(",");
-    for (const k in data) data[k].push(num(cells[col(k)], scales[k]));
+    for (const k in data) data[k].push(num(cells[col(k)], PLOTTED[k]));
   }
   const t0 = data.t[0] || 0;
   data.t = data.t.map((t) => t - t0);

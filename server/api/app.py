@@ -55,6 +55,7 @@ from server.control.turn_plan import PlanNotFound
 from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
+from server.telemetry import ball_position
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
 DEFAULT_PRESET = "thesis-pid"
@@ -174,7 +175,9 @@ class Lab:
         if cfg.viser_port is not None:
             from server.viz import Scene
 
-            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
+            self.scene = Scene(
+                cfg.viser_host, cfg.viser_port, params=self.params, recordings=self.recording_paths
+            )
         self.runtime.start()
 
     def stop(self) -> None:
@@ -198,7 +201,7 @@ class Lab:
                 elif event.get("kind") == "mode" and batch["status"].get("mode") != "throw":
                     self.scene.show_plan(None)
             if samples:
-                trail = [(s["ball_x"], s["ball_y"]) for s in samples]
+                trail = [ball_position(s) for s in samples]
                 self.scene.update(samples[-1], trail)
         if self.loop is not None:
             with contextlib.suppress(RuntimeError):  # the event loop closed: shutting down
@@ -256,7 +259,7 @@ class Lab:
             "preset_name": self.preset.name,
             "preset": self.preset.to_dict(),
             "gains": (self.runtime.status.get("gains") if self.runtime else None),
-            "params": _params_dict(),
+            "params": self.params.to_dict(),  # the rig's model (its config's [model])
             "rig": self.config.rig,
             "rig_config": self.config.rig_config,
             "rate_hz": self.config.rate_hz,
@@ -865,12 +868,6 @@ def _plotly_bundle() -> tuple[bytes, bytes]:
 
     body = (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_bytes()
     return body, gzip.compress(body, compresslevel=9, mtime=0)
-
-
-def _params_dict() -> dict[str, Any]:
-    from sim import Params
-
-    return Params.thesis().to_dict()
 
 
 def _ws_error(lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str) -> None:

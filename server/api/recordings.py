@@ -25,13 +25,14 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from server.lab import COLUMNS, csv_cell  # the columns of run.csv, written the same way
-from server.metrics import check_criteria, summarize
+from server.metrics import SOURCES, check_criteria, summarize
+from server.telemetry import COLUMNS, csv_cell  # the columns of run.csv, written the same way
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
 FLUSH_PERIOD = 1.0  # s
 #: The columns the run summary needs, kept in memory at full precision while recording.
-_SUMMARY_COLUMNS = ("t", "mode", "contact", "d", "d_ref", "tau")
+_SUMMARY_COLUMNS = ("t", "mode", *sorted({c for cols in SOURCES.values() for c in cols}), "d_ref")
+_TEXT_COLUMNS = ("mode", "contact", "phase")
 
 
 def version() -> str:
@@ -81,7 +82,7 @@ def _summary_columns(path: Path) -> tuple[dict[str, list[Any]], int]:
     for row in reader:
         for c, values in columns.items():
             cell = row.get(c) or ""
-            if c in ("mode", "contact"):
+            if c in _TEXT_COLUMNS:
                 values.append(cell)
             else:
                 values.append(float(cell) if cell else math.nan)
@@ -112,7 +113,7 @@ def run_summary(
     if len(t) == 0:
         summary: dict[str, Any] = {"duration": 0.0, "steps": []}
     else:
-        cols = {k: np.asarray(v, dtype=float if k in ("t", "d", "d_ref", "tau") else object)
+        cols = {k: np.asarray(v, dtype=object if k in _TEXT_COLUMNS else float)
                 for k, v in columns.items()}  # fmt: skip
         cols["t"] = t - t[0]
         shifted = [{**e, "t": float(e.get("t", t[0])) - t[0]} for e in events]

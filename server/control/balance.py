@@ -55,4 +55,4 @@ class ThesisBalance:
         d = self.mean.update(self.estimator.update(est.d_measured, new))
         self.d_filtered = d
         theta_ref = self.pid.update(self.d_ref, d, dt)
-        return Action(theta_ref=theta_ref, d_ref=self.d_ref, phase="balancing")
+        return Action(theta_ref=theta_ref, d_ref=self.d_ref, phase="balancing", d_est=d)

@@ -47,6 +47,8 @@ class Action:
     torque: float | None = None  # direct torque, N m (bypasses the cascade)
     torque_ff: float = 0.0  # torque feed-forward added to either path, N m
     d_ref: float = NAN  # the ball reference this tick (for telemetry), m
+    d_est: float = NAN  # the ball position the mode's own filter used, m (NaN: none)
+    d_dot_est: float = NAN  # and its velocity, m/s
     phase: str = ""  # sub-step shown to users, e.g. "wind-up", "flight"
     done: bool = False  # the manoeuvre finished; the supervisor moves on
     failed: str = ""  # non-empty: the manoeuvre failed, with the reason

@@ -86,4 +86,6 @@ class LqrBalance:
         self.d_set += min(max(self.d_ref - self.d_set, -step), step)
         x = np.array([est.theta, est.theta_dot, d, d_dot])
         self.tau = self.lqr.update(x, self.d_set, dt)
-        return Action(torque=self.tau, d_ref=self.d_ref, phase="balancing")
+        return Action(
+            torque=self.tau, d_ref=self.d_ref, phase="balancing", d_est=d, d_dot_est=d_dot
+        )

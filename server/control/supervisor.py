@@ -226,11 +226,11 @@ class Supervisor:
             if not self._revolve_done:  # it goes on balancing on the other face
                 self._revolve_done = True
                 message = "revolve finished: balancing on the other face"
-                self.events.append(
-                    {"kind": "mode", "t": r.t, "mode": mode.value, "message": message}
-                )
+                self.events.append({"kind": "mode", "t": r.t, "mode": mode.value,
+                                    "finished": mode.value, "message": message})  # fmt: skip
         elif action.done:
             self.request_mode("balance", r.t, f"{mode.value} finished")
+            self.events[-1]["finished"] = mode.value  # the manoeuvre's end (grading keys on it)
         if action.torque is not None:
             tau = action.torque + action.torque_ff
             theta_ref = math.nan if action.theta_ref is None else action.theta_ref
