@@ -10,12 +10,15 @@ raised ``ValueError`` out of the tick at the first command.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import moteus
 import pytest
 
 from server.headless import find_preset
 from server.lab import CommandError, LabCore
 from server.loop import run_virtual
+from server.presets import load_presets
 from server.rig.emulated import build_emulated_rig
 from server.rig.moteus_emu import REPLY_TIMEOUT
 from server.rig.motor_config import MotorConfig
@@ -24,6 +27,7 @@ from sim.params import Params
 from tests.conftest import TEACHER_PASSWORD
 
 PARAMS = Params.thesis()
+EXERCISES = Path(__file__).resolve().parents[1] / "lab_exercises"
 #: angle_kp 100 1/s makes position mode's kp = 100 x 0.136 = 13.6 N m/rad, beyond the
 #: 6.37 N m/rad of servo.pid_position.kp = 40 N m/rev (the config docs/motor.md sets)
 STIFF = {"position_mode": True, "angle_kp": 100.0}
@@ -134,3 +138,19 @@ def test_through_the_api_the_refusal_is_a_422_naming_the_field_and_the_beam_keep
         state = http.get("/api/state").json()
         assert state["loop_running"] and state["safety"]["ok"]
         assert not [e for e in http.get("/api/events").json() if e["kind"] == "safety"]
+
+
+@pytest.mark.parametrize("name", sorted(load_presets(EXERCISES)[0]))
+def test_every_shipped_preset_runs_in_position_mode_with_its_own_gains(name):
+    """A student who turns the "Motor position mode" switch on in any exercise is not
+    refused: the documented controller config (kp 40, kd 20 N m/rev) holds every shipped
+    preset's cascade (moteus's kd_scale <= kp_scale included)."""
+    preset = load_presets(EXERCISES)[0][name]
+    if "position_mode" not in preset.gains:
+        pytest.skip(f"{name}: its pipeline has no position mode")
+    lab = LabCore(preset, rig="sim", params=PARAMS)
+    try:
+        lab.apply({"type": "gains", "values": {"position_mode": True}, "teacher": True})
+        assert lab.supervisor.gains["position_mode"] is True
+    finally:
+        lab.close()

@@ -38,9 +38,10 @@ class MotorConfig:
     angle_max: float = 3.5
     velocity_limit: float = 50.0  # |theta_dot| limit, rad/s (above: stop and fault)
     # servo.pid_position.kp/kd as docs/motor.md sets them: kp_max = 6.4 N m/rad holds the
-    # default cascade's position-mode kp (4.1 N m/rad); kd/kp = 0.1 s keeps kd_scale <= kp_scale
+    # default cascade's position-mode kp (4.1 N m/rad); kd/kp = 0.5 s keeps kd_scale <=
+    # kp_scale (moteus's rule) for every angle_kp >= 2 1/s
     moteus_kp: float = 40.0  # servo.pid_position.kp, N m per revolution
-    moteus_kd: float = 4.0  # servo.pid_position.kd, N m s per revolution
+    moteus_kd: float = 20.0  # servo.pid_position.kd, N m s per revolution
 
     def __post_init__(self) -> None:
         for f in fields(self):
