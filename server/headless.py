@@ -12,10 +12,10 @@ from typing import Any
 import numpy as np
 
 from server.lab import COLUMNS, LabCore, csv_cell
+from server.limits import SENSOR
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
 from server.presets import (
-    SENSOR_LIMITS,
     SOLUTIONS_FILE,
     Preset,
     PresetError,
@@ -63,9 +63,9 @@ def apply_values(preset: Preset, params: Params, values: dict[str, Any]) -> tupl
         if key.startswith("params."):
             param_changes[key[7:]] = value
         elif key.startswith("sensor."):
-            if key[7:] not in SENSOR_LIMITS:
+            if key[7:] not in SENSOR:
                 raise PresetError(
-                    key, f"unknown; valid: {', '.join('sensor.' + k for k in SENSOR_LIMITS)}"
+                    key, f"unknown; valid: {', '.join('sensor.' + k for k in SENSOR)}"
                 )
             data.setdefault("sensor", {})[key[7:]] = value
         elif key in data["gains"]:

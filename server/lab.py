@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from server import limits
 from server.control.manoeuvres import manoeuvre_factories, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
@@ -20,7 +21,7 @@ from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
 from server.plans import Progress, family_for
-from server.presets import SENSOR_LIMITS, Preset, PresetError
+from server.presets import Preset, PresetError
 from server.rig.base import MotorCommand, Rig
 from server.rig.simrig import SimRig
 from sim.params import Params
@@ -407,8 +408,8 @@ class LabCore:
         if d is None or self.preset.initial_mode == "balance_round":
             # back to where the exercise starts (on the tip, the beam upright: no d there)
             self._sim().reset(initial_state(self.preset))
-        elif isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= 0.085:
-            raise CommandError("d", f"must be within [-0.085, 0.085] m, got {d!r}")
+        elif (refusal := limits.BALL.refusal(d)) is not None:
+            raise CommandError("d", refusal)
         else:
             self._sim().reset_ball(float(d))
         self.safety = {"ok": True, "reason": ""}
@@ -422,8 +423,8 @@ class LabCore:
 
     def _cmd_sim_push(self, c: dict[str, Any]) -> dict[str, Any]:
         v = c.get("velocity")
-        if isinstance(v, bool) or not isinstance(v, int | float) or not abs(v) <= 0.5:
-            raise CommandError("velocity", f"must be within [-0.5, 0.5] m/s, got {v!r}")
+        if (refusal := limits.PUSH.refusal(v)) is not None:
+            raise CommandError("velocity", refusal)
         try:
             self._sim().push(float(v))
         except ValueError as exc:
@@ -435,22 +436,17 @@ class LabCore:
         for key, value in c.items():
             if key in ("type", "id"):
                 continue
-            if key not in SENSOR_LIMITS:
+            if key not in limits.SENSOR:
                 raise CommandError(
-                    key, f"unknown sensor setting; valid: {', '.join(SENSOR_LIMITS)}"
+                    key, f"unknown sensor setting; valid: {', '.join(limits.SENSOR)}"
                 )
-            lo, hi, unit = SENSOR_LIMITS[key]
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not lo <= value <= hi
-            ):
-                raise CommandError(key, f"must be within [{lo:g}, {hi:g}] {unit}, got {value!r}")
+            if (refusal := limits.SENSOR[key].refusal(value)) is not None:
+                raise CommandError(key, refusal)
             changes[key] = float(value)
         settings = self._sim().set_sensor(**changes)
         if "frame_period" in changes:
             self.supervisor.camera_period = changes["frame_period"]
-        return {k: getattr(settings, k) for k in SENSOR_LIMITS}
+        return {k: getattr(settings, k) for k in limits.SENSOR}
 
     def _cmd_calibration(self, c: dict[str, Any]) -> dict[str, Any]:
         """The calibration page's commands (see :mod:`server.rig.calibration_session`)."""

@@ -18,10 +18,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from server import tomlio
+from server import limits, tomlio
 from server.control.gains import PIPELINE_GAINS, Gain
+from server.limits import MODES, SENSOR, SENSOR_DEFAULTS, Limit
 
-MODES = ("hold", "balance", "balance_round", "throw", "revolve", "stop")
 NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 CRITERIA = {
     # name: (unit, what is compared)
@@ -36,15 +36,6 @@ CRITERIA = {
     "revolve_completed": ("bool", "equal"),
     "round_held_time": ("s", "min"),
 }
-SENSOR_LIMITS = {
-    "frame_period": (0.001, 0.2, "s"),
-    "latency": (0.0, 0.3, "s"),
-    "noise": (0.0, 0.01, "m"),
-    "drop_rate": (0.0, 0.9, "fraction"),
-}
-#: The thesis saw the ball's d fluctuate +-0.5 mm at rest (section 7.2): sigma 0.25 mm.
-SENSOR_DEFAULTS = {"frame_period": 0.03, "latency": 0.03, "noise": 0.00025, "drop_rate": 0.0}
-REFERENCE_LIMIT = 0.08  # |d| a reference may ever ask for, m (d1/2 = 85 mm)
 #: The shipped presets' reference solutions (server/headless.py), not a preset.
 SOLUTIONS_FILE = "solutions.toml"
 
@@ -132,18 +123,18 @@ class Preset:
         gains = _gains(pipeline, data.get("gains", {}))
         ref = data.get("reference", {})
         _no_unknown("reference", ref, {"d", "min", "max", "ball"})
-        d_min = _number("reference.min", ref.get("min", -0.07), -REFERENCE_LIMIT, 0.0)
-        d_max = _number("reference.max", ref.get("max", 0.07), 0.0, REFERENCE_LIMIT)
-        d_initial = _number("reference.d", ref.get("d", 0.0), d_min, d_max)
-        ball = _number("reference.ball", ref.get("ball", d_initial), -0.085, 0.085)
+        ref_limit = limits.REFERENCE
+        d_min = _number("reference.min", ref.get("min", -0.07), ref_limit.lo, 0.0, "m")
+        d_max = _number("reference.max", ref.get("max", 0.07), 0.0, ref_limit.hi, "m")
+        d_initial = _number("reference.d", ref.get("d", 0.0), d_min, d_max, "m")
+        ball = _within("reference.ball", ref.get("ball", d_initial), limits.BALL)
         sensor = dict(SENSOR_DEFAULTS)
         raw_sensor = data.get("sensor", {})
-        _no_unknown("sensor", raw_sensor, set(SENSOR_LIMITS))
+        _no_unknown("sensor", raw_sensor, set(SENSOR))
         for key, value in raw_sensor.items():
-            lo, hi, unit = SENSOR_LIMITS[key]
-            sensor[key] = _number(f"sensor.{key}", value, lo, hi, unit)
+            sensor[key] = _within(f"sensor.{key}", value, SENSOR[key])
         program = _program(data.get("program", {}), modes, d_min, d_max)
-        duration = _number("duration", data.get("duration", 0.0), 0.0, 3600.0)
+        duration = _within("duration", data.get("duration", 0.0), limits.DURATION)
         criteria = {}
         raw_criteria = data.get("criteria", {})
         _no_unknown("criteria", raw_criteria, set(CRITERIA))
@@ -153,7 +144,7 @@ class Preset:
                     raise PresetError(f"criteria.{key}", "must be true or false")
                 criteria[key] = value
             else:
-                criteria[key] = _number(f"criteria.{key}", value, 0.0, 1e6)
+                criteria[key] = _within(f"criteria.{key}", value, limits.CRITERION)
         for key in ("title", "handout", "description"):
             if not isinstance(data.get(key, ""), str):
                 raise PresetError(key, "must be a string")
@@ -286,13 +277,16 @@ def _no_unknown(where: str, data: Any, known: set[str]) -> None:
 
 
 def _number(name: str, value: Any, lo: float, hi: float, unit: str = "") -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise PresetError(name, f"must be a number, got {value!r}")
-    if not math.isfinite(value) or not lo <= value <= hi:
-        u = f" {unit}" if unit else ""
-        raise PresetError(
-            name, f"must be within [{lo:g}, {hi:g}]{u}, got {value!r}", (lo, hi, unit)
-        )
+    return _within(name, value, Limit(lo, hi, unit))
+
+
+def _within(name: str, value: Any, limit: Limit) -> float:
+    """``value`` as a float, or a :class:`PresetError` in the limit's words."""
+    refusal = limit.refusal(value)
+    if refusal is not None:
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        bounds = limit.bounds if number else None
+        raise PresetError(name, refusal, bounds)
     return float(value)
 
 
@@ -326,7 +320,8 @@ def _program(raw: Any, modes: tuple[str, ...], d_min: float, d_max: float):
     _no_unknown("program", raw, {"steps", "step_duration", "events"})
     events: list[ProgramEvent] = []
     if "steps" in raw:
-        step = _number("program.step_duration", raw.get("step_duration", 6.0), 0.1, 600.0)
+        step = _within("program.step_duration", raw.get("step_duration", 6.0),
+                       limits.STEP_DURATION)  # fmt: skip
         steps = raw["steps"]
         if not isinstance(steps, list) or not steps:
             raise PresetError("program.steps", "must be a non-empty list of positions in m")
@@ -335,7 +330,7 @@ def _program(raw: Any, modes: tuple[str, ...], d_min: float, d_max: float):
     for i, ev in enumerate(raw.get("events", [])):
         where = f"program.events[{i}]"
         _no_unknown(where, ev, {"t", "d", "mode", "release", "target"})
-        t = _number(f"{where}.t", ev.get("t"), 0.0, 3600.0)
+        t = _within(f"{where}.t", ev.get("t"), limits.EVENT_TIME)
         mode = ev.get("mode")
         if mode is not None and mode not in modes:
             raise PresetError(f"{where}.mode", f"must be one of the allowed modes {modes}")

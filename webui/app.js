@@ -602,18 +602,20 @@ $("ref-slider").onchange = () => {
   setReference(Number($("ref-slider").value));
 };
 
-const HALF_BEAM_MM = 85.25; // d1 / 2
+// Half the flat face (d1 / 2), mm: the strip's ends, from the server's limits.
+function halfBeamMm() { return app.state.limits.ball.max * 1000; }
 $("beam-strip").onclick = (ev) => {
   if (!canCommand() || !app.state) return;
   const r = $("beam-strip").getBoundingClientRect();
-  let mm = ((ev.clientX - r.left) / r.width * 2 - 1) * HALF_BEAM_MM;
+  let mm = ((ev.clientX - r.left) / r.width * 2 - 1) * halfBeamMm();
   mm = Math.max(app.state.limits.d_min * 1000, Math.min(app.state.limits.d_max * 1000, mm));
   $("ref-slider").value = Math.round(mm);
   setReference(Math.round(mm));
 };
 
 function drawStrip(s) {
-  const pct = (m) => `${50 + (m * 1000 / HALF_BEAM_MM) * 50}%`;
+  if (!app.state) return;
+  const pct = (m) => `${50 + (m * 1000 / halfBeamMm()) * 50}%`;
   if (s.d_ref != null) $("strip-ref").style.left = pct(s.d_ref);
   const ball = $("strip-ball");
   ball.hidden = s.d == null;

@@ -53,7 +53,8 @@ from server.api.recordings import Recorder, version
 from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
 from server.lab import CommandError, prepare, rig_params, warm_revolve
-from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
+from server.limits import SENSOR_COMMAND, page_limits
+from server.presets import CRITERIA, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
@@ -308,6 +309,7 @@ class Lab:
             "preset_title": self.preset.title,
             "preset_goal": self.preset.description,
             "limits": {
+                **page_limits(),
                 "d_min": self.preset.d_min,
                 "d_max": self.preset.d_max,
                 "modes": list(self.preset.modes),
@@ -347,18 +349,11 @@ class Lab:
                     except PresetError as exc:
                         raise PresetError(key, exc.message, exc.bounds) from None
             return out
-        if isinstance(cmd, models.SensorCommand):
+        if isinstance(cmd, models.SensorCommand):  # the model checked each one's range
             out = {"type": "sensor"}
-            for key in ("latency", "noise", "frame_period"):
-                value = getattr(cmd, key)
-                if value is None:
-                    continue
-                lo, hi, unit = SENSOR_LIMITS[key]
-                if not lo <= value <= hi:
-                    raise PresetError(key, f"must be within [{lo:g}, {hi:g}] {unit}")
-                out[key] = value
+            out.update({k: getattr(cmd, k) for k in SENSOR_COMMAND if getattr(cmd, k) is not None})
             if len(out) == 1:
-                raise PresetError("sensor", "give at least one of latency, noise, frame_period")
+                raise PresetError("sensor", f"give at least one of {', '.join(SENSOR_COMMAND)}")
             return out
         if isinstance(cmd, models.SimResetCommand | models.SimPushCommand) and (
             self.config.rig != "sim"
@@ -463,10 +458,15 @@ def _unprocessable(
         "field": field,
         "message": f"{field}: {message}",
     }
+    return JSONResponse(_with_range(body, bounds), status_code=422)
+
+
+def _with_range(body: dict[str, Any], bounds: tuple[float, float, str] | None) -> dict[str, Any]:
+    """A 422 body (or WebSocket error) with the allowed range, which the page shows in its
+    own units (mm, deg)."""
     if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
-        # the page shows the range in its own units (mm, deg)
         body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
-    return JSONResponse(body, status_code=422)
+    return body
 
 
 def create_app(config: ServerConfig) -> FastAPI:
@@ -511,10 +511,8 @@ def create_app(config: ServerConfig) -> FastAPI:
         field, words = models.field_error(exc.errors())
         if request.url.path == "/api/gains" and field != "body":
             field = f"gains.{field}"  # the body is the gains object itself
-        return JSONResponse(
-            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"},
-            status_code=422,
-        )
+        body = {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"}
+        return JSONResponse(_with_range(body, models.field_range(exc.errors())), 422)
 
     @app.exception_handler(AuthError)
     async def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
@@ -873,9 +871,12 @@ def _params_dict() -> dict[str, Any]:
     return Params.thesis().to_dict()
 
 
-def _ws_error(lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str) -> None:
-    lab.hub.send(client, json.dumps({"type": "error", "id": msg_id, "status": status,
-                                     "field": field, "message": message}))  # fmt: skip
+def _ws_error(
+    lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str,
+    bounds: tuple[float, float, str] | None = None,
+) -> None:  # fmt: skip
+    body = {"type": "error", "id": msg_id, "status": status, "field": field, "message": message}
+    lab.hub.send(client, json.dumps(_with_range(body, bounds)))
 
 
 def _unbind(lab: Lab, client: Any) -> None:
@@ -906,7 +907,8 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         msg = _WS_ADAPTER.validate_python(raw)
     except ValidationError as exc:
         field, words = models.field_error(exc.errors(), "message")
-        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}")
+        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}",
+                  models.field_range(exc.errors()))  # fmt: skip
         return
     if isinstance(msg, models.AuthMessage):
         if msg.token != client.token:  # a new token: the old one's binding ends
@@ -924,7 +926,9 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         result = await lab.command(msg.command, client.token)
     except AuthError as exc:
         _ws_error(lab, client, msg_id, exc.status, "token", exc.message)
-    except (PresetError, CommandRejected) as exc:
+    except PresetError as exc:
+        _ws_error(lab, client, msg_id, 422, exc.field, f"{exc.field}: {exc.message}", exc.bounds)
+    except CommandRejected as exc:
         _ws_error(lab, client, msg_id, 422, exc.field, f"{exc.field}: {exc.message}")
     except (LoopUnavailable, TimeoutError) as exc:
         _ws_error(lab, client, msg_id, 503, "loop", str(exc) or "the loop did not answer")

@@ -1,10 +1,11 @@
 """Request models shared by REST and the WebSocket, so both validate the same way.
 
 These check types strictly (a JSON boolean is not a number, a string is not a number,
-NaN and infinities are refused), finiteness and fixed physical bounds; the active
-preset's ranges are checked after (``server.presets.Preset.check_*``). Every failure
-becomes HTTP 422 (or a WebSocket ``error``) naming the field: :func:`field_error` turns
-pydantic's errors into that field and a message in words.
+NaN and infinities are refused), finiteness and the fixed ranges of ``server.limits``,
+which the OpenAPI schema shows; the active preset's ranges are checked after
+(``server.presets.Preset.check_*``). Every failure becomes HTTP 422 (or a WebSocket
+``error``) naming the field: :func:`field_error` turns pydantic's errors into that field
+and a message in words, :func:`field_range` into the range the page shows in its units.
 """
 
 from __future__ import annotations
@@ -12,12 +13,37 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, StrictBool
+from pydantic import AfterValidator, AllowInfNan, BaseModel, ConfigDict, Field, Strict, StrictBool
+from pydantic_core import PydanticCustomError
 
-MODES = ("balance", "balance_round", "throw", "revolve", "hold", "stop")
+from server import limits
+from server.limits import Limit
 
 #: A finite JSON number (an integer is taken as a float); never a boolean or a string.
 Number = Annotated[float, Strict(), AllowInfNan(False)]
+
+
+def bounded(limit: Limit, check: bool = True) -> Any:
+    """A :data:`Number` within ``limit``: refused in the limit's words, shown in the schema.
+
+    ``check=False`` only shows it: a range the active preset narrows (the reference) is
+    refused in the preset's words, with the preset's range.
+    """
+
+    def within(value: float) -> float:
+        if check and limit.refusal(value) is not None:
+            ctx = {"lo": limit.lo, "hi": limit.hi, "unit": limit.unit}
+            raise PydanticCustomError("out_of_range", limit.words(value), ctx)
+        return value
+
+    extra = {"minimum": limit.lo, "maximum": limit.hi}
+    return Annotated[Number, AfterValidator(within), Field(json_schema_extra=extra)]
+
+
+def _described(limit: Limit) -> str:
+    return f"{limit.what}, {limit.unit}" if limit.unit else limit.what
+
+
 #: A gain update: each gain's new value, a number or (for a switch) true/false.
 GainValues = dict[str, Number | StrictBool]
 
@@ -33,14 +59,18 @@ class GainsCommand(_Strict):
 
 class ReferenceCommand(_Strict):
     type: Literal["reference"] = "reference"
-    d: Number = Field(description="ball reference position along the beam, m")
+    d: bounded(limits.REFERENCE, check=False) = Field(description=_described(limits.REFERENCE))
 
 
 class ModeCommand(_Strict):
     type: Literal["mode"] = "mode"
-    mode: Literal["balance", "balance_round", "throw", "revolve", "hold", "stop"]
-    release: Number | None = Field(None, description="throw: release point on the beam, m")
-    target: Number | None = Field(None, description="throw: landing point on the beam, m")
+    mode: Literal[limits.MODES]
+    release: bounded(limits.REFERENCE, check=False) | None = Field(
+        None, description="throw: release point on the beam, m"
+    )
+    target: bounded(limits.REFERENCE, check=False) | None = Field(
+        None, description="throw: landing point on the beam, m"
+    )
 
 
 class StopCommand(_Strict):
@@ -50,19 +80,25 @@ class StopCommand(_Strict):
 
 class SimResetCommand(_Strict):
     type: Literal["sim_reset"] = "sim_reset"
-    d: Number = Field(0.0, ge=-0.085, le=0.085, description="ball position after reset, m")
+    d: bounded(limits.BALL) = Field(0.0, description="ball position after reset, m")
 
 
 class SimPushCommand(_Strict):
     type: Literal["sim_push"] = "sim_push"
-    velocity: Number = Field(ge=-0.5, le=0.5, description="velocity added to the ball, m/s")
+    velocity: bounded(limits.PUSH) = Field(description=_described(limits.PUSH))
 
 
 class SensorCommand(_Strict):
     type: Literal["sensor"] = "sensor"
-    latency: Number | None = Field(None, ge=0.0, le=0.5, description="camera latency, s")
-    noise: Number | None = Field(None, ge=0.0, le=0.01, description="position noise, m")
-    frame_period: Number | None = Field(None, ge=0.001, le=0.5, description="camera period, s")
+    latency: bounded(limits.SENSOR["latency"]) | None = Field(
+        None, description=_described(limits.SENSOR["latency"])
+    )
+    noise: bounded(limits.SENSOR["noise"]) | None = Field(
+        None, description=_described(limits.SENSOR["noise"])
+    )
+    frame_period: bounded(limits.SENSOR["frame_period"]) | None = Field(
+        None, description=_described(limits.SENSOR["frame_period"])
+    )
 
 
 Command = Annotated[
@@ -82,7 +118,7 @@ class LoginBody(_Strict):
 
 
 class RecordingStart(_Strict):
-    name: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,40}$")
+    name: str | None = Field(None, pattern=limits.RECORDING_NAME)
 
 
 class AuthMessage(_Strict):
@@ -107,7 +143,7 @@ WsMessage = Annotated[AuthMessage | CommandMessage, Field(discriminator="type")]
 class LeaseIdle(_Strict):
     """Teacher: how long a driver may hold the lease without sending a command."""
 
-    minutes: float = Field(ge=1.0, le=240.0, description="idle time before the lease ends, min")
+    minutes: bounded(limits.LEASE_IDLE) = Field(description=_described(limits.LEASE_IDLE))
 
 
 #: pydantic's names of a union's members, which it appends to an error's location
@@ -157,6 +193,8 @@ def field_error(errors: Sequence[dict[str, Any]], whole: str = "body") -> tuple[
     ctx = first.get("ctx") or {}
     if union and kinds <= {"float_type", "bool_type"}:
         words = "must be a number, or true/false for a switch"
+    elif kind == "out_of_range":
+        words = str(first.get("msg"))
     elif kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
         words = f"must be {_BOUND[kind]} {ctx.get(_CTX[kind])}"
     elif kind == "literal_error":
@@ -172,6 +210,14 @@ def field_error(errors: Sequence[dict[str, Any]], whole: str = "body") -> tuple[
     else:
         words = _WORDS.get(kind, "is not valid")
     return field, words
+
+
+def field_range(errors: Sequence[dict[str, Any]]) -> tuple[float, float, str] | None:
+    """The allowed range ``(min, max, unit)`` when the first error is a number out of it."""
+    ctx = (errors[0].get("ctx") or {}) if errors else {}
+    if errors and errors[0].get("type") == "out_of_range":
+        return (ctx["lo"], ctx["hi"], ctx["unit"])
+    return None
 
 
 _BOUND = {"greater_than_equal": ">=", "less_than_equal": "<=", "greater_than": ">",
