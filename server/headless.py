@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from server.jsonsafe import json_safe
 from server.lab import COLUMNS, LabCore, csv_cell
 from server.limits import SENSOR
 from server.loop import run_virtual
@@ -152,7 +153,7 @@ def run_preset(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_csv(out / "run.csv", rows)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json))
+        (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))
         plot_run(cols, out / "plot.png", title=f"{preset.name} (seed {seed})")
     return summary
 
@@ -163,12 +164,6 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         w.writerow(COLUMNS)
         for r in rows:
             w.writerow([csv_cell(r[c]) for c in COLUMNS])
-
-
-def _json(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    return str(v)
 
 
 def plot_run(cols: dict[str, np.ndarray], path: Path, title: str = "") -> None:

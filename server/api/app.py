@@ -52,6 +52,7 @@ from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
 from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
+from server.jsonsafe import json_safe
 from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.limits import SENSOR_COMMAND, page_limits
 from server.presets import CRITERIA, Preset, PresetError
@@ -95,13 +96,6 @@ class ServerConfig:
 def _bearer(request: Request) -> str | None:
     header = request.headers.get("authorization", "")
     return header[7:].strip() or None if header.lower().startswith("bearer ") else None
-
-
-def _finite(value: Any) -> Any:
-    """JSON-safe sample values (NaN/inf become null)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class Lab:
@@ -223,7 +217,7 @@ class Lab:
                 self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
             if self.recorder.active and self.recorder.length() >= self.config.recording_max_s:
                 self._stop_long_recording()
-            clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
+            clean = json_safe(samples)
             self.hub.broadcast(
                 json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
             )
@@ -289,19 +283,20 @@ class Lab:
         self.publish_event({"kind": "recording", "message": f"recording {run[0]} stopped: {why}"})
 
     def publish_event(self, event: dict[str, Any]) -> None:
-        event = {"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event}
+        event = json_safe({"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event})
         self.events.append(event)
-        self.hub.broadcast(json.dumps({"type": "event", **event}, default=str))
+        self.hub.broadcast(json.dumps({"type": "event", **event}))
 
     # -- state ----------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
+        """What every page shows, as strict JSON (REST, and the WebSocket at 2 Hz)."""
         status = dict(self.runtime.status) if self.runtime else {}
-        return {
+        state = {
             **status,
             "rig_config": self.config.rig_config,
             "loop_running": bool(self.runtime and self.runtime.running),
             "loop_failure": self.runtime.failure if self.runtime else "",
-            "sample": {k: _finite(v) for k, v in self.latest.items()},
+            "sample": self.latest,
             "driver": self.auth.driver_info(),
             "driver_idle_minutes": self.auth.idle_timeout / 60.0,
             "recording_max_s": self.config.recording_max_s,
@@ -325,6 +320,7 @@ class Lab:
             "clients": len(self.hub.clients),
             "version": version(),
         }
+        return json_safe(state)
 
     # -- commands -------------------------------------------------------------------------
     def validate(self, cmd: Any, role: str) -> dict[str, Any]:
@@ -387,7 +383,7 @@ class Lab:
         if isinstance(result, dict) and isinstance(result.get("mode"), str):
             # the loop switched at once; its next batch says so too late for driver_lost
             self.runtime.status = {**self.runtime.status, "mode": result["mode"]}
-        return _jsonable(result)
+        return json_safe(result)
 
     def _planning_progress(self, done: int, total: int, message: str) -> None:
         """From the planning thread: tell every page how far the revolve's planning is."""
@@ -434,20 +430,7 @@ class Lab:
                 self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
             if self.auth.expire() is not None:
                 self.driver_lost("the driver lease expired (inactivity)")
-            self.hub.broadcast(json.dumps({"type": "state", **self.state()}, default=str))
-
-
-def _jsonable(value: Any) -> Any:
-    """A loop reply made JSON-safe: NaN/inf become null, tuples lists, the rest strings."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if value is None or isinstance(value, bool | int | str):
-        return value
-    if isinstance(value, float):
-        return _finite(value)
-    return str(value)
+            self.hub.broadcast(json.dumps({"type": "state", **self.state()}))
 
 
 def _unprocessable(
@@ -511,7 +494,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         field, words = models.field_error(exc.errors())
         if request.url.path == "/api/gains" and field != "body":
             field = f"gains.{field}"  # the body is the gains object itself
-        body = {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"}
+        body = {"detail": json_safe(errors), "field": field, "message": f"{field}: {words}"}
         return JSONResponse(_with_range(body, models.field_range(exc.errors())), 422)
 
     @app.exception_handler(AuthError)
@@ -773,7 +756,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         await websocket.accept()
         address = websocket.client.host if websocket.client else "?"
         client = lab.hub.add(websocket, address)
-        lab.hub.send(client, json.dumps({"type": "state", **lab.state()}, default=str))
+        lab.hub.send(client, json.dumps({"type": "state", **lab.state()}))
         allowance, stamp, violations = _WS_BURST, time.monotonic(), 0
         try:
             while not client.closed:

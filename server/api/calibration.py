@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from server import tomlio
 from server.api.auth import AuthError
 from server.api.errors import BODY, responses
+from server.jsonsafe import json_safe
 from server.rig.calibration import Calibration, save_calibration
 from server.rig.calibration_session import (
     MAX_FRAMES,
@@ -90,7 +91,7 @@ async def _call(lab: Any, action: str, timeout: float = 2.0, **args: Any) -> Any
         if exc.field in _STATE_FIELDS:
             raise AuthError(409, f"{exc.field}: {exc.message}") from None
         raise
-    return result if action == "view" else _app()._jsonable(result)  # the view holds bytes
+    return result if action == "view" else json_safe(result)  # the view holds bytes
 
 
 def config_path(lab: Any) -> Path:

@@ -25,6 +25,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from server.jsonsafe import json_safe
 from server.lab import COLUMNS, csv_cell  # the columns of run.csv, written the same way
 from server.metrics import check_criteria, summarize
 
@@ -86,19 +87,6 @@ def _summary_columns(path: Path) -> tuple[dict[str, list[Any]], int]:
             else:
                 values.append(float(cell) if cell else math.nan)
     return columns, len(columns["t"])
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with NaN and infinities as ``None`` (strict JSON), numpy scalars as floats."""
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def run_summary(
