@@ -1,14 +1,16 @@
 """TOML writing and the rig config file: one writer for presets, motor, camera, identification.
 
-Python reads TOML (``tomllib``) but cannot write it; :func:`dumps` writes the subset our
-files use: booleans, 64-bit integers, finite floats (``repr``, so they read back exactly),
-strings, dates and times, arrays (nested too, e.g. a 3x3 matrix), tables, arrays of
-tables, and inline tables for tables inside arrays that are not arrays of tables. NaN
-and infinity have no place in a config and raise ``ValueError`` naming the key.
+Python reads TOML (``tomllib``) but cannot write it; tomlkit writes it, and edits a file
+in place keeping what a person wrote: comments, the order of keys and tables, blank lines
+and the spelling of values nobody changed. Before anything is written the values are
+checked against what TOML holds: booleans, 64-bit integers, finite floats (written as
+``repr``, so they read back exactly), strings, dates and times, arrays (nested too, e.g.
+a 3x3 matrix) and tables; NaN and infinity have no place in a config and raise
+``ValueError`` naming the key (``camera.H[1][1]``).
 
 The rig config holds one table per subsystem (``[motor]``, ``[camera]``,
-``[identification]``); :func:`update_table` rewrites one of them atomically and keeps the
-others' data (comments are not kept: the file is rewritten from its parsed content).
+``[identification]``); :func:`update_table` rewrites one of them atomically, changing
+only the values that changed: a teacher's comments and the other tables stay as they were.
 """
 
 from __future__ import annotations
@@ -16,52 +18,54 @@ from __future__ import annotations
 import datetime as dt
 import math
 import os
-import re
 import tempfile
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
-_ESCAPES = {
-    "\\": "\\\\",
-    '"': '\\"',
-    "\b": "\\b",
-    "\t": "\\t",
-    "\n": "\\n",
-    "\f": "\\f",
-    "\r": "\\r",
-}
+import tomlkit
+from tomlkit.items import InlineTable, Table
+
 _INT_RANGE = (-(2**63), 2**63 - 1)  # TOML integers are 64-bit
 
 
 def dumps(data: Mapping[str, Any]) -> str:
     """``data`` as a TOML document (``tomllib.loads(dumps(data)) == data``)."""
-    lines: list[str] = []
-    _table(data, (), "", lines, header=None)
-    return "\n".join(lines).lstrip("\n") + "\n"
+    return tomlkit.dumps(_checked(data, ""))
 
 
 def read_table(path: str | Path, table: str) -> dict[str, Any]:
     """The ``[table]`` of a TOML file (empty when the file or the table is missing)."""
-    value = _read(Path(path)).get(table, {})
+    path = Path(path)
+    value = _parse(path, _source(path)).get(table, {})
     if not isinstance(value, dict):
         raise ValueError(f"{path}: [{table}] must be a table, got {type(value).__name__}")
     return value
 
 
 def update_table(path: str | Path, table: str, values: Mapping[str, Any]) -> None:
-    """Replace (or add) ``[table]`` of a TOML file, keeping every other table's data.
+    """Replace (or add) ``[table]`` of a TOML file, keeping everything else as written.
+
+    Keys of the table that ``values`` lacks go, changed values are rewritten in place
+    (a comment after one stays), unchanged ones keep their spelling (``0.010``), new
+    ones are added; comments, blank lines and the other tables are not touched.
 
     The new content goes to a temporary file in the same folder, which then replaces the
     file with ``os.replace``: a reader sees the old file or the new one, never a torn
     one, and a failure (bad value, full disk) leaves the old file as it was.
     """
     path = Path(path)
-    data = _read(path)
-    data[table] = dict(values)
-    text = dumps(data)
+    text = _source(path)
+    _parse(path, text)  # a broken file is refused, never overwritten
+    doc = tomlkit.parse(text)
+    new = _checked(values, table)
+    current = doc.get(table)
+    if isinstance(current, Table | InlineTable):
+        _merge(current, new)
+    else:
+        doc[table] = new
+    text = tomlkit.dumps(doc)
     mode = path.stat().st_mode & 0o7777 if path.exists() else 0o644
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -76,101 +80,83 @@ def update_table(path: str | Path, table: str, values: Mapping[str, Any]) -> Non
         raise
 
 
-def _read(path: Path) -> dict[str, Any]:
-    if not path.exists():
-        return {}
+def _source(path: Path) -> str:
+    """The file's text ("" when it does not exist yet)."""
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        return path.read_text(encoding="utf-8") if path.exists() else ""
+    except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from exc
 
 
-def _table(
-    table: Mapping[str, Any],
-    keys: tuple[str, ...],
-    label: str,
-    lines: list[str],
-    header: str | None,
-) -> None:
-    """Key/value lines of ``table`` under ``header``, then its sub-tables and arrays of tables.
-
-    ``keys`` name the table in headers, ``label`` in errors (with indices: ``runs[2].t``);
-    ``header`` None writes no header (the root, or a table holding only tables).
-    """
-    simple = {k: v for k, v in table.items() if not _is_table(v) and not _is_table_array(v)}
-    if header is not None:
-        lines += ["", header]
-    lines += [f"{_key(k)} = {_value(v, _join(label, k))}" for k, v in simple.items()]
-    for k, v in table.items():
-        sub = (*keys, k)
-        name = ".".join(map(_key, sub))
-        if _is_table(v):
-            only_tables = v and all(_is_table(x) or _is_table_array(x) for x in v.values())
-            _table(v, sub, _join(label, k), lines, None if only_tables else f"[{name}]")
-        elif _is_table_array(v):
-            for i, item in enumerate(v):
-                _table(item, sub, f"{_join(label, k)}[{i}]", lines, f"[[{name}]]")
+def _parse(path: Path, text: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
 
 
-def _is_table(value: Any) -> bool:
-    return isinstance(value, Mapping)
+def _merge(table: Table | InlineTable, new: Mapping[str, Any]) -> None:
+    """Make ``table`` (a tomlkit table, edited in place) hold exactly ``new``."""
+    for key in [k for k in table if k not in new]:
+        del table[key]
+    for key, value in new.items():
+        old = table.get(key)
+        if isinstance(value, dict) and isinstance(old, Table | InlineTable):
+            _merge(old, value)
+        elif old is None or not _same(_plain(old), value):
+            table[key] = value
 
 
-def _is_table_array(value: Any) -> bool:
-    return isinstance(value, list | tuple) and bool(value) and all(map(_is_table, value))
+def _plain(item: Any) -> Any:
+    return item.unwrap() if hasattr(item, "unwrap") else item
 
 
-def _value(value: Any, label: str) -> str:
-    """One inline TOML value; ``label`` names it in errors (``camera.H[0][1]``)."""
+def _same(a: Any, b: Any) -> bool:
+    """Equal as TOML values: same types, floats bit for bit (``1 != 1.0``, ``0.0 != -0.0``)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(_same, a, b))
+    return type(a) is type(b) and repr(a) == repr(b)
+
+
+def _checked(value: Any, label: str) -> Any:
+    """``value`` with tuples as lists, or ``ValueError`` naming the first thing TOML
+    cannot hold; ``label`` names it (``camera.H[0][1]``, ``runs[2].t``)."""
+    if isinstance(value, Mapping):
+        for key in value:
+            if not isinstance(key, str):
+                raise ValueError(f"TOML keys are strings, got {key!r}")
+            _text(key, repr(key))
+        return {k: _checked(v, _join(label, k)) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_checked(v, f"{label}[{i}]") for i, v in enumerate(value)]
     if isinstance(value, bool):
-        return "true" if value else "false"
+        return value
     if isinstance(value, int):
         if not _INT_RANGE[0] <= value <= _INT_RANGE[1]:
             raise ValueError(f"{label}: TOML integers are 64-bit, got {value}")
-        return str(value)
+        return value
     if isinstance(value, float):
         if not math.isfinite(value):
             raise ValueError(f"{label}: must be a finite number, got {value!r}")
-        return repr(value)
+        return value
     if isinstance(value, str):
-        return _string(value, label)
-    if isinstance(value, dt.datetime | dt.date):
-        return value.isoformat()
-    if isinstance(value, dt.time):
-        if value.tzinfo is not None:
-            raise ValueError(f"{label}: TOML times have no time zone, got {value!r}")
-        return value.isoformat()
-    if isinstance(value, list | tuple):
-        items = (_value(v, f"{label}[{i}]") for i, v in enumerate(value))
-        return "[" + ", ".join(items) + "]"
-    if isinstance(value, Mapping):
-        pairs = (f"{_key(k)} = {_value(v, _join(label, k))}" for k, v in value.items())
-        return "{ " + ", ".join(pairs) + " }" if value else "{}"
+        return _text(value, label)
+    if isinstance(value, dt.time) and value.tzinfo is not None:
+        raise ValueError(f"{label}: TOML times have no time zone, got {value!r}")
+    if isinstance(value, dt.datetime | dt.date | dt.time):
+        return value
     raise ValueError(
         f"{label}: TOML cannot hold a {type(value).__name__} ({value!r}); "
         "use a bool, int, float, str, date/time, list or dict"
     )
 
 
-def _key(key: str) -> str:
-    if not isinstance(key, str):
-        raise ValueError(f"TOML keys are strings, got {key!r}")
-    return key if _BARE_KEY.fullmatch(key) else _string(key, repr(key))
-
-
-def _string(text: str, label: str) -> str:
-    """A basic string: quotes, backslashes and control characters escaped."""
-    out = []
-    for c in text:
-        if c in _ESCAPES:
-            out.append(_ESCAPES[c])
-        elif c < " " or c == "\x7f":
-            out.append(f"\\u{ord(c):04x}")
-        elif "\ud800" <= c <= "\udfff":
-            raise ValueError(f"{label}: lone surrogate {c!r} is not Unicode text")
-        else:
-            out.append(c)
-    return '"' + "".join(out) + '"'
+def _text(text: str, label: str) -> str:
+    if any("\ud800" <= c <= "\udfff" for c in text):
+        raise ValueError(f"{label}: lone surrogate in {text!r} is not Unicode text")
+    return text
 
 
 def _join(label: str, key: str) -> str:

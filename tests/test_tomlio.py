@@ -1,17 +1,29 @@
-"""The TOML writer and the rig config tables: round trips, escaping, bad values, updates."""
+"""The TOML writer and the rig config tables: round trips, escaping, bad values, updates
+that keep what a teacher wrote."""
 
 import datetime as dt
 import math
 import os
 import stat
 import tomllib
+from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from server import tomlio
+from server.rig.calibration import (
+    calibrate,
+    load_calibration,
+    marker_world_points,
+    save_calibration,
+)
+from server.rig.identify import IdentificationResult
+from server.rig.motor import MotorConfig
 from server.tomlio import dumps, read_table, update_table
+from sim.camera import CameraModel
 
 #: Every value type our files use, at every place the presets and the rig config put them.
 DOCUMENT = {
@@ -66,7 +78,7 @@ def test_layout_as_the_presets_and_rig_config_use_it():
     assert "[runs.limits]" in lines  # a sub-table of an array element, under its full name
     assert "[gains]" not in lines and "[gains.kp]" in lines
     assert "[empty_table]" in lines and '["x.y"]' in lines
-    assert 'mixed = [1, "two", 3.5, [4, 5], { six = 6 }]' in lines  # inline where needed
+    assert 'mixed = [1, "two", 3.5, [4, 5], {six = 6}]' in lines  # inline where needed
     assert lines[0] == 'name = "rig-1"'  # root keys come before every header
 
 
@@ -195,3 +207,37 @@ def test_read_table_missing_broken_and_wrong_kind(tmp_path):
     with pytest.raises(ValueError, match="not valid TOML"):
         update_table(path, "camera", {"exposure_us": 5000})  # a broken file is not overwritten
     assert path.read_text() == RIG[: len(RIG) // 2]
+
+
+#: A rig config as a teacher edits it: comments, aligned values, a spelling (0.010) of theirs.
+EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "rig.example.toml"
+
+
+def test_the_calibration_saves_keep_a_teachers_comments_and_values(tmp_path):
+    """Camera calibration, motor zero/direction and identification change their values only."""
+    path = tmp_path / "rig.toml"
+    before = EXAMPLE.read_text()
+    path.write_text(before)
+    u, v = CameraModel.default().world_to_pixel(*marker_world_points().T)
+    calibration = calibrate(np.column_stack((u, v)), date="2026-05-01T10:00:00+00:00")
+    save_calibration(path, calibration)
+    MotorConfig.load(path).replace(zero_offset=0.25, direction=-1).save(path)
+    t = np.array([0.0, 1.0])
+    IdentificationResult(9.1e-4, 4.2e-4, 0.01, 0.999, t, t, t, t).save(path, "test")
+    after = path.read_text()
+    lines = after.splitlines()
+    # every line nobody changed is still there, byte for byte and in its order
+    kept = [line for line in before.splitlines() if not line.startswith(("direction", "zero_"))]
+    rest = iter(lines)
+    assert all(line in rest for line in kept), "a line of the teacher's file changed or moved"
+    assert after.startswith(before[: before.index("direction = 1")])  # the header comments
+    assert "r2 = 0.010               # m, ball radius" in lines  # their spelling of 0.01
+    # the changed values are rewritten where they were, their comments after them
+    comment = "# from the zero/direction calibration (docs/motor.md)"
+    assert f"direction = -1            {comment}" in lines
+    assert "zero_offset = 0.25        # rad" in lines
+    data = tomllib.loads(after)
+    assert load_calibration(path) == calibration
+    assert data["motor"]["zero_offset"] == 0.25 and data["identification"]["I1"] == 9.1e-4
+    MotorConfig.load(path).save(path)  # saving the same values again changes nothing
+    assert path.read_text() == after
