@@ -5,7 +5,8 @@ The API's request models (``server.api.models``), the preset-file checks
 limits in ``/api/state`` and the OpenAPI schema are all built from these, so a range
 is written once and every path refuses a value outside it with the same words
 (:meth:`Limit.refusal`). The active preset narrows some of them (its gains' and
-reference's ranges); the mode names come from :class:`server.control.modes.Mode`.
+reference's ranges); the mode names come from :class:`server.control.modes.Mode`, the
+gains' widest ranges from ``server.control.gains``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from server.control.gains import PIPELINE_GAINS, Gain
 from server.control.modes import Mode
 from sim import Params
 
@@ -51,6 +53,10 @@ class Limit:
 
 #: Every mode a preset may allow and a command may ask for.
 MODES: tuple[str, ...] = tuple(m.value for m in Mode)
+
+#: Every gain's widest range, whichever pipeline has it (a preset narrows it; the two
+#: pipelines share the cascade's gains).
+GAINS: dict[str, Gain] = {k: g for gains in PIPELINE_GAINS.values() for k, g in gains.items()}
 
 #: Half the flat face: where the ball may be put on the beam (the rounded ends begin there).
 HALF_BEAM = Params.thesis().d1 / 2

@@ -77,6 +77,18 @@ def test_the_schema_advertises_the_ranges_the_preset_check_and_the_loop_enforce(
         assert _preset_refusal("reference", "min", d_lo * 1.01).bounds[:2] == (d_lo, 0.0)
     finally:
         core.close()
+    body = schema["paths"]["/api/gains"]["put"]["requestBody"]["content"]["application/json"]
+    gains = body["schema"]["properties"]
+    preset = Preset.load(shipped_presets_dir() / "thesis-pid.toml")
+    for name, spec in gains.items():
+        if name not in preset.gains or spec["type"] == "boolean":
+            continue
+        data = preset.to_dict()
+        data["gains"][name]["max"] = spec["maximum"] * 1.01 + 1.0
+        with pytest.raises(PresetError) as exc:
+            Preset.from_dict(data)
+        assert exc.value.bounds[1] == spec["maximum"], name  # the widest range a preset has
+    assert {"kp", "angle_kp", "q_d"} <= set(gains)  # both pipelines' gains
     state = httpx.get(f"{lab_server.url}/api/state").json()["limits"]
     for key in ("latency", "noise", "frame_period"):
         fixed = state["sensor"][key]

@@ -13,7 +13,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, AllowInfNan, BaseModel, ConfigDict, Field, Strict, StrictBool
+from pydantic import (
+    AfterValidator,
+    AllowInfNan,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    WithJsonSchema,
+)
 from pydantic_core import PydanticCustomError
 
 from server import limits
@@ -44,8 +53,21 @@ def _described(limit: Limit) -> str:
     return f"{limit.what}, {limit.unit}" if limit.unit else limit.what
 
 
+def _gains_schema() -> dict[str, Any]:
+    """The gains object as the schema shows it: each gain's widest range (the active
+    preset's narrower one, its gain names and locks are checked after)."""
+    props: dict[str, Any] = {}
+    for name, gain in limits.GAINS.items():
+        prop: dict[str, Any] = {"type": "boolean" if gain.is_switch else "number"}
+        if not gain.is_switch:
+            prop.update(minimum=gain.min, maximum=gain.max)
+        prop["description"] = f"{gain.help}, {gain.unit}" if gain.unit else gain.help
+        props[name] = prop
+    return {"type": "object", "properties": props, "additionalProperties": False}
+
+
 #: A gain update: each gain's new value, a number or (for a switch) true/false.
-GainValues = dict[str, Number | StrictBool]
+GainValues = Annotated[dict[str, Number | StrictBool], WithJsonSchema(_gains_schema())]
 
 
 class _Strict(BaseModel):
