@@ -13,7 +13,7 @@ import numpy as np
 
 from server.jsonsafe import json_safe
 from server.lab import COLUMNS, LabCore, csv_cell
-from server.limits import SENSOR
+from server.limits import DURATION, SENSOR
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
 from server.presets import (
@@ -132,8 +132,8 @@ def run_preset(
     core = LabCore(preset, rig=rig, seed=seed, params=params)
     rows: list[dict[str, Any]] = []
     duration = preset.length if duration is None else duration
-    if not (0 < duration <= 3600):
-        raise PresetError("duration", f"must be within (0, 3600] s, got {duration!r}")
+    if not (0 < duration <= DURATION.hi):
+        raise PresetError("duration", f"must be within (0, {DURATION.hi:g}] s, got {duration!r}")
     events: list[dict[str, Any]] = []
 
     def collect(sample: dict[str, Any]) -> None:

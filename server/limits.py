@@ -17,7 +17,7 @@ from typing import Any
 
 from server.control.gains import PIPELINE_GAINS, Gain
 from server.control.modes import Mode
-from sim import Params
+from sim.params import Params
 
 
 @dataclass(frozen=True)

@@ -98,3 +98,25 @@ def test_two_browsers_race_for_the_lease(lab_server, browser):
     state = lab_server.wait_for(lambda s: s["driver"] is None)
     assert state["driver"] is None  # the lease ended with its WebSocket
     loser.close()
+
+
+def test_a_click_on_the_beam_strip_sets_the_reference_there(lab_server, browser):
+    """The strip spans the flat face, d1/2 each side, as /api/state's ball range says."""
+    page = browser.new_page()
+    page.goto(lab_server.url)
+    page.wait_for_selector("#conn.on")
+    page.click("#driver-btn")
+    page.wait_for_selector("#role.on")
+    page.click("#mode-buttons button[data-mode=hold]")  # re-arms after any earlier trip
+    page.click("#mode-buttons button[data-mode=balance]")
+    half = lab_server.state()["limits"]["ball"]["max"]  # m
+    box = page.locator("#beam-strip").bounding_box()
+    page.mouse.click(box["x"] + 0.75 * box["width"], box["y"] + box["height"] / 2)
+    expected = round(0.5 * half * 1000) / 1000  # a quarter of the strip right of the pivot
+    state = lab_server.wait_for(lambda s: s["reference"]["d"] == expected)
+    assert state["reference"]["d"] == expected == 0.043
+    left = page.eval_on_selector("#strip-ref", "el => parseFloat(el.style.left)")
+    assert left == pytest.approx(75.0, abs=1.0)  # drawn where it was clicked
+    page.click("#driver-btn")  # release
+    page.wait_for_selector("#role:not(.on)")
+    page.close()
