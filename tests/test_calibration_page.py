@@ -216,3 +216,12 @@ def test_the_beam_moves_only_in_hold_on_a_teachers_step():
         assert core.safety["ok"] and core.supervisor.mode.value == "hold"
     finally:
         core.close()
+
+
+def test_a_slider_out_of_range_is_refused_in_the_sessions_words(emulated_server):
+    """The REST model and the calibration session (the loop) say the same range alike."""
+    with emulated_server.client() as http:
+        r = http.put("/api/calibration/settings", json={"threshold": 300}, headers=_teacher(http))
+    assert r.status_code == 422
+    assert r.json()["message"] == "threshold: must be within [1, 255], got 300"
+    assert r.json()["range"] == {"min": 1.0, "max": 255.0, "unit": ""}

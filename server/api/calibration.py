@@ -23,7 +23,9 @@ from starlette.concurrency import run_in_threadpool
 from server import tomlio
 from server.api.auth import AuthError
 from server.api.errors import BODY, responses
+from server.api.models import bounded
 from server.jsonsafe import json_safe
+from server.limits import Limit
 from server.rig.calibration import Calibration, save_calibration
 from server.rig.calibration_session import (
     MAX_FRAMES,
@@ -65,15 +67,20 @@ class _Body(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-def _range(name: str, what: str) -> Any:
+def _setting(name: str) -> Any:
+    """A slider's number, refused in the words (and range) the calibration session uses."""
     low, high = SETTING_LIMITS[name]
-    return Field(None, ge=low, le=high, description=f"{what}, {low:g}..{high:g}")
+    return bounded(Limit(low, high)) | None
 
 
 class SettingsBody(_Body):
-    threshold: float | None = _range("threshold", "detector threshold, grey levels")
-    red_gain: float | None = _range("red_gain", "white balance: red gain relative to green")
-    blue_gain: float | None = _range("blue_gain", "white balance: blue gain relative to green")
+    threshold: _setting("threshold") = Field(None, description="detector threshold, grey levels")
+    red_gain: _setting("red_gain") = Field(
+        None, description="white balance: red gain relative to green"
+    )
+    blue_gain: _setting("blue_gain") = Field(
+        None, description="white balance: blue gain relative to green"
+    )
 
 
 class StepBody(_Body):

@@ -14,14 +14,15 @@ from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 from pydantic import (
-    AfterValidator,
     AllowInfNan,
     BaseModel,
     ConfigDict,
     Field,
     Strict,
     StrictBool,
+    ValidatorFunctionWrapHandler,
     WithJsonSchema,
+    WrapValidator,
 )
 from pydantic_core import PydanticCustomError
 
@@ -39,14 +40,15 @@ def bounded(limit: Limit, check: bool = True) -> Any:
     refused in the preset's words, with the preset's range.
     """
 
-    def within(value: float) -> float:
-        if check and limit.refusal(value) is not None:
+    def within(value: Any, number: ValidatorFunctionWrapHandler) -> float:
+        checked = number(value)  # a strict finite number, or pydantic's own error
+        if check and limit.refusal(checked) is not None:
             ctx = {"lo": limit.lo, "hi": limit.hi, "unit": limit.unit}
-            raise PydanticCustomError("out_of_range", limit.words(value), ctx)
-        return value
+            raise PydanticCustomError("out_of_range", limit.words(value), ctx)  # as sent: 300
+        return checked
 
     extra = {"minimum": limit.lo, "maximum": limit.hi}
-    return Annotated[Number, AfterValidator(within), Field(json_schema_extra=extra)]
+    return Annotated[Number, WrapValidator(within), Field(json_schema_extra=extra)]
 
 
 def _described(limit: Limit) -> str:
