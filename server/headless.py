@@ -11,11 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from server.jsonsafe import json_safe
 from server.lab import LabCore
+from server.limits import DURATION, SENSOR
 from server.loop import run_virtual
 from server.metrics import check_criteria, summarize
 from server.presets import (
-    SENSOR_LIMITS,
     SOLUTIONS_FILE,
     Preset,
     PresetError,
@@ -64,9 +65,9 @@ def apply_values(preset: Preset, params: Params, values: dict[str, Any]) -> tupl
         if key.startswith("params."):
             param_changes[key[7:]] = value
         elif key.startswith("sensor."):
-            if key[7:] not in SENSOR_LIMITS:
+            if key[7:] not in SENSOR:
                 raise PresetError(
-                    key, f"unknown; valid: {', '.join('sensor.' + k for k in SENSOR_LIMITS)}"
+                    key, f"unknown; valid: {', '.join('sensor.' + k for k in SENSOR)}"
                 )
             data.setdefault("sensor", {})[key[7:]] = value
         elif key in data["gains"]:
@@ -132,8 +133,8 @@ def run_preset(
     core = LabCore(preset, rig=rig, seed=seed, params=params)
     rows: list[dict[str, Any]] = []
     duration = preset.length if duration is None else duration
-    if not (0 < duration <= 3600):
-        raise PresetError("duration", f"must be within (0, 3600] s, got {duration!r}")
+    if not (0 < duration <= DURATION.hi):
+        raise PresetError("duration", f"must be within (0, {DURATION.hi:g}] s, got {duration!r}")
     events: list[dict[str, Any]] = []
 
     def collect(sample: dict[str, Any]) -> None:
@@ -153,7 +154,7 @@ def run_preset(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_csv(out / "run.csv", rows)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json))
+        (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))
         plot_run(cols, out / "plot.png", title=f"{preset.name} (seed {seed})")
     return summary
 
@@ -164,12 +165,6 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         w.writerow(COLUMNS)
         for r in rows:
             w.writerow([csv_cell(r[c]) for c in COLUMNS])
-
-
-def _json(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    return str(v)
 
 
 def plot_run(cols: dict[str, np.ndarray], path: Path, title: str = "") -> None:

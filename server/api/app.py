@@ -52,8 +52,10 @@ from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
 from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
+from server.jsonsafe import json_safe
 from server.lab import CommandError, prepare, rig_params, warm_revolve
-from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
+from server.limits import SENSOR_COMMAND, page_limits
+from server.presets import CRITERIA, Preset, PresetError
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 from server.telemetry import ball_position
 
@@ -95,13 +97,6 @@ class ServerConfig:
 def _bearer(request: Request) -> str | None:
     header = request.headers.get("authorization", "")
     return header[7:].strip() or None if header.lower().startswith("bearer ") else None
-
-
-def _finite(value: Any) -> Any:
-    """JSON-safe sample values (NaN/inf become null)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class Lab:
@@ -225,7 +220,7 @@ class Lab:
                 self.publish_event({"kind": "error", "message": f"recording stopped: {exc}"})
             if self.recorder.active and self.recorder.length() >= self.config.recording_max_s:
                 self._stop_long_recording()
-            clean = [{k: _finite(v) for k, v in s.items()} for s in samples]
+            clean = json_safe(samples)
             self.hub.broadcast(
                 json.dumps({"type": "telemetry", "wall": batch.get("wall"), "samples": clean})
             )
@@ -291,19 +286,20 @@ class Lab:
         self.publish_event({"kind": "recording", "message": f"recording {run[0]} stopped: {why}"})
 
     def publish_event(self, event: dict[str, Any]) -> None:
-        event = {"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event}
+        event = json_safe({"t": (self.runtime.status.get("t") if self.runtime else 0.0), **event})
         self.events.append(event)
-        self.hub.broadcast(json.dumps({"type": "event", **event}, default=str))
+        self.hub.broadcast(json.dumps({"type": "event", **event}))
 
     # -- state ----------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
+        """What every page shows, as strict JSON (REST, and the WebSocket at 2 Hz)."""
         status = dict(self.runtime.status) if self.runtime else {}
-        return {
+        state = {
             **status,
             "rig_config": self.config.rig_config,
             "loop_running": bool(self.runtime and self.runtime.running),
             "loop_failure": self.runtime.failure if self.runtime else "",
-            "sample": {k: _finite(v) for k, v in self.latest.items()},
+            "sample": self.latest,
             "driver": self.auth.driver_info(),
             "driver_idle_minutes": self.auth.idle_timeout / 60.0,
             "recording_max_s": self.config.recording_max_s,
@@ -311,6 +307,7 @@ class Lab:
             "preset_title": self.preset.title,
             "preset_goal": self.preset.description,
             "limits": {
+                **page_limits(),
                 "d_min": self.preset.d_min,
                 "d_max": self.preset.d_max,
                 "modes": list(self.preset.modes),
@@ -326,6 +323,7 @@ class Lab:
             "clients": len(self.hub.clients),
             "version": version(),
         }
+        return json_safe(state)
 
     # -- commands -------------------------------------------------------------------------
     def validate(self, cmd: Any, role: str) -> dict[str, Any]:
@@ -350,18 +348,11 @@ class Lab:
                     except PresetError as exc:
                         raise PresetError(key, exc.message, exc.bounds) from None
             return out
-        if isinstance(cmd, models.SensorCommand):
+        if isinstance(cmd, models.SensorCommand):  # the model checked each one's range
             out = {"type": "sensor"}
-            for key in ("latency", "noise", "frame_period"):
-                value = getattr(cmd, key)
-                if value is None:
-                    continue
-                lo, hi, unit = SENSOR_LIMITS[key]
-                if not lo <= value <= hi:
-                    raise PresetError(key, f"must be within [{lo:g}, {hi:g}] {unit}")
-                out[key] = value
+            out.update({k: getattr(cmd, k) for k in SENSOR_COMMAND if getattr(cmd, k) is not None})
             if len(out) == 1:
-                raise PresetError("sensor", "give at least one of latency, noise, frame_period")
+                raise PresetError("sensor", f"give at least one of {', '.join(SENSOR_COMMAND)}")
             return out
         if isinstance(cmd, models.SimResetCommand | models.SimPushCommand) and (
             self.config.rig != "sim"
@@ -395,7 +386,7 @@ class Lab:
         if isinstance(result, dict) and isinstance(result.get("mode"), str):
             # the loop switched at once; its next batch says so too late for driver_lost
             self.runtime.status = {**self.runtime.status, "mode": result["mode"]}
-        return _jsonable(result)
+        return json_safe(result)
 
     def _planning_progress(self, done: int, total: int, message: str) -> None:
         """From the planning thread: tell every page how far the revolve's planning is."""
@@ -442,20 +433,7 @@ class Lab:
                 self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
             if self.auth.expire() is not None:
                 self.driver_lost("the driver lease expired (inactivity)")
-            self.hub.broadcast(json.dumps({"type": "state", **self.state()}, default=str))
-
-
-def _jsonable(value: Any) -> Any:
-    """A loop reply made JSON-safe: NaN/inf become null, tuples lists, the rest strings."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if value is None or isinstance(value, bool | int | str):
-        return value
-    if isinstance(value, float):
-        return _finite(value)
-    return str(value)
+            self.hub.broadcast(json.dumps({"type": "state", **self.state()}))
 
 
 def _unprocessable(
@@ -466,10 +444,15 @@ def _unprocessable(
         "field": field,
         "message": f"{field}: {message}",
     }
+    return JSONResponse(_with_range(body, bounds), status_code=422)
+
+
+def _with_range(body: dict[str, Any], bounds: tuple[float, float, str] | None) -> dict[str, Any]:
+    """A 422 body (or WebSocket error) with the allowed range, which the page shows in its
+    own units (mm, deg)."""
     if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
-        # the page shows the range in its own units (mm, deg)
         body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
-    return JSONResponse(body, status_code=422)
+    return body
 
 
 def create_app(config: ServerConfig) -> FastAPI:
@@ -514,10 +497,8 @@ def create_app(config: ServerConfig) -> FastAPI:
         field, words = models.field_error(exc.errors())
         if request.url.path == "/api/gains" and field != "body":
             field = f"gains.{field}"  # the body is the gains object itself
-        return JSONResponse(
-            {"detail": _jsonable(errors), "field": field, "message": f"{field}: {words}"},
-            status_code=422,
-        )
+        body = {"detail": json_safe(errors), "field": field, "message": f"{field}: {words}"}
+        return JSONResponse(_with_range(body, models.field_range(exc.errors())), 422)
 
     @app.exception_handler(AuthError)
     async def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
@@ -778,7 +759,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         await websocket.accept()
         address = websocket.client.host if websocket.client else "?"
         client = lab.hub.add(websocket, address)
-        lab.hub.send(client, json.dumps({"type": "state", **lab.state()}, default=str))
+        lab.hub.send(client, json.dumps({"type": "state", **lab.state()}))
         allowance, stamp, violations = _WS_BURST, time.monotonic(), 0
         try:
             while not client.closed:
@@ -870,9 +851,12 @@ def _plotly_bundle() -> tuple[bytes, bytes]:
     return body, gzip.compress(body, compresslevel=9, mtime=0)
 
 
-def _ws_error(lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str) -> None:
-    lab.hub.send(client, json.dumps({"type": "error", "id": msg_id, "status": status,
-                                     "field": field, "message": message}))  # fmt: skip
+def _ws_error(
+    lab: Lab, client: Any, msg_id: Any, status: int, field: str, message: str,
+    bounds: tuple[float, float, str] | None = None,
+) -> None:  # fmt: skip
+    body = {"type": "error", "id": msg_id, "status": status, "field": field, "message": message}
+    lab.hub.send(client, json.dumps(_with_range(body, bounds)))
 
 
 def _unbind(lab: Lab, client: Any) -> None:
@@ -903,7 +887,8 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         msg = _WS_ADAPTER.validate_python(raw)
     except ValidationError as exc:
         field, words = models.field_error(exc.errors(), "message")
-        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}")
+        _ws_error(lab, client, msg_id, 422, field, f"{field}: {words}",
+                  models.field_range(exc.errors()))  # fmt: skip
         return
     if isinstance(msg, models.AuthMessage):
         if msg.token != client.token:  # a new token: the old one's binding ends
@@ -921,7 +906,9 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         result = await lab.command(msg.command, client.token)
     except AuthError as exc:
         _ws_error(lab, client, msg_id, exc.status, "token", exc.message)
-    except (PresetError, CommandRejected) as exc:
+    except PresetError as exc:
+        _ws_error(lab, client, msg_id, 422, exc.field, f"{exc.field}: {exc.message}", exc.bounds)
+    except CommandRejected as exc:
         _ws_error(lab, client, msg_id, 422, exc.field, f"{exc.field}: {exc.message}")
     except (LoopUnavailable, TimeoutError) as exc:
         _ws_error(lab, client, msg_id, 503, "loop", str(exc) or "the loop did not answer")
