@@ -1,12 +1,14 @@
 """Rounded-end balancing: is the ball held 10 s, against camera latency, PID vs LQR + Kalman.
 
 The ball starts on the right end's tip (alpha = 0.005 rad, theta = pi/2) and
-:class:`server.control.round_balance.RoundBalanceBehaviour` runs on the supervisor's raw
-estimate with the camera of ``sim.sensors`` (30 ms frames, 0.25 mm noise) at each
-latency. Two plants: the default parameters (the thesis's tuned frictions) and the
-same with the ball friction ``b2`` as identified in chapter 4 (eq. 4.1); the
-controllers are designed on the plant they run on. On the default plant the LQR also
-runs with a five times quieter camera (0.05 mm).
+:class:`server.control.round_balance.RoundBalanceBehaviour` runs in the lab's own loop
+(:func:`server.trials.tip_trial`: LabCore on SimRig, with its camera of ``sim.sensors``,
+30 ms frames, 0.25 mm noise, its command latency and encoder) at each latency. The
+supervisor levels the beam when the newest frame with the ball was captured more than
+200 ms ago, so at 200 ms of latency no ball mode runs. Two plants: the default
+parameters (the thesis's tuned frictions) and the same with the ball friction ``b2`` as
+identified in chapter 4 (eq. 4.1); the controllers are designed on the plant they run on.
+On the default plant the LQR also runs with a five times quieter camera (0.05 mm).
 
 Under the table, the LQG floors (:func:`server.control.tip_limits.tip_floor`): the
 smallest rms alpha and rms psi (the ball's world angle) any controller can reach with
@@ -31,8 +33,9 @@ import time
 
 import numpy as np
 
-from server.control.round_balance import TIP_START, tip_trial
+from server.control.round_balance import TIP_START
 from server.control.tip_limits import OUTPUTS, TipFloor, min_peak_alpha, tip_floor
+from server.trials import tip_trial
 from sim import Params
 from sim.params import IDENTIFIED_B2
 
@@ -73,8 +76,9 @@ def held(
     run = tip_trial(params, controller, latency, seed, duration, noise=noise, plant=plant)
     if run.failed or run.final.contact != "rounded" or run.final.end != "right":
         return None
-    alpha = np.array(run.alpha[len(run.alpha) // 2 :])
-    psi = alpha + np.array(run.theta[len(run.theta) // 2 :]) - 0.5 * math.pi
+    half = len(run.samples) // 2
+    alpha = run["alpha"][half:]
+    psi = alpha + run["theta"][half:] - 0.5 * math.pi  # the encoder's theta
     return float(np.sqrt(np.mean(alpha**2))), float(np.sqrt(np.mean(psi**2)))
 
 
@@ -179,7 +183,7 @@ def main() -> int:
     )
     print(
         "the beam's encoder sees the ball through its reaction: with a perfect encoder and "
-        f"the torque known exactly (an idealization of this harness, no rig's) the 30 ms "
+        f"the torque known exactly (an idealization, no rig's) the 30 ms "
         f"floor would be {ideal.alpha:.3f} rad; with 1e-4 N m rms of unknown torque per tick "
         f"{unknown.alpha:.2f} rad (lqr-beam trusts the beam's row to 3e-3 N m)"
     )

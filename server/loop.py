@@ -38,23 +38,29 @@ def run_virtual(
     duration: float,
     on_sample: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = False,
+    until: Callable[[dict[str, Any]], bool] | None = None,
 ) -> int:
-    """Run ``duration`` seconds of loop time; returns the number of ticks."""
+    """Run ``duration`` seconds of loop time, or until ``until(sample)`` is true; returns
+    the number of ticks run."""
     n = round(duration / core.period)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="tick", desc="simulating", mininterval=0.5)
+    ticks = 0
     for k in range(n):
         sample = core.tick(k * core.period)
+        ticks += 1
         if on_sample is not None:
             on_sample(sample)
         if bar is not None:
             bar.update(1)
+        if until is not None and until(sample):
+            break
     if bar is not None:
         bar.close()
-    return n
+    return ticks
 
 
 @dataclass

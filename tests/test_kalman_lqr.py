@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import sim
+from server.control.discrete import zoh as discretize
 from server.control.kalman import BallKalman, DelayedKalman
-from server.control.lqr import balancing_lqr, discretize, lqr, revolving_lqr
+from server.control.lqr import balancing_lqr, lqr, revolving_lqr
 from tests.conftest import load_benchmark
 
 DT = 0.005

@@ -1,5 +1,6 @@
-"""Revolve: the planned turn's physics, the behaviour in the harness, and the lab's real
-path (the ``revolve`` preset in LabCore on SimRig, as benchmarks/revolve_success.py)."""
+"""Revolve: the planned turn's physics, the behaviour in trials through the lab's loop
+(server.trials), and the ``revolve`` preset in LabCore on SimRig (as
+benchmarks/revolve_success.py)."""
 
 from __future__ import annotations
 
@@ -12,14 +13,13 @@ import pytest
 from server import plans
 from server.control.behaviour import Estimate
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
-from server.control.trajectory import run_behaviour
 from server.control.turn_plan import END_RATE, PlanNotFound, TurnProblem
 from server.control.turn_tracker import FRICTION_SCALES, TurnTracker
 from server.headless import find_preset
 from server.lab import LabCore, prepare
 from server.plans import family_for
+from server.trials import run_trial, sim_core
 from sim import Params, Plant
-from sim.sensors import SensorSettings
 from tests.conftest import load_benchmark
 
 DEFAULT = Params.thesis()
@@ -86,27 +86,25 @@ def test_torque_bounds_hold_the_normal_force_margin(tracker):
     assert n == pytest.approx(N_MARGIN, abs=1e-9)
 
 
-def _run(params: Params, seed: int, behaviour: RevolveBehaviour | None = None):
-    plant = Plant(
-        params, x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0}
-    )
-    return run_behaviour(
-        behaviour or RevolveBehaviour(DEFAULT, family_for(DEFAULT)), plant, 6.0,
-        sensors=SensorSettings(),
-        seed=seed, estimator="raw", stop_when_done=True, model_params=DEFAULT,
-    )  # fmt: skip
+def _run(params: Params, seed: int):
+    """The revolve from the ball at rest 70 mm out, through the lab (LabCore on SimRig,
+    the default sensors) with the controller on the default model, the plant ``params``,
+    until it finishes or fails."""
+    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.07, "d_dot": 0.0}
+    core = sim_core("revolve", DEFAULT, x0, seed, plant=params, revolve=family_for(DEFAULT))
+    return run_trial(core, "revolve", 6.0, stop_when_done=True, target=0.05)
 
 
 @pytest.mark.parametrize("seed", range(2))
 def test_revolve_carries_the_ball_to_the_other_face_with_the_camera(tracker, seed):
     run = _run(DEFAULT, seed)
     assert not run.failed and run.done
-    assert list(dict.fromkeys(run.phase)) == ["approach", "turn", "balance"]
+    assert list(dict.fromkeys(run["phase"])) == ["approach", "turn", "balance"]
     assert run.final.contact == "flat" and run.final.face == "bottom"
     assert abs(run.final.d - 0.05) < 0.003
     assert abs(math.remainder(run.final.theta - math.pi, 2 * math.pi)) < 0.02
-    turn = [n for n, ph in zip(run.normal_force, run.phase, strict=True) if ph == "turn"]
-    assert min(turn) > N_MARGIN - 0.005  # the clip's margin, less the model's error
+    turn = run["normal_force"][run["phase"] == "turn"]
+    assert turn.min() > N_MARGIN - 0.005  # the clip's margin, less the model's error
     assert all(e.kind == "edge" for e in run.events)  # never left the surface
 
 
@@ -115,9 +113,8 @@ def test_revolve_fits_the_ball_friction_on_its_approach_and_turns_with_it(scale)
     """10 % more or less ball friction than the model: the nominal plan alone lost the
     ball from +5 % (docs/manoeuvres.md); the approach fits the friction within 4 % and the
     turn takes the family's plan for it."""
-    behaviour = RevolveBehaviour(DEFAULT, family_for(DEFAULT))
-    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * scale), 0, behaviour)
-    assert behaviour.friction_scale == pytest.approx(scale, abs=0.04)
+    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * scale), 0)
+    assert run.behaviour.friction_scale == pytest.approx(scale, abs=0.04)
     assert not run.failed and run.done
     assert run.final.face == "bottom" and abs(run.final.d - 0.05) < 0.003
 
@@ -263,10 +260,10 @@ def test_a_fitted_friction_beyond_the_plans_stops_the_revolve_before_the_turn():
     """40 % more ball friction than the model: no plan holds it, so the revolve fails on
     its approach with the fitted value (the supervisor then levels the beam) instead of
     turning and throwing the ball; a restart forgets the fit."""
-    behaviour = RevolveBehaviour(DEFAULT, family_for(DEFAULT))
-    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * 1.4), 0, behaviour)
+    run = _run(DEFAULT.replace(b2=DEFAULT.b2 * 1.4), 0)
+    behaviour = run.behaviour
     assert "beyond the plans for 0.85-1.15" in run.failed
-    assert "turn" not in run.phase
+    assert "turn" not in run["phase"]
     assert behaviour.friction_scale == pytest.approx(1.4, abs=0.05)
     behaviour.start(Estimate(0.0, 0.0, 0.0))
     assert behaviour.friction_scale is None and behaviour.phase == "wait"

@@ -7,10 +7,14 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from server.control.lqr import discretize
-from server.control.round_balance import RoundBalanceBehaviour, tip_trial
+from server.control.discrete import zoh as discretize
+from server.control.round_balance import RoundBalanceBehaviour
 from server.control.tip_kalman import TipKalman
 from server.control.tip_limits import min_peak_alpha, tip_floor
+from server.headless import find_preset
+from server.lab import LabCore
+from server.loop import run_virtual
+from server.trials import tip_trial
 from sim import Params, linearize
 from sim.params import IDENTIFIED_B2
 
@@ -22,12 +26,31 @@ def test_lqr_with_kalman_holds_the_ball_with_the_default_camera(seed):
     run = tip_trial(IDENTIFIED, "lqr", 0.03, seed, 4.0)
     assert not run.failed
     assert run.final.contact == "rounded" and run.final.end == "right"
-    late = np.array(run.alpha[len(run.alpha) // 2 :])
+    late = run["alpha"][len(run["alpha"]) // 2 :]
     # the ball wanders along the family of balanced states (alpha = -(theta - pi/2))
     # driven by the camera noise: a few mm around the tip, rms below 0.2 rad
     assert np.sqrt(np.mean(late**2)) < 0.2 and np.abs(late).max() < 0.6
-    assert min(run.normal_force) > 0.15  # of m2 g = 0.32 N: never near lift-off
-    assert max(abs(t) for t in run.tau) <= 0.1 + 1e-12
+    assert run["normal_force"].min() > 0.15  # of m2 g = 0.32 N: never near lift-off
+    assert np.abs(run["tau"]).max() <= 0.1 + 1e-12
+
+
+def test_the_delay_margin_trial_is_the_lab_loop():
+    """tip_trial runs the balance-round exercise as the lab does (LabCore on SimRig through
+    run_virtual: command latency, encoder steps, the supervisor's estimate), not a copy of
+    the loop: tick for tick the same telemetry as the shipped preset on the same plant."""
+    trial = tip_trial(IDENTIFIED, "lqr", 0.03, 0, 1.0, alpha0=0.0)
+    core = LabCore(find_preset("balance-round"), seed=0, params=IDENTIFIED)
+    rows: list[dict] = []
+    try:
+        run_virtual(core, 1.0, rows.append)
+    finally:
+        core.close()
+    assert len(trial.samples) == len(rows) == 200
+    for column in ("theta", "theta_dot", "alpha", "tau", "normal_force"):
+        np.testing.assert_array_equal(trial[column], [r[column] for r in rows], err_msg=column)
+    # the encoder's 16384 counts per turn: theta is whole counts (no harness's true angle)
+    counts = trial["theta"] / (2 * np.pi / 16384)
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
 
 
 def test_lqr_fails_beyond_its_delay_margin():
@@ -37,7 +60,7 @@ def test_lqr_fails_beyond_its_delay_margin():
 
 def test_pid_fails_with_the_thesis_90_ms_loop():
     run = tip_trial(IDENTIFIED, "pid", 0.09, 0, 2.0)
-    assert run.failed and run.t[-1] < 1.0
+    assert run.failed and run["t"][-1] < 1.0
 
 
 @pytest.mark.filterwarnings("ignore:Badly conditioned")
@@ -61,7 +84,7 @@ def test_default_model_is_balanced_with_a_noise_free_camera_only():
     quiet = tip_trial(Params.thesis(), "lqr", 0.03, 0, 4.0, noise=0.0)
     assert not quiet.failed and quiet.final.contact == "rounded"
     noisy = tip_trial(Params.thesis(), "lqr", 0.03, 0, 4.0)
-    assert noisy.failed == "ball fell off" and noisy.t[-1] < 2.0
+    assert noisy.failed == "ball fell off" and noisy["t"][-1] < 2.0
 
 
 def test_lqg_floor_of_the_default_plant_is_fifty_times_the_identified_one():
@@ -152,12 +175,13 @@ def test_tip_kalman_applies_a_late_frame_as_if_it_had_come_on_time():
 
 
 def test_reading_the_ball_from_the_beam_outlasts_the_camera_latency():
-    """lqr-beam: the encoder sees the ball's push on the beam, so 200 ms of camera
-    latency still holds it (identified b2, exact model); the camera-only LQR fails at 90."""
-    run = tip_trial(IDENTIFIED, "lqr-beam", 0.2, 0, 4.0)
+    """lqr-beam: the encoder sees the ball's push on the beam, so 60 ms of camera latency
+    still holds it for 10 s (identified b2, exact model), where the camera-only LQR loses
+    it (its margin is 45 ms: benchmarks/delay_margin.py)."""
+    run = tip_trial(IDENTIFIED, "lqr-beam", 0.06, 0, 10.0)
     assert not run.failed and run.final.contact == "rounded"
-    # it wanders less than the camera-only LQR does at 30 ms (0.14 rad rms)
-    assert np.sqrt(np.mean(np.square(run.alpha[len(run.alpha) // 2 :]))) < 0.1
+    assert np.sqrt(np.mean(np.square(run["alpha"][len(run.samples) // 2 :]))) < 0.2
+    assert tip_trial(IDENTIFIED, "lqr", 0.06, 0, 10.0).failed == "ball fell off"
 
 
 def test_reading_the_ball_from_the_beam_needs_the_beam_model():

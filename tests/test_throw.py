@@ -7,8 +7,9 @@ import math
 
 import pytest
 
+from server.control.model_predictor import ModelPredictor
 from server.control.throw import ThrowPlanner, predict_landing
-from server.control.trajectory import LOOP_DT, ModelPredictor
+from server.control.timing import LOOP_PERIOD as LOOP_DT
 from sim import Params, Plant
 from sim.sensors import Frame
 from tests.conftest import load_benchmark
@@ -84,7 +85,7 @@ def test_model_predictor_keeps_half_a_second_and_still_tracks():
         if k % 6 == 0:
             frames.append(Frame(k // 6, t, t + 0.03, True, x + 0.001, y))
         frame = next((f for f in reversed(frames) if f.t_available <= t + 1e-9), None)
-        est = pred.update(t, 0.0, 0.0, frame, 0.0)
+        est = pred.update(t, 0.0, 0.0, frame, 0.0, 0.03)
         pred.applied(0.0)
     assert len(pred.history) == round(ModelPredictor.HISTORY / LOOP_DT)
     assert pred.history[-1][0] == pytest.approx(599 * LOOP_DT)
@@ -96,9 +97,9 @@ def test_model_predictor_does_not_step_twice_at_one_tick():
     rest = Plant(x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0})
     pred = ModelPredictor()
     pred.start(rest.state, 3.0)
-    first = pred.update(3.0, 0.0, 0.0, None, 0.0)
-    again = pred.update(3.0, 0.0, 0.0, None, 0.5)
+    first = pred.update(3.0, 0.0, 0.0, None, 0.0, 0.03)
+    again = pred.update(3.0, 0.0, 0.0, None, 0.5, 0.03)
     assert len(pred.history) == 1 and pred.plant.t == pytest.approx(3.0)
     assert again.theta_dot == first.theta_dot == 0.0
-    pred.update(3.005, 0.0, 0.0, None, 0.0)
+    pred.update(3.005, 0.0, 0.0, None, 0.0, 0.03)
     assert len(pred.history) == 2 and pred.plant.t == pytest.approx(3.005)

@@ -26,11 +26,12 @@ class Hold:
 
 class ThesisBalance:
     """Section 7.2 as built in Simulink: estimator (7.2)-(7.3) -> moving mean (7.4) ->
-    dead zone (7.5) -> PID (7.1) -> beam-angle reference for the cascade."""
+    dead zone (7.5) -> PID (7.1) -> beam-angle reference for the cascade. T_c is the
+    camera's measured frame period (``Estimate.frame_period``), T_m ``loop_period``."""
 
-    def __init__(self, gains: dict[str, Any], camera_period: float, loop_period: float) -> None:
+    def __init__(self, gains: dict[str, Any], loop_period: float) -> None:
         self.estimator = LinearEstimator(
-            camera_period, check_dt(loop_period), enabled=gains["estimator"]
+            loop_period=check_dt(loop_period), enabled=gains["estimator"]
         )
         self.mean = MovingMean(6, enabled=gains["moving_mean"])
         self.pid = ThesisPID(
@@ -52,7 +53,7 @@ class ThesisBalance:
             return Action(theta_ref=0.0, d_ref=self.d_ref, phase="no ball")
         new = est.frame_seq != self._seq
         self._seq = est.frame_seq
-        d = self.mean.update(self.estimator.update(est.d_measured, new))
+        d = self.mean.update(self.estimator.update(est.d_measured, new, est.frame_period))
         self.d_filtered = d
         theta_ref = self.pid.update(self.d_ref, d, dt)
         return Action(theta_ref=theta_ref, d_ref=self.d_ref, phase="balancing")

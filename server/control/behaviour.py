@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
+from server.control.timing import CAMERA_PERIOD
+
 NAN = math.nan
 
 
@@ -36,6 +38,7 @@ class Estimate:
     alpha_measured: float = NAN  # the raw camera alpha (right end) of the newest frame, rad
     frame_seq: int = -1  # sequence number of the newest frame (changes on a new frame)
     t_capture: float = NAN  # exposure time of the newest frame, s
+    frame_period: float = CAMERA_PERIOD  # the camera's frame period as measured, s
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
+from server.control.discrete import process_noise, zoh
 from server.control.pid import check_dt
 
 #: Camera noise the defaults are tuned for (the thesis saw +-0.5 mm at rest), m.
@@ -110,16 +110,7 @@ class DelayedKalman:
         key = round(dt, 12)
         if key in self._cache:
             return self._cache[key]
-        n, m = self.n, self.m
-        M = np.zeros((n + m, n + m))
-        M[:n, :n], M[:n, n:] = self.A, self.B
-        E = expm(M * dt)
-        Phi, Gam = E[:n, :n], E[:n, n:]
-        V = np.zeros((2 * n, 2 * n))  # Van Loan for the process noise
-        V[:n, :n], V[:n, n:], V[n:, n:] = -self.A, self.Q, self.A.T
-        F = expm(V * dt)
-        Qd = F[n:, n:].T @ F[:n, n:]
-        out = (Phi, Gam, 0.5 * (Qd + Qd.T))
+        out = (*zoh(self.A, self.B, dt), process_noise(self.A, self.Q, dt))
         if len(self._cache) < 64:
             self._cache[key] = out
         return out

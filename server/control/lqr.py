@@ -14,8 +14,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_continuous_are, solve_discrete_are
+from scipy.linalg import solve_continuous_are
 
+from server.control.discrete import dlqr, zoh
 from server.control.pid import check_dt
 
 
@@ -25,15 +26,6 @@ class LQRResult:
     poles: np.ndarray  # closed-loop eigenvalues (z-plane if discrete, s-plane otherwise)
     S: np.ndarray  # Riccati solution
     dt: float | None  # None: continuous time
-
-
-def discretize(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretization ``(Phi, Gamma)``."""
-    n, m = A.shape[0], B.shape[1]
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = expm(M * check_dt(dt))
-    return E[:n, :n], E[:n, n:]
 
 
 def check_controllable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
@@ -68,9 +60,8 @@ def lqr(
         S = solve_continuous_are(A, B, Q, R)
         K = np.linalg.solve(R, B.T @ S)
         return LQRResult(K, np.linalg.eigvals(A - B @ K), S, None)
-    Phi, Gam = discretize(A, B, dt)
-    S = solve_discrete_are(Phi, Gam, Q, R)
-    K = np.linalg.solve(R + Gam.T @ S @ Gam, Gam.T @ S @ Phi)
+    Phi, Gam = zoh(A, B, dt)
+    K, S = dlqr(Phi, Gam, Q, R)
     return LQRResult(K, np.linalg.eigvals(Phi - Gam @ K), S, float(dt))
 
 

@@ -2,22 +2,29 @@
 
 The throw is planned on the model (about 50 ms of computing: :func:`server.lab.prepare`
 does it before a command reaches the loop, so the loop never waits for it) and runs with the
-delay-compensating :class:`~server.control.trajectory.ModelPredictor` as its estimator
+delay-compensating :class:`~server.control.model_predictor.ModelPredictor` as its estimator
 (it needs the ball's velocity through lift-off, flight and impact, which the raw camera
 measurement in the supervisor's :class:`Estimate` does not give).
+
+The throw's and the revolve's plans hold for the 200 Hz loop only (the throw is planned on
+the web side, which does not know the loop's rate, by simulating its tracking law at 5 ms
+ticks; the revolve's shipped plans are tracked with gains per 5 ms tick):
+:func:`check_rate` refuses them at another rate. Rounded-end balancing is designed at
+the loop's period, whatever it is.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from server.control.behaviour import Action, Behaviour, Estimate
+from server.control.model_predictor import ModelPredictor
 from server.control.modes import Mode
 from server.control.revolve import RevolveBehaviour
 from server.control.round_balance import RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
-from server.control.trajectory import ModelPredictor
+from server.control.timing import LOOP_PERIOD
 from server.control.turn_tracker import TrackerFamily
 from sim.params import Params
 from sim.sensors import Frame
@@ -25,6 +32,21 @@ from sim.state import State
 
 #: Release and landing points of a throw request that names neither, m (section 7.4's demo).
 DEFAULT_RELEASE, DEFAULT_TARGET = -0.05, 0.05
+#: The modes whose plans are made for the loop period LOOP_PERIOD only.
+PLANNED_MODES = ("throw", "revolve")
+
+
+def check_rate(modes: Iterable[str], period: float) -> None:
+    """Raise ValueError naming ``rate_hz`` and its one allowed value if ``modes`` has a
+    planned manoeuvre and the loop's ``period`` (s) is not the one it is planned for."""
+    planned = [m for m in PLANNED_MODES if m in modes]
+    if planned and abs(period - LOOP_PERIOD) > 1e-9:
+        raise ValueError(
+            f"rate_hz: {' and '.join(planned)} {'are' if len(planned) > 1 else 'is'} planned "
+            f"for the {1 / LOOP_PERIOD:g} Hz loop only; this loop runs at {1 / period:g} Hz "
+            f"(run the lab at rate_hz = {1 / LOOP_PERIOD:g}, or use an exercise without "
+            f"{' and '.join(planned)})"
+        )
 
 
 def throw_key(release: float | None, target: float | None) -> tuple[float, float]:
@@ -43,7 +65,7 @@ class PredictedThrow:
     ) -> None:
         self.plan = plan or ThrowPlanner(params).plan(release, target)
         self.throw = ThrowBehaviour(self.plan, params)
-        self.predictor = ModelPredictor(params)
+        self.predictor = ModelPredictor(params, LOOP_PERIOD)
         self.tau = 0.0
         self.limit = params.torque_limit
 
@@ -57,7 +79,9 @@ class PredictedThrow:
         frame = None
         if est.frame_seq >= 0:
             frame = Frame(est.frame_seq, est.t_capture, est.t, est.ball_found, est.x, est.y)
-        return self.predictor.update(est.t, est.theta, est.theta_dot, frame, self.tau)
+        return self.predictor.update(
+            est.t, est.theta, est.theta_dot, frame, self.tau, est.frame_period
+        )
 
     def update(self, est: Estimate, dt: float) -> Action:
         action = self.throw.update(self._predict(est), dt)
@@ -72,8 +96,10 @@ def manoeuvre_factories(
 ) -> dict[Mode, Callable[..., Behaviour]]:
     """Factories for the manoeuvres (keyword arguments of a mode request pass through).
 
-    ``revolve``: the revolve's trackers, or why there are none (requesting the revolve
-    then raises ``ValueError`` with that reason).
+    ``period``: the loop's, s (the throw and the revolve refuse any but
+    :data:`~server.control.timing.LOOP_PERIOD`: :func:`check_rate`). ``revolve``: the
+    revolve's trackers, or why there are none (requesting the revolve then raises
+    ``ValueError`` with that reason).
 
     ``balance_round`` expects the ball on the tip of the right end (a preset whose
     initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
@@ -86,14 +112,16 @@ def manoeuvre_factories(
         plan: ThrowPlan | None = None,
         **_: float,
     ) -> Behaviour:
+        check_rate(["throw"], period)
         return PredictedThrow(params, release, target, plan)
 
     def revolve_(target: float = 0.05, **_: float) -> Behaviour:
+        check_rate(["revolve"], period)
         if not isinstance(revolve, TrackerFamily):
             raise ValueError(f"{revolve or 'revolve: the preset has no plan for the turn'}")
         return RevolveBehaviour(params, final_d=target, family=revolve)
 
-    def round_balance(**_: float) -> Behaviour:
-        return RoundBalanceBehaviour(params, "lqr")
+    def round_balance(controller: str = "lqr", **_: float) -> Behaviour:
+        return RoundBalanceBehaviour(params, controller, period=period)
 
     return {Mode.THROW: throw, Mode.REVOLVE: revolve_, Mode.BALANCE_ROUND: round_balance}

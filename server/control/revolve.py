@@ -7,7 +7,7 @@ to the range that keeps the model's normal force above :data:`N_MARGIN`
 (:func:`torque_bounds`).
 
 :class:`RevolveBehaviour` runs it on the supervisor's raw estimate with its own
-:class:`~server.control.trajectory.ModelPredictor` (the delay-compensating model
+:class:`~server.control.model_predictor.ModelPredictor` (the delay-compensating model
 estimator follows the ball across the face/end edges): ``wait`` (level the beam until it
 is calm), ``approach`` (face LQR to the plan's start point by the corner), ``turn`` (the
 plan), ``balance`` (``FaceBalancer`` on the bottom face, now on top, at theta = pi).
@@ -20,8 +20,9 @@ import math
 import numpy as np
 
 from server.control.behaviour import Action, Estimate
+from server.control.face_balancer import FaceBalancer
 from server.control.friction_fit import FrictionFit
-from server.control.trajectory import FaceBalancer, ModelPredictor
+from server.control.model_predictor import ModelPredictor
 from server.control.turn_plan import START_GAP
 from server.control.turn_tracker import TrackerFamily
 from sim import Params
@@ -158,7 +159,9 @@ class RevolveBehaviour:
         frame = None
         if est.frame_seq >= 0:
             frame = Frame(est.frame_seq, est.t_capture, est.t, est.ball_found, est.x, est.y)
-        return self.predictor.update(est.t, est.theta, est.theta_dot, frame, self.tau)
+        return self.predictor.update(
+            est.t, est.theta, est.theta_dot, frame, self.tau, est.frame_period
+        )
 
     def _arc(self) -> tuple[float, float] | None:
         """The predicted ball's ``(u, u_dot)``; None off the beam or on the left end."""

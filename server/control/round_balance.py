@@ -46,10 +46,9 @@ from server.control.kalman import BallKalman
 from server.control.lqr import revolving_lqr
 from server.control.pid import PID
 from server.control.thesis_blocks import LinearEstimator
+from server.control.timing import LOOP_PERIOD
 from server.control.tip_kalman import TipKalman
-from server.control.trajectory import LOOP_DT, Rollout, run_behaviour
-from sim import Params, Plant, linearize
-from sim.sensors import SensorSettings
+from sim import Params, linearize
 
 #: Beyond this |alpha| the ball is falling off the end: the manoeuvre has failed, rad.
 ALPHA_LIMIT = math.pi / 3
@@ -68,16 +67,17 @@ CONTROLLERS = ("lqr", "lqr-beam", "pid")
 
 
 class RoundBalanceBehaviour:
-    """Hold the ball on the right end's tip; ``controller`` is ``"lqr"`` or ``"pid"``."""
+    """Hold the ball on the right end's tip; ``controller`` is one of :data:`CONTROLLERS`,
+    designed for the loop's ``period`` (s)."""
 
     def __init__(
         self,
         params: Params | None = None,
         controller: str = "lqr",
-        camera_period: float = 0.03,
         torque_limit: float = 0.1,
         pid_gains: tuple[float, float, float] = (1.0, 0.0, 0.05),
         accel_noise: float = 5.0,
+        period: float = LOOP_PERIOD,
     ) -> None:
         if controller not in CONTROLLERS:
             raise ValueError(
@@ -88,12 +88,14 @@ class RoundBalanceBehaviour:
         self.params = params or Params.thesis()
         self.controller = controller
         A, B = linearize("revolving", self.params)
-        self.lqr, self.design = revolving_lqr(A, B, maxima=ROUND_MAXIMA, u_limit=torque_limit)
+        self.lqr, self.design = revolving_lqr(
+            A, B, dt=period, maxima=ROUND_MAXIMA, u_limit=torque_limit
+        )
         self.kalman = BallKalman(A, B, camera_noise=ALPHA_NOISE, accel_noise=accel_noise)
         self.tip = TipKalman(A, B, camera_noise=ALPHA_NOISE)
         kp, ki, kd = pid_gains
         self.pid = PID(kp, ki, kd, output_min=-0.6, output_max=0.6, integral_limit=0.1)
-        self.linear = LinearEstimator(camera_period=camera_period, loop_period=LOOP_DT)
+        self.linear = LinearEstimator(loop_period=period)
         self.seq = -1
         self.tau = 0.0
         self.beam = (0.5 * math.pi, 0.0)
@@ -150,7 +152,7 @@ class RoundBalanceBehaviour:
     def _pid(self, est: Estimate, new: bool, dt: float) -> Action:
         if not math.isfinite(est.alpha_measured):
             return Action(theta_ref=0.5 * math.pi, phase="balance_round")
-        alpha = self.linear.update(est.alpha_measured, new)
+        alpha = self.linear.update(est.alpha_measured, new, est.frame_period)
         if abs(alpha) > ALPHA_LIMIT:
             return Action(theta_ref=0.5 * math.pi, phase="balance_round", failed="ball fell off")
         # theta follows theta_ref through the cascade, so the beam is a cart under the
@@ -159,29 +161,3 @@ class RoundBalanceBehaviour:
         # beam turns *against* alpha and overshoots under the ball
         u = self.pid.update(0.0, alpha, dt)
         return Action(theta_ref=0.5 * math.pi + u, phase="balance_round")
-
-
-def tip_trial(
-    params: Params,
-    controller: str,
-    latency: float,
-    seed: int,
-    duration: float,
-    noise: float = 0.00025,
-    alpha0: float = TIP_START,
-    plant: Params | None = None,
-) -> Rollout:
-    """The ball started ``alpha0`` rad from the tip of the vertical beam, balanced for
-    ``duration`` s with the default camera at ``latency`` s and ``noise`` m (the
-    delay-margin trial); the controller is designed on ``params`` and runs on ``plant``
-    (default: the same)."""
-    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": alpha0,
-          "alpha_dot": 0.0}  # fmt: skip
-    return run_behaviour(
-        RoundBalanceBehaviour(params, controller),
-        Plant(plant or params, x0=x0),
-        duration,
-        sensors=SensorSettings(latency=latency, noise=noise),
-        seed=seed,
-        estimator="raw",
-    )

@@ -2,9 +2,11 @@
 
 Each tick it turns the camera's newest frame into the thesis's coordinates (d on the
 top face, alpha on the right end) using the beam angle *at the frame's capture time*
-(from a short encoder history), hands an :class:`Estimate` to the current mode's
-behaviour, and turns the behaviour's :class:`Action` into a :class:`MotorCommand`:
-a beam-angle reference through the cascade motor loop of section 7.1, or a torque.
+(from a short encoder history), measures the camera's frame period from the frames'
+capture times (so T_c is the camera's, not the preset's nominal one), hands an
+:class:`Estimate` to the current mode's behaviour, and turns the behaviour's
+:class:`Action` into a :class:`MotorCommand`: a beam-angle reference through the cascade
+motor loop of section 7.1, or a torque.
 It also runs the mode state machine and the ball-lost safety rule.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import statistics
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -28,6 +31,7 @@ from sim.params import Params
 #: A ball-controlling mode that has not seen the ball for this long levels the beam.
 BALL_TIMEOUT = 0.2
 _HISTORY = 0.5  # s of encoder history kept for capture-time lookups
+_PERIODS = 15  # frame intervals whose median is the camera's measured period
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,10 @@ class Supervisor:
         self.params = params or Params.thesis()
         self.pipeline = pipeline
         self.period = period
-        self.camera_period = camera_period
+        self.camera_period = camera_period  # nominal: until the camera's is measured
+        self._intervals: deque[float] = deque(maxlen=_PERIODS)
+        self._period_frame = (-1, math.nan)  # (seq, t_capture) of the newest frame
+        self.frame_period = camera_period
         self.gains = dict(gains)
         self.d_ref = 0.0
         self.factories: dict[Mode, Callable[..., Behaviour]] = {
@@ -97,7 +104,7 @@ class Supervisor:
 
     def _balance(self) -> Behaviour:
         if self.pipeline == "thesis":
-            b = ThesisBalance(self.gains, self.camera_period, self.period)
+            b = ThesisBalance(self.gains, self.period)
         else:
             from server.control.lqr_balance import LqrBalance
 
@@ -147,11 +154,12 @@ class Supervisor:
             self._history.popleft()
         cam = r.camera
         if cam is None:
-            return Estimate(r.t, r.theta, r.theta_dot)
+            return Estimate(r.t, r.theta, r.theta_dot, frame_period=self.camera_period)
+        self._measure_period(cam.seq, cam.t_capture)
         if not cam.found:
             return Estimate(
                 r.t, r.theta, r.theta_dot, frame_seq=cam.seq, t_capture=cam.t_capture,
-                ball_age=r.t - self._last_found_capture,
+                ball_age=r.t - self._last_found_capture, frame_period=self.frame_period,
             )  # fmt: skip
         self._last_found_capture = cam.t_capture
         if self._frame_seq != cam.seq:  # coordinates of a frame are computed once
@@ -165,8 +173,19 @@ class Supervisor:
         return Estimate(
             r.t, r.theta, r.theta_dot, x=cam.x, y=cam.y, ball_found=True,
             ball_age=r.t - cam.t_capture, d_measured=d, alpha_measured=alpha,
-            frame_seq=cam.seq, t_capture=cam.t_capture,
+            frame_seq=cam.seq, t_capture=cam.t_capture, frame_period=self.frame_period,
         )  # fmt: skip
+
+    def _measure_period(self, seq: int, t_capture: float) -> None:
+        """On a new frame: the median of the last frame intervals, each over the frames
+        counted between two arrivals (a dropped frame does not double it)."""
+        last_seq, last_t = self._period_frame
+        if seq == last_seq:
+            return
+        if last_seq >= 0 and seq > last_seq and t_capture > last_t:
+            self._intervals.append((t_capture - last_t) / (seq - last_seq))
+            self.frame_period = statistics.median(self._intervals)
+        self._period_frame = (seq, t_capture)
 
     def _theta_at(self, t: float, default: float) -> float:
         h = self._history

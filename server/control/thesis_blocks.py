@@ -1,6 +1,7 @@
 """The thesis's flat-part balancing blocks (section 7.2), each switchable for lab comparisons.
 
-Signal path per loop tick (T_m = 5 ms), as in Fig. 7.1: camera d (new every T_c = 30 ms)
+Signal path per loop tick (T_m, 5 ms by default), as in Fig. 7.1: camera d (new every
+T_c, 30 ms on the default camera)
 -> :class:`LinearEstimator` (7.2)-(7.3) -> :class:`MovingMean` (7.4) -> error
 ``d_ref - d`` -> :class:`DeadZone` (7.5) -> :class:`ThesisPID` (7.1) -> beam-angle
 reference for the cascade. A disabled block passes its input through unchanged.
@@ -14,11 +15,10 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from server.control.pid import PID, check_dt
+from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 
 #: The printed gains (7.1), units not stated in the thesis.
 THESIS_KP, THESIS_KI, THESIS_KD = 0.0031, 0.0021, 0.0029
-#: Sampling times of section 3.3 / 7.2, s.
-CAMERA_PERIOD, LOOP_PERIOD = 0.030, 0.005
 #: Dead-zone half width (7.5), m.
 DEAD_ZONE = 1.5e-3
 #: Time constant of the derivative's low-pass, s: Simulink's PID block default (N = 100/s).
@@ -33,9 +33,13 @@ class LinearEstimator:
     """Eq. (7.2)-(7.3): extrapolate the ball linearly between camera frames.
 
     On a new frame ``v = (d_c - d_{c-1}) / T_c`` and the counter ``i`` restarts at 0;
-    every tick in between outputs ``d_c + i v T_m``. ``max_steps`` caps ``i`` so a run
-    of dropped frames does not extrapolate without bound (the thesis's counter wraps at
-    six; we hold the last extrapolated value instead).
+    every tick in between outputs ``d_c + i v T_m``. ``T_c`` is the camera's frame
+    period: the one passed with the frame (the supervisor measures it, so a 60 fps
+    camera gets its 16.7 ms whatever the preset says), else ``camera_period``; ``T_m``
+    is ``loop_period``. ``i`` is capped at ``max_frames`` frame periods of
+    extrapolation (less one tick: 11 ticks at 30 ms and 5 ms) so a run of dropped frames
+    does not extrapolate without bound (the thesis's counter wraps at six; we hold the
+    last extrapolated value instead).
     """
 
     def __init__(
@@ -43,13 +47,13 @@ class LinearEstimator:
         camera_period: float = CAMERA_PERIOD,
         loop_period: float = LOOP_PERIOD,
         enabled: bool = True,
-        max_steps: int = 11,
+        max_frames: float = 2.0,
     ) -> None:
         self.camera_period = check_dt(camera_period)
         self.loop_period = check_dt(loop_period)
-        if not (isinstance(max_steps, int) and max_steps >= 0):
-            raise ValueError(f"max_steps: must be an integer >= 0, got {max_steps!r}")
-        self.max_steps = max_steps
+        if not (math.isfinite(max_frames) and max_frames >= 0):
+            raise ValueError(f"max_frames: must be a number of frames >= 0, got {max_frames!r}")
+        self.max_frames = max_frames
         self.enabled = enabled
         self.reset()
 
@@ -58,19 +62,22 @@ class LinearEstimator:
         self.velocity = 0.0
         self.i = 0
 
-    def update(self, d_camera: float, new_frame: bool) -> float:
-        """The position estimate for this tick from the newest camera value, m."""
+    def update(self, d_camera: float, new_frame: bool, frame_period: float | None = None) -> float:
+        """The position estimate for this tick from the newest camera value, m;
+        ``frame_period``: the camera's period T_c, s (None: ``camera_period``)."""
+        t_c = self.camera_period if frame_period is None else check_dt(frame_period)
         if new_frame:
             if math.isnan(self.d_c):
                 self.velocity = 0.0
             else:
-                self.velocity = (d_camera - self.d_c) / self.camera_period
+                self.velocity = (d_camera - self.d_c) / t_c
             self.d_c = d_camera
             self.i = 0
         elif math.isnan(self.d_c):
             self.d_c = d_camera
         else:
-            self.i = min(self.i + 1, self.max_steps)
+            cap = max(round(self.max_frames * t_c / self.loop_period) - 1, 0)
+            self.i = min(self.i + 1, cap)
         if not self.enabled:
             return self.d_c
         return self.d_c + self.i * self.velocity * self.loop_period

@@ -24,7 +24,10 @@ from dataclasses import dataclass
 from scipy.optimize import brentq
 
 from server.control.behaviour import Action, Estimate
-from server.control.trajectory import LOOP_DT, FaceBalancer, Ramp, TrackingPD
+from server.control.face_balancer import FaceBalancer
+from server.control.ramp import Ramp
+from server.control.timing import LOOP_PERIOD
+from server.control.tracking import TrackingPD
 from sim import Params, Plant
 
 #: Largest |d| for release and target points, m (the ends start at d1/2 = 85 mm).
@@ -99,10 +102,10 @@ class ThrowPlanner:
             self.params,
             x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": release_d, "d_dot": 0.0},
         )
-        for k in range(round(wave.times[-1] / LOOP_DT)):
-            ref, rate = wave(k * LOOP_DT + TICK_EPS)
+        for k in range(round(wave.times[-1] / LOOP_PERIOD)):
+            ref, rate = wave(k * LOOP_PERIOD + TICK_EPS)
             st = plant.state
-            plant.step(self.tracking.torque(ref, rate, st.theta, st.theta_dot), LOOP_DT)
+            plant.step(self.tracking.torque(ref, rate, st.theta, st.theta_dot), LOOP_PERIOD)
             for ev in plant.events:
                 if ev.kind == "liftoff":
                     dd = ev.detail

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.control.discrete import zoh
 from server.control.kalman import ball_beam_model
-from server.control.lqr import discretize
 from server.control.pid import check_dt
 
 
@@ -82,7 +82,7 @@ class TipKalman:
     def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         key = round(dt, 9)
         if key not in self._cache:
-            Phi, Gam = discretize(self.A, self.B.reshape(4, 1), dt)
+            Phi, Gam = zoh(self.A, self.B.reshape(4, 1), dt)
             g = Gam[:, 0]
             W = self.torque_noise**2 * np.outer(g, g)
             W[3, 3] += self.accel_noise * dt  # unmodelled ball acceleration

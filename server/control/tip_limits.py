@@ -28,11 +28,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 from scipy.optimize import linprog
 
-from server.control.lqr import discretize
-from server.control.trajectory import LOOP_DT
+from server.control.discrete import dlqr, zoh
+from server.control.timing import LOOP_PERIOD
 from sim import Params, linearize
 from sim.sensors import SensorSettings
 
@@ -72,7 +71,7 @@ def tip_floor(
     frame_period: float = 0.03,
     latency: float = 0.03,
     rho: float = 1e-6,
-    dt: float = LOOP_DT,
+    dt: float = LOOP_PERIOD,
     output: str = "alpha",
     encoder_counts: int = ENCODER_COUNTS,
     torque_noise: float = TORQUE_NOISE,
@@ -100,7 +99,7 @@ def tip_floor(
     if output not in OUTPUTS:
         raise ValueError(f"output: must be one of {', '.join(OUTPUTS)}, got {output!r}")
     A, B = linearize("revolving", params)
-    Phi, Gam = discretize(A, B, dt)
+    Phi, Gam = zoh(A, B, dt)
     period = max(1, round(frame_period / dt))
     delay = math.ceil(latency / dt - 1e-9)
     n = 4 + delay  # the state and a line of the past ``delay`` values of alpha
@@ -121,9 +120,8 @@ def tip_floor(
     # LQR on the plant state only (the delay line does not affect the future)
     c = np.array(OUTPUTS[output])
     Q = np.outer(c, c) + 1e-9 * np.eye(4)
-    S = solve_discrete_are(Phi, Gam, Q, np.array([[rho]]))
     K = np.zeros((1, n))
-    K[0, :4] = np.linalg.solve(rho + Gam.T @ S @ Gam, Gam.T @ S @ Phi)[0]
+    K[0, :4] = dlqr(Phi, Gam, Q, np.array([[rho]]))[0][0]
     Acl = Pa - Ga @ K
     P = np.eye(n) * 1e-2  # estimation-error covariance (prior)
     X = np.zeros((n, n))  # covariance of the estimate (prior)
@@ -151,7 +149,7 @@ def min_peak_alpha(
     alpha0: float = 0.02,
     torque_limit: float = 1.0,
     horizon: float = 1.0,
-    dt: float = LOOP_DT,
+    dt: float = LOOP_PERIOD,
 ) -> float:
     """Smallest peak ``|alpha|`` (rad, after the start) any torque program reaches on the
     way back from ``alpha0`` on the tip, with the full state known and
@@ -169,7 +167,7 @@ def min_peak_alpha(
     if not 10 * dt <= horizon <= 2.0:
         raise ValueError(f"horizon: must be within [{10 * dt:g}, 2] s, got {horizon!r}")
     A, B = linearize("revolving", params)
-    Phi, Gam = discretize(A, B, dt)
+    Phi, Gam = zoh(A, B, dt)
     steps = round(horizon / dt)
     x = np.array([0.0, 0.0, alpha0, 0.0])
     free = np.zeros((steps + 1, 4))  # the unforced response

@@ -1,8 +1,10 @@
 """Tracking the planned half turn: time-varying LQR along a plan, one per ball friction.
 
 :class:`TurnTracker` linearizes the model along a :class:`~server.control.turn_plan.TurnPlan`
-at the loop rate and runs the discrete Riccati recursion backwards from the bottom
-face's stationary LQR at the end. :class:`TrackerFamily` holds one tracker per ball
+at the 5 ms loop and runs the discrete Riccati recursion backwards from the bottom face's
+stationary LQR at the end (:data:`~server.control.timing.LOOP_PERIOD` is the one rate the
+shipped plans are tracked at: :func:`server.control.manoeuvres.check_rate` refuses a
+revolve at another). :class:`TrackerFamily` holds one tracker per ball
 friction in :data:`FRICTION_SCALES` (multiples of the model's b2), for the friction the
 revolve's approach fits, and blends the two nearest. Both are pure numpy; where the
 plans come from (shipped, cached, solved) is :mod:`server.plans`'s business.
@@ -13,20 +15,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
 
-from server.control.trajectory import LOOP_DT
+from server.control.discrete import dlqr, zoh
+from server.control.timing import LOOP_PERIOD
 from server.control.turn_plan import TurnPlan
 from sim import Params
 
 #: The ball frictions the revolve has a plan for, as multiples of the model's b2: the
 #: turn tolerates about 12 % of error in b2/m2, and the approach fits it within 1-3 %
-#: (:mod:`server.control.friction_fit`).
+#: (:mod:`server.control.friction_fit`). With the default set, 1.2 has no plan.
 FRICTION_SCALES = (0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
 
 
 class TurnTracker:
-    """Time-varying LQR along a :class:`TurnPlan` at the loop rate (gains per tick)."""
+    """Time-varying LQR along a :class:`TurnPlan` at the 5 ms loop (gains per tick)."""
 
     def __init__(
         self,
@@ -36,14 +38,14 @@ class TurnTracker:
     ) -> None:
         self.plan: TurnPlan | None = plan
         self.duration = plan.duration
-        n = math.ceil(plan.duration / LOOP_DT)
-        self.times = np.arange(n + 1) * LOOP_DT
+        n = math.ceil(plan.duration / LOOP_PERIOD)
+        self.times = np.arange(n + 1) * LOOP_PERIOD
         cols = np.column_stack([plan.states, plan.torques])
         self.ref = np.column_stack([np.interp(self.times, plan.times, c) for c in cols.T])
         Q = np.diag([1 / m**2 for m in q_max])
         R = np.array([[1 / r_max**2]])
         Ad, Bd = self._models(plan)
-        P = solve_discrete_are(Ad[-1], Bd[-1], Q, R)
+        P = dlqr(Ad[-1], Bd[-1], Q, R)[1]
         self.gains = np.zeros((n + 1, 4))
         for k in range(n, -1, -1):
             a, b = Ad[k], Bd[k]
@@ -54,7 +56,7 @@ class TurnTracker:
 
     def _models(self, plan: TurnPlan, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
         """Zero-order-hold ``(Ad, Bd)`` at every tick of the reference, all at once: central
-        differences of the plan's vectorized model, one stacked matrix exponential."""
+        differences of the plan's vectorized model, discretized as one stack."""
 
         def rates(X: np.ndarray) -> np.ndarray:
             th, thd, u, ud, tau = X.T
@@ -66,10 +68,8 @@ class TurnTracker:
             step = np.zeros(5)
             step[c] = eps
             cols.append((rates(self.ref + step) - rates(self.ref - step)) / (2 * eps))
-        big = np.zeros((len(self.ref), 5, 5))
-        big[:, :4, :] = np.stack(cols, 2) * LOOP_DT
-        e = expm(big)
-        return e[:, :4, :4], e[:, :4, 4:]
+        jac = np.stack(cols, 2)  # (ticks, 4, 5): d rates / d (state, torque)
+        return zoh(jac[:, :, :4], jac[:, :, 4:], LOOP_PERIOD)
 
     def blended(self, other: TurnTracker, w: float) -> TurnTracker:
         """``(1 - w)`` of this tracker plus ``w`` of ``other`` (same length): references,
@@ -89,14 +89,8 @@ class TurnTracker:
 
     def at(self, t: float) -> tuple[np.ndarray, float, np.ndarray]:
         """``(reference state, torque feed-forward, gain)`` at ``t`` s into the turn."""
-        k = min(max(round(t / LOOP_DT), 0), len(self.times) - 1)
+        k = min(max(round(t / LOOP_PERIOD), 0), len(self.times) - 1)
         return self.ref[k, :4], float(self.ref[k, 4]), self.gains[k]
-
-
-#: The ball frictions the revolve has a plan for, as multiples of the model's b2: the
-#: turn tolerates about 12 % of error in b2/m2, and the approach fits it within 1-3 %
-#: (:mod:`server.control.friction_fit`). With the default set, 1.2 has no plan.
-FRICTION_SCALES = (0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
 
 
 class TrackerFamily:

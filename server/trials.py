@@ -1,0 +1,121 @@
+"""Closed-loop trials of one mode on the simulated rig, through the one loop.
+
+A trial is :class:`~server.lab.LabCore` on :class:`~server.rig.simrig.SimRig`, ticked by
+:func:`server.loop.run_virtual`: the supervisor's estimate, cascade and torque path, and
+SimRig's camera, command latency and encoder quantization, exactly as the lab runs them.
+The controller may be designed on other parameters than the simulated plant's (a model
+error). Tests and benchmarks (the rounded-end delay margin, the revolve's friction fit)
+read the :class:`Trial`: the telemetry columns per tick, whether the mode finished or
+failed and why, and the plant's final state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server.control.behaviour import Behaviour
+from server.control.modes import TRANSITIONS, Mode
+from server.control.round_balance import TIP_START
+from server.control.turn_tracker import TrackerFamily
+from server.lab import LabCore
+from server.loop import run_virtual
+from server.presets import Preset
+from server.rig.simrig import SimRig
+from sim import Params, State
+from sim.sensors import SensorSettings
+from sim.state import Event
+
+
+@dataclass
+class Trial:
+    """What a trial recorded; ``trial["alpha"]`` is a telemetry column (SI units)."""
+
+    samples: list[dict[str, Any]] = field(default_factory=list)
+    failed: str = ""  # the first safety event's message ("" if none)
+    done: bool = False  # the mode said it finished
+    behaviour: Behaviour | None = None  # the mode's controller (its fitted values)
+    events: list[Event] = field(default_factory=list)  # the plant's physics events
+    final: State | None = None  # the plant's state when the trial ended
+
+    def __getitem__(self, column: str) -> np.ndarray:
+        return np.array([s[column] for s in self.samples])
+
+
+def run_trial(
+    core: LabCore,
+    mode: str,
+    duration: float,
+    stop_when_done: bool = False,
+    **kwargs: Any,
+) -> Trial:
+    """Enter ``mode`` (``kwargs`` go to its behaviour) and run ``duration`` s of loop time,
+    until the mode fails (a safety event: the supervisor leaves the mode) or, with
+    ``stop_when_done``, finishes. Closes ``core``."""
+    out = Trial()
+    core.supervisor.request_mode(mode, core.t, "trial", **kwargs)
+    out.behaviour = core.supervisor.behaviour
+
+    def collect(sample: dict[str, Any]) -> None:
+        out.samples.append(sample)
+        for e in core.drain_events():
+            if e["kind"] == "safety" and not out.failed:
+                out.failed = e["message"]
+            out.done |= e["kind"] == "mode" and "finished" in e["message"]
+
+    try:
+        run_virtual(core, duration, collect, until=lambda _: bool(out.failed) or (
+            stop_when_done and out.done))  # fmt: skip
+        out.events, out.final = list(core.rig.events), core.rig.truth()
+    finally:
+        core.close()
+    return out
+
+
+def sim_core(
+    mode: str,
+    params: Params,
+    x0: dict[str, Any],
+    seed: int = 0,
+    plant: Params | None = None,
+    sensor: dict[str, float] | None = None,
+    revolve: TrackerFamily | None = None,
+) -> LabCore:
+    """A LabCore for a trial of ``mode``: the controller designed on ``params``, SimRig
+    simulating ``plant`` (default: the same) from ``x0`` with the preset ``sensor``
+    settings (default: the sensor model's defaults), starting in hold (in balance for a
+    manoeuvre that starts from balancing: the throw, the revolve)."""
+    sensor = sensor or {}
+    start = "hold" if Mode(mode) in TRANSITIONS[Mode.HOLD] else "balance"
+    preset = Preset.from_dict(
+        {"name": f"{mode}-trial", "modes": ["hold", start, mode], "initial_mode": start,
+         "sensor": sensor}
+    )  # fmt: skip
+    plant = plant or params
+    settings = SensorSettings(torque_limit=plant.torque_limit, **sensor)
+    rig = SimRig(plant, settings, seed=seed, x0=x0)
+    return LabCore(preset, rig=rig, seed=seed, params=params, revolve=revolve)
+
+
+def tip_trial(
+    params: Params,
+    controller: str,
+    latency: float,
+    seed: int,
+    duration: float,
+    noise: float = 0.00025,
+    alpha0: float = TIP_START,
+    plant: Params | None = None,
+) -> Trial:
+    """The ball started ``alpha0`` rad from the tip of the vertical beam, balanced for
+    ``duration`` s with the default camera at ``latency`` s and ``noise`` m (the
+    delay-margin trial); the controller is designed on ``params`` and runs on ``plant``
+    (default: the same)."""
+    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": alpha0,
+          "alpha_dot": 0.0}  # fmt: skip
+    sensor = {"latency": latency, "noise": noise}
+    core = sim_core("balance_round", params, x0, seed, plant, sensor)
+    return run_trial(core, "balance_round", duration, controller=controller)
