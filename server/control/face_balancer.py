@@ -3,7 +3,8 @@
 :class:`FaceBalancer` balances the top face (theta = 0) or the bottom face turned up
 (theta = pi), with gains from :func:`~server.control.path_linearization.linearize_at`
 discretized at the loop's period; the throw and the revolve use it before and after
-their planned parts."""
+their planned parts.
+"""
 
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ from scipy.linalg import solve_continuous_are
 
 from server.control.discrete import dlqr, zoh
 from server.control.pid import check_dt
+from server.control.timing import LOOP_PERIOD
 
 
 @dataclass(frozen=True)
@@ -166,7 +167,7 @@ REVOLVING_MAXIMA = (0.1, 2.0, 0.05, 1.0, 0.05, 0.1)
 def balancing_lqr(
     A: np.ndarray,
     B: np.ndarray,
-    dt: float = 0.005,
+    dt: float = LOOP_PERIOD,
     maxima: tuple[float, ...] = BALANCING_MAXIMA,
     u_limit: float = 1.0,
 ) -> tuple[LQRController, LQRResult]:
@@ -178,7 +179,7 @@ def balancing_lqr(
 def revolving_lqr(
     A: np.ndarray,
     B: np.ndarray,
-    dt: float = 0.005,
+    dt: float = LOOP_PERIOD,
     maxima: tuple[float, ...] = REVOLVING_MAXIMA,
     u_limit: float = 1.0,
 ) -> tuple[LQRController, LQRResult]:

@@ -1,7 +1,8 @@
 """A delay-compensating estimator on the nominal nonlinear model (throw and revolve).
 
 :class:`ModelPredictor` follows the ball through lift-off, flight and impacts (the
-nominal plant does), which the supervisor's raw camera estimate cannot."""
+nominal plant does), which the supervisor's raw camera estimate cannot.
+"""
 
 from __future__ import annotations
 

@@ -2,7 +2,8 @@
 
 :func:`linearize_at` gives ``(A, B)`` in the path coordinates ``(theta, theta_dot, s,
 s_dot)`` of :mod:`sim.geometry` (``sim.linearize`` covers only its two named equilibria);
-:func:`equilibrium_torque` the torque that holds a ball at rest there."""
+:func:`equilibrium_torque` the torque that holds a ball at rest there.
+"""
 
 from __future__ import annotations
 

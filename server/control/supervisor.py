@@ -24,6 +24,7 @@ from server.control.balance import Hold, ThesisBalance
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
 from server.control.modes import Mode, ModeMachine, Transition
+from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 from server.control.transforms import end_angle, signed_distance
 from server.rig.base import MotorCommand, RigReading
 from sim.params import Params
@@ -53,8 +54,8 @@ class Supervisor:
         pipeline: str,
         gains: dict[str, Any],
         params: Params | None = None,
-        period: float = 0.005,
-        camera_period: float = 0.03,
+        period: float = LOOP_PERIOD,
+        camera_period: float = CAMERA_PERIOD,
         modes: set[Mode] | None = None,
         initial: Mode = Mode.HOLD,
         behaviours: dict[Mode, Callable[..., Behaviour]] | None = None,
@@ -154,7 +155,7 @@ class Supervisor:
             self._history.popleft()
         cam = r.camera
         if cam is None:
-            return Estimate(r.t, r.theta, r.theta_dot, frame_period=self.camera_period)
+            return Estimate(r.t, r.theta, r.theta_dot, frame_period=self.frame_period)
         self._measure_period(cam.seq, cam.t_capture)
         if not cam.found:
             return Estimate(

@@ -1,6 +1,7 @@
 """Throw (thesis section 7.4): approach, wind-up, launch, flight, catch, balance.
 
-:class:`ThrowPlanner` computes the launch on the model: a piecewise-linear beam-angle
+:class:`ThrowPlanner` computes the launch on the model (at the 5 ms ticks of the 200 Hz
+loop, the one rate a throw runs at: ``manoeuvres.check_rate``): a piecewise-linear beam-angle
 waveform (the thesis's ``create_FF_wav``: wind-up tilt away from the target, a fast
 ramp that throws, a ramp back to level) whose launch amplitude is found by
 simulating ``sim.Plant`` with the tracking law until lift-off and solving for the

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from server.control.discrete import dlqr, zoh
-from server.control.timing import LOOP_PERIOD
+from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 from sim import Params, linearize
 from sim.sensors import SensorSettings
 
@@ -68,7 +68,7 @@ class TipFloor:
 def tip_floor(
     params: Params,
     noise: float = 0.00025,
-    frame_period: float = 0.03,
+    frame_period: float = CAMERA_PERIOD,
     latency: float = 0.03,
     rho: float = 1e-6,
     dt: float = LOOP_PERIOD,

@@ -3,7 +3,8 @@
 The throw's planner simulates exactly this law, so a plan is reproduced on the nominal
 plant; the manoeuvres output its torque directly rather than a reference for the
 supervisor's cascade (a launch needs the full 1 N m within 20 ms, faster than the
-cascade's 30 rad/s angle loop)."""
+cascade's 30 rad/s angle loop).
+"""
 
 from __future__ import annotations
 
