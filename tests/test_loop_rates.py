@@ -113,3 +113,20 @@ def test_the_predictors_rate_correction_is_per_frame_period_of_the_camera(fps):
     est = pred.update(0.0, 0.0, 0.0, frame, 0.0, 1 / fps)
     assert est.d_dot == pytest.approx(pred.rate_gain * 0.001 * fps, rel=1e-3)
     assert math.isfinite(est.d) and est.d == pytest.approx(pred.gain * 0.001, rel=1e-3)
+
+
+def test_a_changed_camera_period_is_measured_afresh():
+    """The teacher sets the simulated camera to 20 ms mid-run: the supervisor's period
+    follows at once and is then the camera's (not the median of the old frames)."""
+    core = LabCore(Preset.from_dict({"name": "x"}))
+    try:
+        for k in range(100):
+            core.tick(k * core.period)
+        assert core.supervisor.frame_period == pytest.approx(0.03, rel=1e-6)
+        core.apply({"type": "sensor", "frame_period": 0.02})
+        assert core.supervisor.frame_period == 0.02
+        for k in range(100, 200):
+            core.tick(k * core.period)
+        assert core.supervisor.frame_period == pytest.approx(0.02, rel=1e-6)
+    finally:
+        core.close()

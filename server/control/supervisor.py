@@ -63,10 +63,9 @@ class Supervisor:
         self.params = params or Params.thesis()
         self.pipeline = pipeline
         self.period = period
-        self.camera_period = camera_period  # nominal: until the camera's is measured
         self._intervals: deque[float] = deque(maxlen=_PERIODS)
         self._period_frame = (-1, math.nan)  # (seq, t_capture) of the newest frame
-        self.frame_period = camera_period
+        self.camera_period = camera_period
         self.gains = dict(gains)
         self.d_ref = 0.0
         self.factories: dict[Mode, Callable[..., Behaviour]] = {
@@ -90,6 +89,17 @@ class Supervisor:
             self.request_mode(initial.value, 0.0, "initial mode of the exercise")
 
     # -- configuration ----------------------------------------------------------------------
+    @property
+    def camera_period(self) -> float:
+        """The camera's nominal frame period, s: ``frame_period`` until it is measured."""
+        return self._camera_period
+
+    @camera_period.setter
+    def camera_period(self, value: float) -> None:
+        """A new nominal period (the simulated camera was changed): measure afresh."""
+        self._camera_period = self.frame_period = value
+        self._intervals.clear()
+
     def _build(self) -> None:
         g = self.gains
         base = CascadeGains.default(self.params)
