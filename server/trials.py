@@ -66,9 +66,11 @@ def run_trial(
                 out.failed = e["message"]
             out.done |= e["kind"] == "mode" and "finished" in e["message"]
 
+    def ended(_: dict[str, Any]) -> bool:
+        return bool(out.failed) or (stop_when_done and out.done)
+
     try:
-        run_virtual(core, duration, collect, until=lambda _: bool(out.failed) or (
-            stop_when_done and out.done))  # fmt: skip
+        run_virtual(core, duration, collect, until=ended)
         out.events, out.final = list(core.rig.events), core.rig.truth()
     finally:
         core.close()
