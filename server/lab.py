@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from server.control.manoeuvres import check_rate, manoeuvre_factories, throw_key
+from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
 from server.control.turn_plan import PlanNotFound
@@ -220,10 +220,9 @@ class LabCore:
 
         On the simulated rig the preset's sensor settings apply and the ball is put
         back where the exercise starts it (so activating an exercise starts it afresh).
-        A preset with a manoeuvre planned for another loop rate is refused, naming
-        ``rate_hz`` (:func:`~server.control.manoeuvres.check_rate`).
+        A manoeuvre planned for another loop rate is disabled: the event log says so,
+        naming ``rate_hz``, and requesting it is refused with that reason.
         """
-        self._check_rate(preset)
         if hasattr(self, "preset") and isinstance(self.rig, SimRig):
             self.rig.set_sensor(**preset.sensor)
             self.rig.reset(initial_state(preset))
@@ -248,6 +247,7 @@ class LabCore:
             modes={Mode(m) for m in preset.modes},
             behaviours=manoeuvre_factories(self.params, self.period, revolve),
         )
+        self._check_rate(preset)
         self.supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
             self.supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
@@ -524,7 +524,6 @@ class LabCore:
     ) -> None:
         """The teacher's edit of the running exercise, without restarting it: changed gain
         values, the ranges, locks, modes and sensor apply; ball, mode and program run on."""
-        self._check_rate(preset)
         old, sup = self.preset, self.supervisor
         self.preset = preset
         changed = {k: g.value for k, g in preset.gains.items() if g.value != old.gains[k].value}
@@ -542,12 +541,13 @@ class LabCore:
             self.revolve = revolve
             factories = manoeuvre_factories(self.params, self.period, revolve)
             sup.factories[Mode.REVOLVE] = factories[Mode.REVOLVE]
+        if set(preset.modes) != set(old.modes):
+            self._check_rate(preset)
 
     def _check_rate(self, preset: Preset) -> None:
-        try:
-            check_rate(preset.modes, self.period)
-        except ValueError as exc:
-            raise CommandError("rate_hz", str(exc).removeprefix("rate_hz: ")) from None
+        refusal = rate_refusal(preset.modes, self.period)
+        if refusal:
+            self._events.append({"kind": "error", "t": self.t, "message": f"{refusal}: disabled"})
 
     # -- views ------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:

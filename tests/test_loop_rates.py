@@ -5,6 +5,7 @@ loop is refused at another rate, naming the field."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -76,20 +77,22 @@ def test_the_measured_frame_period_is_not_doubled_by_dropped_frames():
 @pytest.mark.parametrize("name", ["throw", "revolve"])
 def test_a_planned_manoeuvre_at_another_loop_rate_is_refused_naming_rate_hz(name):
     """The throw is planned at 5 ms ticks on the web side and the revolve's shipped plans
-    are tracked per 5 ms tick: at 500 Hz the lab refuses them, at construction and at a
-    preset's activation, and the running exercise goes on."""
-    preset = find_preset(name)
-    with pytest.raises(CommandError, match=r"planned for the 200 Hz loop only; this loop "
-                       r"runs at 500 Hz \(run the lab at rate_hz = 200") as refused:  # fmt: skip
-        LabCore(preset, rate_hz=500.0)
-    assert refused.value.field == "rate_hz"
+    are tracked per 5 ms tick: at 500 Hz the exercise runs (balancing), the event log
+    says at its activation that the manoeuvre is disabled and why, and requesting it is
+    refused with that reason; the lab stays in balance."""
+    why = r"rate_hz: \w+ is planned for the 200 Hz loop only; this loop runs at 500 Hz"
     core = LabCore(find_preset("thesis-pid"), rate_hz=500.0)
     try:
-        with pytest.raises(CommandError, match="200 Hz loop only") as refused:
-            core.apply({"type": "preset", "preset": preset.to_dict()})
-        assert refused.value.field == "rate_hz"
-        assert core.preset.name == "thesis-pid"
-        core.tick(0.0)  # and it still ticks
+        core.drain_events()
+        core.apply({"type": "preset", "preset": find_preset(name).to_dict()})
+        events = [e["message"] for e in core.drain_events() if e["kind"] == "error"]
+        assert any(re.match(why + r" \(run the lab at rate_hz = 200 for \w+\): disabled", m)
+                   for m in events), events  # fmt: skip
+        for k in range(3):
+            core.tick(k * core.period)
+        with pytest.raises(CommandError, match=why):
+            core.apply({"type": "mode", "mode": name})
+        assert core.supervisor.mode == Mode.BALANCE
     finally:
         core.close()
 

@@ -9,7 +9,8 @@ measurement in the supervisor's :class:`Estimate` does not give).
 The throw's and the revolve's plans hold for the 200 Hz loop only (the throw is planned on
 the web side, which does not know the loop's rate, by simulating its tracking law at 5 ms
 ticks; the revolve's shipped plans are tracked with gains per 5 ms tick):
-:func:`check_rate` refuses them at another rate. Rounded-end balancing is designed at
+:func:`check_rate` refuses them at another rate (the exercise runs; requesting them says
+why). Rounded-end balancing is designed at
 the loop's period, whatever it is.
 """
 
@@ -36,17 +37,25 @@ DEFAULT_RELEASE, DEFAULT_TARGET = -0.05, 0.05
 PLANNED_MODES = ("throw", "revolve")
 
 
-def check_rate(modes: Iterable[str], period: float) -> None:
-    """Raise ValueError naming ``rate_hz`` and its one allowed value if ``modes`` has a
-    planned manoeuvre and the loop's ``period`` (s) is not the one it is planned for."""
+def rate_refusal(modes: Iterable[str], period: float) -> str:
+    """Why the planned manoeuvres among ``modes`` cannot run at the loop's ``period`` (s),
+    naming ``rate_hz`` and its one allowed value; "" if they can (or there are none)."""
     planned = [m for m in PLANNED_MODES if m in modes]
-    if planned and abs(period - LOOP_PERIOD) > 1e-9:
-        raise ValueError(
-            f"rate_hz: {' and '.join(planned)} {'are' if len(planned) > 1 else 'is'} planned "
-            f"for the {1 / LOOP_PERIOD:g} Hz loop only; this loop runs at {1 / period:g} Hz "
-            f"(run the lab at rate_hz = {1 / LOOP_PERIOD:g}, or use an exercise without "
-            f"{' and '.join(planned)})"
-        )
+    if not planned or abs(period - LOOP_PERIOD) <= 1e-9:
+        return ""
+    names = " and ".join(planned)
+    return (
+        f"rate_hz: {names} {'are' if len(planned) > 1 else 'is'} planned for the "
+        f"{1 / LOOP_PERIOD:g} Hz loop only; this loop runs at {1 / period:g} Hz (run the lab "
+        f"at rate_hz = {1 / LOOP_PERIOD:g} for {names})"
+    )
+
+
+def check_rate(mode: str, period: float) -> None:
+    """Raise ValueError with :func:`rate_refusal`'s reason if ``mode`` cannot run."""
+    refusal = rate_refusal([mode], period)
+    if refusal:
+        raise ValueError(refusal)
 
 
 def throw_key(release: float | None, target: float | None) -> tuple[float, float]:
@@ -96,10 +105,10 @@ def manoeuvre_factories(
 ) -> dict[Mode, Callable[..., Behaviour]]:
     """Factories for the manoeuvres (keyword arguments of a mode request pass through).
 
-    ``period``: the loop's, s (the throw and the revolve refuse any but
-    :data:`~server.control.timing.LOOP_PERIOD`: :func:`check_rate`). ``revolve``: the
-    revolve's trackers, or why there are none (requesting the revolve then raises
-    ``ValueError`` with that reason).
+    ``period``: the loop's, s (requesting the throw or the revolve at any but
+    :data:`~server.control.timing.LOOP_PERIOD` raises ``ValueError``: :func:`check_rate`).
+    ``revolve``: the revolve's trackers, or why there are none (requesting the revolve
+    then raises ``ValueError`` with that reason).
 
     ``balance_round`` expects the ball on the tip of the right end (a preset whose
     initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
@@ -112,11 +121,11 @@ def manoeuvre_factories(
         plan: ThrowPlan | None = None,
         **_: float,
     ) -> Behaviour:
-        check_rate(["throw"], period)
+        check_rate("throw", period)
         return PredictedThrow(params, release, target, plan)
 
     def revolve_(target: float = 0.05, **_: float) -> Behaviour:
-        check_rate(["revolve"], period)
+        check_rate("revolve", period)
         if not isinstance(revolve, TrackerFamily):
             raise ValueError(f"{revolve or 'revolve: the preset has no plan for the turn'}")
         return RevolveBehaviour(params, final_d=target, family=revolve)
