@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from server import limits
-from server.control.manoeuvres import manoeuvre_factories, throw_key
+from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
 from server.control.turn_plan import PlanNotFound
@@ -208,7 +208,9 @@ class LabCore:
         On the simulated rig the preset's sensor settings apply and the ball is put
         back where the exercise starts it (so activating an exercise starts it afresh).
         Gains the rig's motor could not run are refused (:class:`CommandError` naming the
-        field) before anything changes.
+        field) before anything changes. A manoeuvre planned for another loop rate is
+        disabled: the event log says so, naming ``rate_hz``, and requesting it is refused
+        with that reason.
         """
         if revolve is None:
             revolve = warm_revolve(preset, self.params)
@@ -236,6 +238,7 @@ class LabCore:
         self.program = list(preset.program)
         self._program_start = self.t
         self.supervisor = supervisor
+        self._check_rate(preset)
         supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
             supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
@@ -541,6 +544,13 @@ class LabCore:
             self.revolve = revolve
             factories = manoeuvre_factories(self.params, self.period, revolve)
             sup.factories[Mode.REVOLVE] = factories[Mode.REVOLVE]
+        if set(preset.modes) != set(old.modes):
+            self._check_rate(preset)
+
+    def _check_rate(self, preset: Preset) -> None:
+        refusal = rate_refusal(preset.modes, self.period)
+        if refusal:
+            self._events.append({"kind": "error", "t": self.t, "message": f"{refusal}: disabled"})
 
     # -- views ------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:

@@ -39,9 +39,11 @@ def run_virtual(
     duration: float,
     on_sample: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = False,
+    until: Callable[[dict[str, Any]], bool] | None = None,
 ) -> int:
     """Run ``duration`` seconds of loop time from the core's next tick (a core run again
-    goes on where it stopped: its time never goes back); returns the number of ticks."""
+    goes on where it stopped: its time never goes back), or until ``until(sample)`` is
+    true; returns the number of ticks run."""
     n = round(duration / core.period)
     t0 = core.t_next
     bar = None
@@ -49,15 +51,19 @@ def run_virtual(
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="tick", desc="simulating", mininterval=0.5)
+    ticks = 0
     for k in range(n):
         sample = core.tick(t0 + k * core.period)
+        ticks += 1
         if on_sample is not None:
             on_sample(sample)
         if bar is not None:
             bar.update(1)
+        if until is not None and until(sample):
+            break
     if bar is not None:
         bar.close()
-    return n
+    return ticks
 
 
 @dataclass
