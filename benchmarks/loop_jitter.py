@@ -52,7 +52,7 @@ async def _client(url: str, latencies: list[float], stop: asyncio.Event) -> None
 
 
 async def _slow_client(url: str, stop: asyncio.Event) -> None:
-    async with websockets.connect(url, max_queue=1, read_limit=1024) as ws:
+    async with websockets.connect(url, max_queue=1) as ws:  # stops reading when full
         await stop.wait()  # never reads: its buffers fill and the server must drop it
         ws.transport.abort()
 
