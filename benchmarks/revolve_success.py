@@ -34,9 +34,10 @@ import time
 import numpy as np
 
 from server.headless import find_preset
-from server.lab import LabCore, initial_state
+from server.lab import LabCore
 from server.presets import Preset
 from server.rig.simrig import SimRig
+from server.rigs import initial_state
 from sim import Params
 from sim.params import IDENTIFIED_B2
 from sim.sensors import SensorSettings

@@ -30,8 +30,9 @@ from typing import Any
 import numpy as np
 
 from server.headless import find_preset
-from server.lab import LabCore, make_rig
+from server.lab import LabCore
 from server.loop import run_virtual
+from server.rigs import make_rig
 from sim import Params
 
 PERTURBED = ("m2", "r2", "I1", "b1", "b2", "d1", "r1")

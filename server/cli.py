@@ -31,6 +31,7 @@ def _cmd_linearize(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from server.commands import warm_revolve
     from server.control.turn_plan import PlanNotFound
     from server.headless import (
         apply_values,
@@ -39,7 +40,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         parse_overrides,
         run_preset,
     )
-    from server.lab import warm_revolve
     from sim import Params
 
     preset = find_preset(args.preset)

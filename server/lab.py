@@ -1,8 +1,8 @@
 """LabCore: one exercise on one rig, as the loop runs it tick by tick.
 
-It builds the rig and the supervisor from a preset, plays the preset's reference
-program, applies validated commands between ticks, keeps the safety rules and turns
-every tick into a telemetry sample (the columns of ``run.csv`` and of recordings).
+It builds the supervisor from a preset (the rig comes from :mod:`server.rigs`), plays
+the preset's reference program, applies validated commands between ticks, keeps the
+safety rules and turns every tick into a telemetry sample (:mod:`server.telemetry`).
 The server's loop process and ``flyingball run`` both drive it through
 :mod:`server.loop`.
 """
@@ -10,155 +10,30 @@ The server's loop process and ``flyingball run`` both drive it through
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 from server import limits
+from server.commands import CommandError, throw_plans, warm_revolve
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
 from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
-from server.plans import Progress, family_for
 from server.presets import Preset, PresetError
 from server.rig.base import Rig
 from server.rig.simrig import SimRig
 from server.rig_io import CommandRefused, MotorCommand
+from server.rigs import initial_state, make_rig
 from server.telemetry import make_sample
 from sim.params import Params
-from sim.sensors import SensorSettings
 
 #: Beyond this beam angle in a flat mode the rig stops, rad.
 ANGLE_LIMIT = 1.2
 
 
-RIGS = ("sim", "emulated")
 #: commands refused while the teacher calibrates the camera (stop and hold still work)
 _BLOCKED_WHILE_CALIBRATING = ("mode", "reference", "gains", "preset", "sim_reset", "sim_push")
-
-
-def initial_state(preset: Preset) -> dict[str, Any]:
-    """Where a simulated exercise starts: the ball at rest at ``reference.ball`` on the
-    top face, or on the tip of the right end (beam vertical) for rounded-end balancing."""
-    if preset.initial_mode == "balance_round":
-        return {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0,
-                "alpha": 0.0, "alpha_dot": 0.0}  # fmt: skip
-    return {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": preset.ball_initial,
-            "d_dot": 0.0}  # fmt: skip
-
-
-def make_rig(
-    kind: str,
-    preset: Preset,
-    params: Params,
-    seed: int = 0,
-    compiled: bool = True,
-    config: str | Path | None = None,
-) -> Rig:
-    """The simulated rig, the emulated one (real driver code on a virtual CAN bus), or
-    the hardware described by a rig config file. ``compiled``: the simulated rig's
-    physics compiled with numba (faster on the virtual clock; see :class:`SimRig`);
-    ``config``: with the emulated rig, the rig config whose motor, camera and model it
-    emulates (``params`` should then be :func:`rig_params`'s for it)."""
-    if config is not None and kind != "emulated":
-        raise ValueError(f"config: only with the emulated rig, not with rig {kind!r}")
-    x0 = initial_state(preset)
-    if kind == "sim":
-        settings = SensorSettings(torque_limit=params.torque_limit, **preset.sensor)
-        return SimRig(params, settings, seed=seed, x0=x0, compiled=compiled)
-    if kind == "emulated":
-        from server.rig.emulated import CameraEffects, build_emulated_rig, config_options
-
-        s = preset.sensor
-        effects = CameraEffects(shake=s["noise"])  # the preset's noise of the ball position
-        options = {"params": params, "frame_period": s["frame_period"], "latency": s["latency"],
-                   "effects": effects}  # fmt: skip
-        if config is not None:
-            from server.rig.config import RigConfig
-
-            options.update(config_options(RigConfig.load(config), effects))
-        return build_emulated_rig(seed=seed, x0=x0, **options)
-    if kind.endswith(".toml"):  # a rig config: the real motor and camera
-        from server.rig.config import build_hardware_rig
-
-        return build_hardware_rig(kind)
-    raise ValueError(f"rig: must be one of {', '.join(RIGS)} or a rig config .toml, got {kind!r}")
-
-
-def rig_params(rig: str, config: str | Path | None = None) -> Params:
-    """The model parameters for a rig: the thesis's for the simulated and emulated rigs,
-    the rig config's measured [model], identified I1, b1 and torque limit for real
-    hardware and for the emulated rig that tries a ``config``."""
-    path = config if rig == "emulated" and config is not None else rig
-    if str(path).endswith(".toml"):
-        from server.rig.config import RigConfig
-
-        return RigConfig.load(path).params()
-    return Params.thesis()
-
-
-def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any]:
-    """The throws of a preset's program, planned ahead (keyed by release and target)."""
-    from server.control.throw import ThrowPlanner
-
-    planner = ThrowPlanner(params)
-    keys = {throw_key(e.release, e.target) for e in preset.program if e.mode == "throw"}
-    return {key: planner.plan(*key) for key in keys}
-
-
-def warm_revolve(
-    preset: Preset, params: Params, progress: Progress | None = None
-) -> TrackerFamily | PlanNotFound | None:
-    """Plan a revolve preset's turn now rather than when the revolve is requested.
-
-    Returns the preset's :class:`~server.control.turn_tracker.TrackerFamily` (one
-    tracker per ball friction the approach may fit, from :func:`server.plans.family_for`:
-    shipped, cached or solved in a worker), the :class:`PlanNotFound` that says why there
-    is none (the preset then runs with the revolve disabled), or None for a preset
-    without the revolve. The web side pays this at preset load and sends the family with
-    the preset, so the loop process builds no trackers (0.1 s) between two ticks.
-    """
-    if "revolve" not in preset.modes:
-        return None
-    try:
-        return family_for(params, progress)
-    except PlanNotFound as exc:
-        return exc
-
-
-def prepare(
-    command: dict[str, Any], params: Params, progress: Progress | None = None
-) -> dict[str, Any]:
-    """Do a command's heavy computing before it goes to the loop (the web side calls this
-    in a worker thread): a throw is planned, a preset's program throws and revolve are
-    planned (``progress`` hears how the revolve's planning goes).
-
-    A throw that cannot be planned raises :class:`CommandError` naming the field.
-    """
-    from server.control.throw import ThrowPlanner
-
-    if command.get("type") == "mode" and command.get("mode") == "throw":
-        key = throw_key(command.get("release"), command.get("target"))
-        try:
-            return {**command, "plan": ThrowPlanner(params).plan(*key)}
-        except ValueError as exc:
-            field = str(exc).split(":", 1)[0].removesuffix("_d") or "mode"
-            raise CommandError(field, str(exc)) from exc
-    if command.get("type") == "preset":
-        preset = Preset.from_dict(command["preset"])
-        revolve = warm_revolve(preset, params, progress)
-        return {**command, "plans": throw_plans(preset, params), "revolve": revolve}
-    return command
-
-
-class CommandError(ValueError):
-    """A command the lab refuses; ``field`` names what is wrong."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
 
 
 class LabCore:

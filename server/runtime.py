@@ -76,7 +76,7 @@ class StopLine:
 
 
 class CommandRejected(Exception):
-    """The loop refused a command; names the field like ``server.lab.CommandError``."""
+    """The loop refused a command; names the field like ``server.commands.CommandError``."""
 
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
@@ -99,8 +99,9 @@ def make_lab_core(
     """Build the lab's ``LabCore`` inside the loop process (a picklable factory);
     ``revolve``: the preset's revolve trackers, planned by the web side; ``rig_config``:
     the rig config the emulated rig tries."""
-    from server.lab import LabCore, make_rig, rig_params
+    from server.lab import LabCore
     from server.presets import Preset
+    from server.rigs import make_rig, rig_params
 
     params = rig_params(rig, rig_config)  # a real rig's controllers use its identified I1, b1
     config = Preset.from_dict(preset)

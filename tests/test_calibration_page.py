@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from server.lab import CommandError, LabCore
+from server.commands import CommandError
+from server.lab import LabCore
 from server.presets import Preset
 from server.rig.calibration import load_calibration
 from sim.camera import CameraModel

@@ -15,8 +15,9 @@ from pathlib import Path
 import moteus
 import pytest
 
+from server.commands import CommandError
 from server.headless import find_preset
-from server.lab import CommandError, LabCore
+from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import load_presets
 from server.rig.emulated import build_emulated_rig

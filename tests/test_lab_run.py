@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from server.cli import main
-from server.lab import CommandError, LabCore
+from server.commands import CommandError
+from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import Preset
 from server.telemetry import COLUMNS
@@ -189,8 +190,8 @@ def test_set_password_stores_a_hash_never_the_password(tmp_path, monkeypatch, ca
 
 
 def test_a_prepared_throw_is_not_planned_again_in_the_loop(monkeypatch):
+    from server.commands import prepare
     from server.control.throw import ThrowPlanner
-    from server.lab import prepare
     from sim import Params
 
     lab = core(modes=["balance", "throw"], reference={"d": -0.05, "ball": -0.05})

@@ -11,12 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from server.commands import CommandError
 from server.control.manoeuvres import manoeuvre_factories
 from server.control.model_predictor import ModelPredictor
 from server.control.modes import Mode
 from server.headless import find_preset
-from server.lab import CommandError, LabCore, make_rig, rig_params
+from server.lab import LabCore
 from server.presets import Preset
+from server.rigs import make_rig, rig_params
 from sim import Plant
 from sim.sensors import Frame
 

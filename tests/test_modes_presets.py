@@ -95,7 +95,8 @@ def test_command_checks():
 
 
 def _sim_core(preset: Preset):
-    from server.lab import LabCore, make_rig
+    from server.lab import LabCore
+    from server.rigs import make_rig
     from sim.params import Params
 
     return LabCore(preset, make_rig("sim", preset, Params.thesis(), compiled=False))

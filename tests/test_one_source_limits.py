@@ -15,8 +15,9 @@ import httpx
 import pytest
 import websockets
 
+from server.commands import CommandError
 from server.control.modes import Mode
-from server.lab import CommandError, LabCore
+from server.lab import LabCore
 from server.presets import Preset, PresetError, shipped_presets_dir
 from sim import Params
 from tests.conftest import TEACHER_PASSWORD

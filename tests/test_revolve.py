@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from server import plans
+from server.commands import prepare
 from server.control.behaviour import Estimate
 from server.control.revolve import CORNER_GAP, N_MARGIN, RevolveBehaviour, torque_bounds
 from server.control.turn_plan import END_RATE, PlanNotFound, TurnProblem
 from server.control.turn_tracker import FRICTION_SCALES, TurnTracker
 from server.headless import find_preset
-from server.lab import LabCore, prepare
+from server.lab import LabCore
 from server.plans import family_for
 from server.trials import run_trial, sim_core
 from sim import Params, Plant

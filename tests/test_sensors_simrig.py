@@ -105,8 +105,9 @@ def test_the_rigs_physics_steps_agree_with_millisecond_steps_in_closed_loop():
     """SimRig's 2.5 ms RK4 steps (compiled) against 1 ms steps: a thesis-pid run from
     the lab (noise, latency, the 0 -> 50 mm step) stays within 1e-4 mm and 1e-6 rad."""
     from server.headless import find_preset
-    from server.lab import LabCore, initial_state
+    from server.lab import LabCore
     from server.loop import run_virtual
+    from server.rigs import initial_state
 
     preset = find_preset("thesis-pid")
     runs = []

@@ -50,12 +50,13 @@ from server.api.guard import (
 from server.api.hub import Hub
 from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
+from server.commands import CommandError, prepare, warm_revolve
 from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
 from server.jsonsafe import json_safe
-from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.limits import SENSOR_COMMAND, page_limits
 from server.presets import CRITERIA, Preset, PresetError
+from server.rigs import rig_params
 from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
 from server.telemetry import ball_position
 

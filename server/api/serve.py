@@ -112,8 +112,8 @@ def check_rig(rig: str, config: str | None) -> None:
     """``--rig`` and ``--config`` as ``serve`` takes them; raises ``ValueError`` naming the
     flag: the simulated rig, the emulated one (trying ``config`` if given) or a rig
     config file."""
-    from server.lab import RIGS
     from server.rig.config import RigConfig
+    from server.rigs import RIGS
 
     if config is not None:
         if rig != "emulated":

@@ -1,6 +1,6 @@
 """The modes beyond flat balancing, by name, for the supervisor.
 
-The throw is planned on the model (about 50 ms of computing: :func:`server.lab.prepare`
+The throw is planned on the model (about 50 ms of computing: :func:`server.commands.prepare`
 does it before a command reaches the loop, so the loop never waits for it) and runs with the
 delay-compensating :class:`~server.control.model_predictor.ModelPredictor` as its estimator
 (it needs the ball's velocity through lift-off, flight and impact, which the raw camera

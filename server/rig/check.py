@@ -211,12 +211,18 @@ def run_checks(probe: RigProbe, frames: int = 60) -> list[CheckResult]:
     return [motor, *camera, check_encoder(probe, state), check_homography(probe)]
 
 
+#: The checks' gentle position gains, N m/rad and N m s/rad (a beam step settles within
+#: ENCODER_HOLD); at most half of what the controller's configuration allows.
+HOLD_KP = 0.8
+HOLD_KD = 0.08
+
+
 def _hold_command(cfg: MotorConfig, target: float | None = None) -> MotorCommand:
     """Position mode at ``target`` (default: level) with the checks' gentle gains."""
     if target is None:
         target = 0.0 if cfg.angle_min <= 0.0 <= cfg.angle_max else cfg.angle_min
     return MotorCommand(
-        position=target, kp=0.5 * cfg.kp_max, kd=0.5 * cfg.kd_max,
+        position=target, kp=min(HOLD_KP, 0.5 * cfg.kp_max), kd=min(HOLD_KD, 0.5 * cfg.kd_max),
         max_torque=min(ENCODER_TORQUE, cfg.torque_limit),
     )  # fmt: skip
 

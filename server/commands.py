@@ -1,0 +1,77 @@
+"""Commands on their way to the loop: the error that names a refused command's field, and
+the heavy computing a command needs before the loop may apply it between two ticks (a
+throw's plan, a preset's throws and revolve), done on the web side."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from server.control.manoeuvres import throw_key
+from server.control.turn_plan import PlanNotFound
+from server.control.turn_tracker import TrackerFamily
+from server.plans import Progress, family_for
+from server.presets import Preset
+from sim.params import Params
+
+
+class CommandError(ValueError):
+    """A command the lab refuses; ``field`` names what is wrong."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+def throw_plans(preset: Preset, params: Params) -> dict[tuple[float, float], Any]:
+    """The throws of a preset's program, planned ahead (keyed by release and target)."""
+    from server.control.throw import ThrowPlanner
+
+    planner = ThrowPlanner(params)
+    keys = {throw_key(e.release, e.target) for e in preset.program if e.mode == "throw"}
+    return {key: planner.plan(*key) for key in keys}
+
+
+def warm_revolve(
+    preset: Preset, params: Params, progress: Progress | None = None
+) -> TrackerFamily | PlanNotFound | None:
+    """Plan a revolve preset's turn now rather than when the revolve is requested.
+
+    Returns the preset's :class:`~server.control.turn_tracker.TrackerFamily` (one
+    tracker per ball friction the approach may fit, from :func:`server.plans.family_for`:
+    shipped, cached or solved in a worker), the :class:`PlanNotFound` that says why there
+    is none (the preset then runs with the revolve disabled), or None for a preset
+    without the revolve. The web side pays this at preset load and sends the family with
+    the preset, so the loop process builds no trackers (0.1 s) between two ticks.
+    """
+    if "revolve" not in preset.modes:
+        return None
+    try:
+        return family_for(params, progress)
+    except PlanNotFound as exc:
+        return exc
+
+
+def prepare(
+    command: dict[str, Any], params: Params, progress: Progress | None = None
+) -> dict[str, Any]:
+    """Do a command's heavy computing before it goes to the loop (the web side calls this
+    in a worker thread): a throw is planned, a preset's program throws and revolve are
+    planned (``progress`` hears how the revolve's planning goes).
+
+    A throw that cannot be planned raises :class:`CommandError` naming the field.
+    """
+    from server.control.throw import ThrowPlanner
+
+    if command.get("type") == "mode" and command.get("mode") == "throw":
+        key = throw_key(command.get("release"), command.get("target"))
+        try:
+            return {**command, "plan": ThrowPlanner(params).plan(*key)}
+        except ValueError as exc:
+            field = str(exc).split(":", 1)[0].removesuffix("_d") or "mode"
+            raise CommandError(field, str(exc)) from exc
+    if command.get("type") == "preset":
+        preset = Preset.from_dict(command["preset"])
+        revolve = warm_revolve(preset, params, progress)
+        return {**command, "plans": throw_plans(preset, params), "revolve": revolve}
+    return command
