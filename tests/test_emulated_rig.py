@@ -282,7 +282,8 @@ def test_a_camera_stall_levels_the_beam(rigs):
     events = core.drain_events()
     safety = [e for e in events if e["kind"] == "safety"]
     assert [e["message"] for e in safety] == ["ball not found: beam level"]
-    assert safety[0]["t"] == pytest.approx(0.505)  # first tick more than 0.2 s after 0.3 s
+    # the last frame, exposed at 0.3 s, arrived at 0.33 s: the first tick 0.2 s after it
+    assert safety[0]["t"] == pytest.approx(0.535)
     assert core.supervisor.mode.value == "hold"
     r = rig.read(160 * P)
     assert r.camera.t_capture == pytest.approx(0.3) and r.t - r.camera.t_capture > 0.2

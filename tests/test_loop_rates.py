@@ -135,3 +135,20 @@ def test_a_changed_camera_period_is_measured_afresh():
         assert core.supervisor.frame_period == pytest.approx(0.02, rel=1e-6)
     finally:
         core.close()
+
+
+def test_a_camera_latency_beyond_the_ball_timeout_still_balances():
+    """The teacher may set up to 0.3 s of camera latency; the ball-not-seen rule (0.2 s)
+    counts from a frame's arrival, so at 0.25 s the ball at rest stays balanced instead of
+    the beam levelling at the first tick (the rule counted from the capture time)."""
+    preset = find_preset("thesis-pid").to_dict()
+    preset["sensor"] = {**preset.get("sensor", {}), "latency": 0.25}
+    preset["program"] = {"events": []}
+    core = LabCore(Preset.from_dict(preset), rig="sim")
+    try:
+        for k in range(400):  # 2 s
+            core.tick(k * core.period)
+        assert core.supervisor.mode == Mode.BALANCE
+        assert not [e for e in core.drain_events() if e["kind"] == "safety"]
+    finally:
+        core.close()

@@ -29,7 +29,8 @@ from server.control.transforms import end_angle, signed_distance
 from server.rig_io import MotorCommand, RigReading
 from sim.params import Params
 
-#: A ball-controlling mode that has not seen the ball for this long levels the beam.
+#: A ball-controlling mode that has had no frame with the ball for this long (counted
+#: from the frame's arrival, whatever the camera's latency) levels the beam.
 BALL_TIMEOUT = 0.2
 _HISTORY = 0.5  # s of encoder history kept for capture-time lookups
 _PERIODS = 15  # frame intervals whose median is the camera's measured period
@@ -100,6 +101,9 @@ class Supervisor:
         self.machine = ModeMachine(Mode.HOLD, (modes or set(Mode)) & available)
         self._history: deque[tuple[float, float]] = deque()
         self._last_found_capture = -math.inf
+        #: when the newest frame with the ball reached the loop: the ball-not-seen rule
+        #: counts from it, so a camera latency beyond BALL_TIMEOUT does not trip it
+        self._last_found_arrival = -math.inf
         self._frame_seq = -1
         self._frame_coords = (math.nan, math.nan)
         self._mode_since = 0.0
@@ -195,6 +199,7 @@ class Supervisor:
                 ball_age=r.t - self._last_found_capture, frame_period=self.frame_period,
             )  # fmt: skip
         self._last_found_capture = cam.t_capture
+        self._last_found_arrival = cam.t_available
         if self._frame_seq != cam.seq:  # coordinates of a frame are computed once
             theta_c = self._theta_at(cam.t_capture, r.theta)
             self._frame_seq = cam.seq
@@ -238,8 +243,10 @@ class Supervisor:
         if self._pending_start:
             self.behaviour.start(est)
             self._pending_start = False
-        unseen = r.t - max(self._last_found_capture, self._mode_since)
-        if mode not in (Mode.HOLD, Mode.THROW) and unseen > BALL_TIMEOUT:
+        # before the camera's first frame (a latency of up to 0.3 s) no mode has seen the
+        # ball, and each behaviour keeps the beam level without one
+        unseen = r.t - max(self._last_found_arrival, self._mode_since)
+        if r.camera is not None and mode not in (Mode.HOLD, Mode.THROW) and unseen > BALL_TIMEOUT:
             self.request_mode("hold", r.t, f"ball not seen for more than {BALL_TIMEOUT * 1e3:g} ms")
             self.events.append(
                 {"kind": "safety", "t": r.t, "message": "ball not found: beam level"}
