@@ -6,6 +6,11 @@ index); every timed start runs with pip's index, links and proxies pointed at a 
 loopback port, and must answer ``/healthz``. Target: the median start under 3 s. Prints
 each start, the figures and one summary line; exit 1 on a miss.
 
+Other work on the machine slows every start, so each start also reports the CPU seconds
+the lab's processes used by the address, and is preceded by a baseline, ``python -c
+'import numpy'`` in the same environment: the ratio of the two medians compares runs made
+at different loads.
+
     .venv/bin/python benchmarks/lab_start.py [--runs 5]   # needs httpx (dev); VENV=... another venv
 """
 
@@ -15,6 +20,7 @@ import argparse
 import contextlib
 import os
 import queue
+import resource
 import statistics
 import subprocess
 import sys
@@ -56,8 +62,9 @@ def offline_env(venv: str) -> dict[str, str]:
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of process ``pid`` and of the children it has now, s: beside
-    the wall time, a figure that the machine's other work inflates less."""
+    """User + system CPU time of process ``pid``, of the children it waited for
+    (``scripts/ensure-venv``'s check) and of those it has now (the loop process), s:
+    beside the wall time, a figure that the machine's other work inflates less."""
     pids = [pid]
     for task in Path(f"/proc/{pid}/task").glob("*"):
         with contextlib.suppress(OSError):
@@ -67,6 +74,8 @@ def cpu_seconds(pid: int) -> float:
         with contextlib.suppress(OSError):
             fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
             ticks += int(fields[11]) + int(fields[12])  # utime, stime
+            if p == pid:
+                ticks += int(fields[13]) + int(fields[14])  # cutime, cstime
     return ticks / os.sysconf("SC_CLK_TCK")
 
 
@@ -125,6 +134,19 @@ def stop(start: Start) -> int:
         return start.proc.wait()
 
 
+BASELINE = "import numpy"
+
+
+def baseline(venv: str) -> tuple[float, float]:
+    """Wall and CPU seconds of ``python -c BASELINE`` in ``venv`` now."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.monotonic()
+    subprocess.run([f"{venv}/bin/python", "-c", BASELINE], check=True)
+    wall = time.monotonic() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+
+
 def first_start(venv: str) -> None:
     """``./scripts/lab --help``: installs into ``venv`` when needed, starts nothing."""
     subprocess.run([str(LAB), "--help"], cwd=ROOT, env={**os.environ, "VENV": venv},
@@ -139,9 +161,11 @@ def main() -> int:
     first_start(venv)
     times: list[float] = []
     cpus: list[float] = []
+    bases: list[tuple[float, float]] = []
     failed: list[str] = []
     with tempfile.TemporaryDirectory() as data_dir:
         for i in range(args.runs):
+            bases.append(baseline(venv))
             start = start_lab(offline_env(venv), data_dir)
             ok = start.seconds is not None and wait_ready(start.url, start.proc, 10.0) is not None
             stop(start)
@@ -155,7 +179,8 @@ def main() -> int:
             times.append(start.seconds)
             cpus.append(start.cpu)
             print(f"start {i + 1}: address printed after {start.seconds:.2f} s "
-                  f"(the lab's processes used {start.cpu:.2f} s of CPU)")  # fmt: skip
+                  f"(the lab's processes used {start.cpu:.2f} s of CPU); baseline just before: "
+                  f"{bases[-1][0]:.2f} s, {bases[-1][1]:.2f} s of CPU")  # fmt: skip
     load = os.getloadavg()[0]
     print(f"load average {load:.1f} on {os.cpu_count()} cores after the runs")
     if times:
@@ -164,6 +189,13 @@ def main() -> int:
             f"second start to the printed address, offline: median {median:.2f} s, "
             f"max {max(times):.2f} s over {len(times)} starts (target median < {TARGET:.0f} s); "
             f"CPU median {statistics.median(cpus):.2f} s"
+        )
+        base_wall = statistics.median(b[0] for b in bases)
+        base_cpu = statistics.median(b[1] for b in bases)
+        print(
+            f"baseline python -c {BASELINE!r}: median {base_wall:.2f} s, "
+            f"{base_cpu:.2f} s of CPU; start / baseline: {median / base_wall:.1f} (wall), "
+            f"{statistics.median(cpus) / base_cpu:.1f} (CPU)"
         )
         if median >= TARGET:
             failed.append("median start")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 
 def _cmd_linearize(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from sim import Params, linearize
     from sim.linearize import state_labels
 

@@ -20,6 +20,7 @@ import concurrent.futures
 import contextlib
 import ctypes
 import gc
+import importlib
 import itertools
 import logging
 import multiprocessing as mp
@@ -88,6 +89,11 @@ class LoopUnavailable(RuntimeError):
     """The loop process is not running or did not answer in time."""
 
 
+#: the modules :func:`make_lab_core` imports: a :class:`LoopProcess` spawned ahead of its
+#: factory preloads them
+LAB_CORE_MODULES = ("server.lab", "server.presets")
+
+
 def make_lab_core(
     preset: dict[str, Any],
     rig: str,
@@ -121,20 +127,39 @@ def _realtime_priority() -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
 
 
+def _await_factory(commands: mp.Queue, stop: Any, parent: int) -> tuple[Any, float] | None:
+    """Loop process: the (factory, batch period) :meth:`LoopRuntime.start` sends; None if
+    the server stops or dies first."""
+    while not stop.is_set() and os.getppid() == parent:
+        try:
+            return commands.get(timeout=0.2)
+        except queue.Empty:
+            continue
+    return None
+
+
 def _loop_main(
-    factory: Callable[[], Any],
+    preload: tuple[str, ...],
     commands: mp.Queue,
     out: mp.Queue,
     stop: Any,
-    batch_period: float,
     stop_line: StopLine,
 ) -> None:
-    """The loop process: build the core, run it on the wall clock, talk through queues."""
+    """The loop process: import ``preload`` while the web side starts, then build the core
+    its factory makes, run it on the wall clock, talk through queues."""
     from server.loop import run_for_life
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     parent = os.getppid()
+    for name in preload:
+        # a module that fails here fails again in the factory, which reports it
+        with contextlib.suppress(Exception):
+            importlib.import_module(name)
+    wanted = _await_factory(commands, stop, parent)
+    if wanted is None:
+        return
+    factory, batch_period = wanted
     try:
         core = factory()
     except Exception as exc:
@@ -207,6 +232,41 @@ def _loop_main(
         core.close()
 
 
+class LoopProcess:
+    """The loop's process and its queues, spawned before its core is known.
+
+    It imports ``preload`` (the control code: about a second of CPU) while the web side
+    imports its own modules, then waits for the factory :meth:`LoopRuntime.start` sends:
+    ``flyingball serve`` starts one before its web imports so the two import in parallel.
+    """
+
+    def __init__(self, preload: tuple[str, ...] = ()) -> None:
+        ctx = mp.get_context("spawn")
+        self.commands: mp.Queue = ctx.Queue()
+        self.out: mp.Queue = ctx.Queue(_OUT_QUEUE_LEN)
+        self.stop = ctx.Event()
+        self.stop_line = StopLine(ctx)
+        self.proc = ctx.Process(
+            target=_loop_main,
+            args=(preload, self.commands, self.out, self.stop, self.stop_line),
+            name="flyingball-loop",
+            daemon=True,
+        )
+
+    def start(self) -> None:
+        """Spawn the process (once); it imports ``preload`` meanwhile."""
+        if self.proc.pid is None:
+            self.proc.start()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """End a process that got no factory (the server failed to start)."""
+        self.stop.set()
+        if self.proc.pid is not None:
+            self.proc.join(timeout)
+            if self.proc.is_alive():
+                self.proc.kill()
+
+
 class LoopRuntime:
     """The web side's handle on the loop process.
 
@@ -214,6 +274,7 @@ class LoopRuntime:
     with an "error" event when the process stops on its own. The reader survives
     anything a message or ``on_batch`` raises (it logs it and counts it in
     ``reader_errors``); :meth:`ensure_reader` starts a new one if it ended anyway.
+    ``process``: a :class:`LoopProcess` spawned ahead (default: a new one).
     """
 
     def __init__(
@@ -221,18 +282,16 @@ class LoopRuntime:
         factory: Callable[[], Any],
         on_batch: Callable[[dict], None],
         batch_period: float = BATCH_PERIOD,
+        process: LoopProcess | None = None,
     ) -> None:
-        ctx = mp.get_context("spawn")
-        self._commands: mp.Queue = ctx.Queue()
-        self._out: mp.Queue = ctx.Queue(_OUT_QUEUE_LEN)
-        self._stop = ctx.Event()
-        self.stop_line = StopLine(ctx)
-        self._proc = ctx.Process(
-            target=_loop_main,
-            args=(factory, self._commands, self._out, self._stop, batch_period, self.stop_line),
-            name="flyingball-loop",
-            daemon=True,
-        )
+        self._process = process or LoopProcess()
+        self._commands = self._process.commands
+        self._out = self._process.out
+        self._stop = self._process.stop
+        self.stop_line = self._process.stop_line
+        self._proc = self._process.proc
+        self._factory = factory
+        self._batch_period = batch_period
         self._on_batch = on_batch
         self._pending: dict[int, concurrent.futures.Future] = {}
         self._ids = itertools.count(1)
@@ -245,13 +304,14 @@ class LoopRuntime:
         self.reader_errors = 0
 
     def launch(self) -> None:
-        """Spawn the loop process (it imports and builds its core meanwhile)."""
-        self._proc.start()
+        """Spawn the loop process if not yet (it imports its modules meanwhile)."""
+        self._process.start()
 
     def start(self, timeout: float = 20.0) -> dict[str, Any]:
-        """Spawn the loop process if not yet and wait until its core is built; its status."""
-        if self._proc.pid is None:
-            self._proc.start()
+        """Spawn the loop process if not yet, send it the factory and wait until its core is
+        built; its status."""
+        self._process.start()
+        self._commands.put((self._factory, self._batch_period))
         try:
             msg = self._out.get(timeout=timeout)
         except queue.Empty:

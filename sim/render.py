@@ -23,7 +23,6 @@ import math
 
 import cv2
 import numpy as np
-from scipy import special
 
 from sim.camera import CameraModel
 from sim.params import Params
@@ -101,6 +100,8 @@ def _add_noise(frame: np.ndarray, std: float, rng: np.random.Generator) -> np.nd
 
 @functools.lru_cache(maxsize=8)
 def _noise_table(std: float) -> np.ndarray:
+    from scipy import special  # here: a module that imports this one need not load scipy
+
     p = (np.arange(65536) + 0.5) / 65536
     return np.rint(std * special.ndtri(p)).astype(np.int16)
 

@@ -107,6 +107,8 @@ def _lab(root: Path, **options) -> Iterator[LabServer]:
     app = create_app(config)
     mp.undo()
     with serving(app) as port:
+        # what follows the printed address too: the 3D view, the sim rig's calibration page
+        assert app.state.lab.start_finished.wait(60.0), "the lab's start did not finish"
         scene = app.state.lab.scene
         yield LabServer(
             f"http://127.0.0.1:{port}", config.data_dir, scene.port if scene else 0, app

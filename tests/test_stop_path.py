@@ -16,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 
+import server.lab
 from server.api import app as app_module
 from tests.conftest import LabServer
 
@@ -44,12 +45,12 @@ def test_stop_reaches_the_loop_while_commands_are_stuck_planning(
     lab = _lab(lab_server)
     release, entered = threading.Event(), threading.Semaphore(0)
 
-    def stuck_prepare(command, params):  # a planner that takes forever (a throw flood)
+    def stuck_prepare(command, params, progress=None):  # a planner that takes forever
         entered.release()
         release.wait(30)
         return command
 
-    monkeypatch.setattr(app_module, "prepare", stuck_prepare)
+    monkeypatch.setattr(server.lab, "prepare", stuck_prepare)  # the web side's planner
     with httpx.Client(base_url=lab_server.url, timeout=30) as http:
         auth = _driver(http)
     pool = ThreadPoolExecutor(_STUCK)

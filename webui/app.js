@@ -174,6 +174,8 @@ function onState(st) {
   $("goal").textContent = st.preset_goal ? `Goal: ${st.preset_goal}` : "";
   for (const el of document.querySelectorAll(".sim-only")) el.hidden = st.rig !== "sim";
   const frame = $("viser");
+  $("viser-note").textContent = st.viser_note || ""; // "the 3D view is starting", or why not
+  $("viser-note").hidden = !st.viser_note;
   if (st.viser_port && !frame.src) {
     const camera = "initialCameraPosition=0.0,-0.32,0.06&initialCameraLookAt=0,0,0";
     frame.src = `${location.protocol}//${location.hostname}:${st.viser_port}/?hideViserLogo&${camera}`;

@@ -13,10 +13,12 @@ import contextlib
 import functools
 import gzip
 import hashlib
+import importlib
 import json
 import math
 import os
 import re
+import threading
 import time
 import tomllib
 from collections import deque
@@ -36,7 +38,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.middleware.gzip import GZipMiddleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from server.api import calibration, models
+from server.api import models
 from server.api.auth import Auth, AuthError, load_password_hash
 from server.api.errors import BODY, COMMAND, GUARD, TEACHER, BodyLimit, responses, too_large
 from server.api.guard import (
@@ -52,9 +54,15 @@ from server.api.preset_store import PresetStore
 from server.api.recordings import Recorder, version
 from server.control.gains import LABELS as GAIN_LABELS
 from server.control.turn_plan import PlanNotFound
-from server.lab import CommandError, prepare, rig_params, warm_revolve
 from server.presets import CRITERIA, SENSOR_LIMITS, Preset, PresetError
-from server.runtime import CommandRejected, LoopRuntime, LoopUnavailable, make_lab_core
+from server.runtime import (
+    CommandRejected,
+    LoopProcess,
+    LoopRuntime,
+    LoopUnavailable,
+    make_lab_core,
+)
+from sim.params import Params
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
 DEFAULT_PRESET = "thesis-pid"
@@ -85,6 +93,7 @@ class ServerConfig:
     presets_dir: Path | None = None  # default: lab_exercises/
     core_factory: Callable[[dict[str, Any]], Callable[[], Any]] | None = None  # tests
     ready_message: str = ""  # printed once the loop runs
+    loop_process: LoopProcess | None = None  # spawned ahead by serve (default: at start)
     #: host names requests may use (Host, Origin); None: localhost, this machine's names
     #: and addresses, and FLYINGBALL_ALLOWED_HOSTS
     allowed_hosts: list[str] | None = None
@@ -129,10 +138,12 @@ class Lab:
             names = ", ".join(sorted(self.store.presets))
             raise ValueError(f"preset: no preset named {name!r}; available: {names}")
         self.preset: Preset = self.store.presets[name]
-        self.params = rig_params(config.rig, config.rig_config)  # the planners', as the loop's
         self.latest: dict[str, Any] = {}
         self.events: deque[dict[str, Any]] = deque(maxlen=50)
         self.scene: Any = None
+        self.scene_note = ""  # what the page shows instead of the 3D view, if anything
+        self._scene_start: threading.Thread | None = None
+        self.start_finished = threading.Event()  # what follows the address is done too
         self.runtime: LoopRuntime | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self.batches = 0
@@ -147,13 +158,37 @@ class Lab:
         )
         self._planning = asyncio.Semaphore(_PLANNERS)  # a throw flood cannot take every worker
 
+    @functools.cached_property
+    def params(self) -> Params:
+        """The planners' model parameters, as the loop's (read when first needed)."""
+        from server.lab import rig_params
+
+        return rig_params(self.config.rig, self.config.rig_config)
+
+    def _prepare(
+        self, command: dict[str, Any], progress: Callable[[int, int, str], None] | None = None
+    ) -> dict[str, Any]:
+        """Worker thread: :func:`server.lab.prepare` (plan a throw, a preset's plans); the
+        lab's planners are imported here when first needed, not at start nor on the event
+        loop. A command it refuses is a ``PresetError`` naming the field (a 422)."""
+        from server.lab import CommandError, prepare
+
+        try:
+            return prepare(command, self.params, progress)
+        except CommandError as exc:
+            raise PresetError(exc.field, exc.message) from None
+
     # -- start / stop ---------------------------------------------------------------------
     def start(self) -> None:
-        """Start the 3D view and the loop process (blocking; call from a thread)."""
+        """Start the loop process and wait until it runs (blocking; call from a thread)."""
         cfg = self.config
         preset = self.preset.to_dict()
-        # a revolve preset's plans, here rather than within the loop process's start timeout
-        revolve = warm_revolve(self.preset, self.params)
+        revolve = None
+        if "revolve" in self.preset.modes:  # only then the planners: the start stays light
+            from server.lab import warm_revolve
+
+            # a revolve preset's plans, here rather than within the loop process's timeout
+            revolve = warm_revolve(self.preset, self.params)
         if isinstance(revolve, PlanNotFound):
             self.publish_event({"kind": "error", "message": f"{revolve}: the revolve is disabled"})
         factory = (
@@ -169,18 +204,41 @@ class Lab:
                 rig_config=cfg.rig_config,
             )
         )
-        self.runtime = LoopRuntime(factory, self._on_batch)
-        self.runtime.launch()  # the loop process boots while the 3D view starts
-        if cfg.viser_port is not None:
-            from server.viz import Scene
-
-            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
+        self.runtime = LoopRuntime(factory, self._on_batch, process=cfg.loop_process)
         self.runtime.start()
+
+    def start_scene(self) -> None:
+        """Start the 3D view in a thread (about 0.5 s of imports) once the lab answers; the
+        page says it is starting until it runs, and why if it fails."""
+        if self.config.viser_port is None:
+            return
+        self.scene_note = "the 3D view is starting"
+        self._scene_start = threading.Thread(target=self._open_scene, name="scene-start")
+        self._scene_start.start()
+
+    def _open_scene(self) -> None:
+        from server.viz import Scene
+
+        cfg = self.config
+        try:
+            self.scene = Scene(cfg.viser_host, cfg.viser_port, recordings=self.recording_paths)
+            self.scene_note = ""
+        except Exception as exc:  # the lab works without it: say why on the page
+            self.scene_note = f"the 3D view could not start: {exc}"
+            if self.loop is not None:
+                event = {"kind": "error", "message": self.scene_note}
+                self.loop.call_soon_threadsafe(self.publish_event, event)
+
+    def wait_scene(self, timeout: float = 30.0) -> None:
+        """Wait until the 3D view started by :meth:`start_scene` runs or failed."""
+        if self._scene_start is not None:
+            self._scene_start.join(timeout)
 
     def stop(self) -> None:
         if self.runtime is not None:
             self.runtime.stop()
         self.recorder.stop()
+        self.wait_scene()  # a 3D view still starting is closed once it runs
         if self.scene is not None:
             self.scene.close()
 
@@ -319,6 +377,7 @@ class Lab:
             "recording": self.recorder.active,
             "teacher_enabled": self.auth.teacher_enabled,
             "viser_port": self.scene.port if self.scene is not None else None,
+            "viser_note": self.scene_note,
             "preset_errors": self.store.errors,
             "clients": len(self.hub.clients),
             "version": version(),
@@ -383,11 +442,9 @@ class Lab:
         loop_cmd = self.validate(cmd, role)
         if self.runtime is None:
             raise LoopUnavailable("the control loop is not running")
-        try:  # heavy work (planning a throw) here, in a worker thread, never in the loop
-            async with self._planning:
-                loop_cmd = await run_in_threadpool(prepare, loop_cmd, self.params)
-        except CommandError as exc:
-            raise PresetError(exc.field, exc.message) from None
+        # heavy work (planning a throw) here, in a worker thread, never in the loop
+        async with self._planning:
+            loop_cmd = await run_in_threadpool(self._prepare, loop_cmd)
         result = await asyncio.wait_for(asyncio.wrap_future(self.runtime.submit(loop_cmd)), 2.0)
         if isinstance(result, dict) and isinstance(result.get("mode"), str):
             # the loop switched at once; its next batch says so too late for driver_lost
@@ -407,8 +464,8 @@ class Lab:
         warning for the teacher ("" if none): a revolve with no plan is disabled, and why."""
         assert self.runtime is not None
         cmd = await run_in_threadpool(
-            prepare, {"type": "preset", "preset": preset.to_dict(), "restart": restart},
-            self.params, self._planning_progress,
+            self._prepare, {"type": "preset", "preset": preset.to_dict(), "restart": restart},
+            self._planning_progress,
         )  # fmt: skip
         fut = self.runtime.submit(cmd)
         if restart:
@@ -469,23 +526,66 @@ def _unprocessable(
     return JSONResponse(body, status_code=422)
 
 
+_CALIBRATION = "server.api.calibration"
+_CALIBRATION_PATHS = ("/calibration", "/api/calibration", "/api/calibration/{action:path}")
+
+
+def _stand_ins(app: FastAPI, what: str, paths: tuple[str, ...]) -> list[Any]:
+    """Routes at ``paths`` that answer 503 (try again in a second) until
+    :func:`_include_late` puts the real ones in their place."""
+    message = f"{what} is starting; try again in a moment"
+
+    async def starting() -> JSONResponse:
+        return JSONResponse({"detail": message}, status_code=503, headers={"Retry-After": "1"})
+
+    for path in paths:
+        app.add_api_route(path, starting, methods=["GET", "POST", "PUT"], include_in_schema=False)
+    return app.router.routes[-len(paths) :]
+
+
+def _include_late(app: FastAPI, stand_ins: list[Any], router: Any) -> None:
+    """On the event loop: ``router``'s routes where ``stand_ins`` stood (the first route
+    that matches a request answers it, so the place matters)."""
+    routes = app.router.routes
+    at, end = routes.index(stand_ins[0]), len(routes)
+    app.include_router(router)
+    new = routes[end:]
+    del routes[end:]
+    routes[at : at + len(stand_ins)] = new
+    app.openapi_schema = None  # if /openapi.json was asked for meanwhile
+
+
 def create_app(config: ServerConfig) -> FastAPI:
     """The lab's ASGI app; the loop process starts with the app's lifespan."""
     lab = Lab(config)
+
+    async def finish_start() -> None:
+        """After the address: what the first second does not need (the 3D view, the
+        simulated rig's calibration page, the planners' modules), one after the other."""
+        try:
+            await asyncio.to_thread(lab.wait_scene)
+            if stand_ins:
+                module = await asyncio.to_thread(importlib.import_module, _CALIBRATION)
+                _include_late(app, stand_ins, module.router)
+            await asyncio.to_thread(importlib.import_module, "server.lab")  # the first command
+        finally:
+            lab.start_finished.set()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         lab.loop = asyncio.get_running_loop()
         await asyncio.to_thread(lab.start)
-        if config.ready_message:
+        if config.ready_message:  # the page, the API and STOP work; the 3D view follows
             print(config.ready_message, flush=True)
-        task = asyncio.create_task(lab.housekeeping())
+        lab.start_scene()
+        tasks = [asyncio.create_task(lab.housekeeping()), asyncio.create_task(finish_start())]
         try:
             yield
         finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            for task in tasks:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
             await asyncio.to_thread(lab.stop)
 
     app = FastAPI(
@@ -537,7 +637,13 @@ def create_app(config: ServerConfig) -> FastAPI:
         return JSONResponse({"detail": "the control loop did not answer in time"}, 503)
 
     token_dep = Depends(_bearer)
-    app.include_router(calibration.router)  # the teacher's camera calibration page
+    # the teacher's camera calibration page; the simulated rig has no camera to calibrate
+    # (its page says which command has one), so there it comes just after the address
+    stand_ins = []
+    if config.rig == "sim":
+        stand_ins = _stand_ins(app, "the calibration page", _CALIBRATION_PATHS)
+    else:
+        app.include_router(importlib.import_module(_CALIBRATION).router)
 
     # -- status -----------------------------------------------------------------------
     @app.get("/healthz")

@@ -13,9 +13,6 @@ import re
 from pathlib import Path
 from typing import Any
 
-import markdown
-from latex2mathml.converter import convert as latex_to_mathml
-
 from server.presets import Preset, PresetError, load_presets, shipped_presets_dir
 
 
@@ -77,6 +74,9 @@ _MATH = re.compile(
 
 def render_markdown(text: str) -> str:
     """A handout as HTML, its LaTeX math as MathML (rendered here: no script, no CDN)."""
+    import markdown  # here: the server starts without them (0.15 s)
+    from latex2mathml.converter import convert as latex_to_mathml
+
     maths: dict[str, str] = {}
 
     def stash(m: re.Match) -> str:

@@ -25,11 +25,23 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from server.lab import COLUMNS, csv_cell  # the columns of run.csv, written the same way
 from server.metrics import check_criteria, summarize
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
 FLUSH_PERIOD = 1.0  # s
+
+
+def __getattr__(name: str) -> Any:
+    """``COLUMNS`` and ``csv_cell``: the run.csv columns of :mod:`server.lab`, which a
+    recording writes the same way; imported when first asked for, so the server starts
+    without the lab's modules."""
+    if name in ("COLUMNS", "csv_cell"):
+        import server.lab
+
+        return getattr(server.lab, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: The columns the run summary needs, kept in memory at full precision while recording.
 _SUMMARY_COLUMNS = ("t", "mode", "contact", "d", "d_ref", "tau")
 
@@ -180,6 +192,9 @@ class Recorder:
 
     def start(self, name: str | None, meta: dict[str, Any]) -> str:
         """Open a new recording; ``name`` (optional) becomes part of its id."""
+        # the columns of run.csv, written the same way (here: the server starts without the lab)
+        from server.lab import COLUMNS
+
         if self.active is not None:
             raise RuntimeError(f"recording {self.active} is already running; stop it first")
         stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
@@ -218,6 +233,8 @@ class Recorder:
         """Append samples; they reach the disk once the last flush is a second old."""
         if self._file is None:
             return
+        from server.lab import COLUMNS, csv_cell
+
         for s in samples:
             self._pending.append([csv_cell(s.get(c, math.nan)) for c in COLUMNS])
             for c, values in self._columns.items():

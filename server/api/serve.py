@@ -1,7 +1,10 @@
 """``flyingball serve``: the API, the page and the 3D view under uvicorn.
 
-Ctrl-C or SIGTERM shut uvicorn down gracefully; the app's lifespan then stops the loop
-process, which puts the rig in its safe state first.
+The loop process is spawned first, so it imports the control code while this process
+imports the web side (two cores, half the wait); the address is printed once the loop
+runs, and the 3D view starts after it. Ctrl-C or SIGTERM shut uvicorn down gracefully;
+the app's lifespan then stops the loop process, which puts the rig in its safe state
+first.
 """
 
 from __future__ import annotations
@@ -12,11 +15,12 @@ import signal
 import socket
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import uvicorn
+from server.runtime import LAB_CORE_MODULES, LoopProcess
 
-from server.api.app import ServerConfig, create_app
-from server.api.guard import guarded_h11, lan_address
+if TYPE_CHECKING:
+    import uvicorn
 
 WS_MAX_SIZE = 64 * 1024  # bytes; larger WebSocket frames are refused
 #: open connections (HTTP and WebSocket) before uvicorn answers 503; under LimitNOFILE
@@ -30,6 +34,8 @@ FORWARDED_ENV = "FLYINGBALL_FORWARDED_ALLOW_IPS"
 def ready_message(host: str, port: int) -> str:
     """The line that says where to open the lab: on this machine, and from the others on the
     network when the server listens on every address and the machine has a network."""
+    from server.api.guard import lan_address
+
     if host not in ("0.0.0.0", "::"):
         return f"Flying Ball and Beam lab ready: open http://{host}:{port}/"
     here = f"Flying Ball and Beam lab ready: open http://localhost:{port}/ on this machine"
@@ -44,6 +50,10 @@ def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
     clients, bounded connections (per client and in all), a deadline for requests to
     arrive whole, and X-Forwarded-For trusted only from ``FLYINGBALL_FORWARDED_ALLOW_IPS``
     (uvicorn's default trusts it from 127.0.0.1)."""
+    import uvicorn
+
+    from server.api.guard import guarded_h11
+
     forwarded = os.environ.get(FORWARDED_ENV, "").strip()
     return uvicorn.Config(
         app,
@@ -83,6 +93,17 @@ def serve(args: argparse.Namespace) -> int:
     rig = args.rig or "sim"
     try:
         check_rig(rig, args.config)  # a broken rig config fails here, before anything starts
+        sock = listen(args.host, args.port)
+    except ValueError as exc:
+        print(f"flyingball serve: error: {exc}", file=sys.stderr)
+        return 2
+    loop = LoopProcess(preload=LAB_CORE_MODULES)
+    loop.start()  # it imports the control code while this process imports the web side
+    import uvicorn
+
+    from server.api.app import ServerConfig, create_app
+
+    try:
         config = ServerConfig(
             data_dir=Path(args.data_dir),
             rig=rig,
@@ -91,10 +112,12 @@ def serve(args: argparse.Namespace) -> int:
             viser_host=args.host,
             viser_port=args.viser_port,
             ready_message=f"{ready_message(args.host, args.port)} ({_rig_label(rig, args.config)})",
+            loop_process=loop,
         )
-        sock = listen(args.host, args.port)
         app = create_app(config)
     except ValueError as exc:
+        loop.close()
+        sock.close()
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
         return 2
     server = uvicorn.Server(uvicorn_config(app, args.host, args.port))
@@ -112,6 +135,8 @@ def check_rig(rig: str, config: str | None) -> None:
     """``--rig`` and ``--config`` as ``serve`` takes them; raises ``ValueError`` naming the
     flag: the simulated rig, the emulated one (trying ``config`` if given) or a rig
     config file."""
+    if rig == "sim" and config is None:
+        return  # the default: nothing to read (nor the lab's modules to import for it)
     from server.lab import RIGS
     from server.rig.config import RigConfig
 
