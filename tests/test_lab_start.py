@@ -11,6 +11,8 @@ calls instead of running pip.
 
 from __future__ import annotations
 
+import importlib.util
+import os
 import subprocess
 import sys
 import tomllib
@@ -121,3 +123,30 @@ def test_a_failed_install_says_so_and_is_not_recorded(scratch_venv):
     assert not (scratch_venv / "flyingball-install.stamp").exists()
     (scratch_venv / "pip.exit").write_text("0")
     assert _ensure(scratch_venv).stdout.startswith("Installing the lab into")  # tried again
+
+
+def _compiled(source: Path) -> bool:
+    """Whether ``source`` has bytecode Python would use (recorded for its current mtime)."""
+    pyc = Path(importlib.util.cache_from_source(str(source)))
+    if not pyc.exists():
+        return False
+    recorded = int.from_bytes(pyc.read_bytes()[8:12], "little")
+    return recorded == int(source.stat().st_mtime) & 0xFFFFFFFF
+
+
+def test_ensure_venv_leaves_every_module_of_the_lab_compiled(scratch_venv):
+    """A start that may not write bytecode (the Pi's service under ProtectSystem=strict, a
+    shell with PYTHONDONTWRITEBYTECODE) finds the lab's modules compiled, after an install
+    and after a source changed since."""
+    sources = sorted([*(ROOT / "server").rglob("*.py"), *(ROOT / "sim").rglob("*.py")])
+    probe = ROOT / "sim" / "params.py"
+    Path(importlib.util.cache_from_source(str(probe))).unlink(missing_ok=True)
+    assert _ensure(scratch_venv).returncode == 0  # the first install
+    assert [s for s in sources if not _compiled(s)] == []
+    Path(importlib.util.cache_from_source(str(probe))).unlink()
+    stamp = scratch_venv / "flyingball-install.stamp"
+    os.utime(stamp, (0, 0))  # every source is newer than the last compile
+    again = _ensure(scratch_venv)
+    assert (again.returncode, again.stdout, again.stderr) == (0, "", "")
+    assert _compiled(probe)
+    assert len(_pip_calls(scratch_venv)) == 2  # compiled, not reinstalled
