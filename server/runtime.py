@@ -152,6 +152,7 @@ def _loop_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     parent = os.getppid()
+    gc.disable()  # imports make little garbage: collecting during them cost a tenth of them
     for name in preload:
         # a module that fails here fails again in the factory, which reports it
         with contextlib.suppress(Exception):
@@ -168,6 +169,7 @@ def _loop_main(
     _realtime_priority()
     gc.collect()
     gc.freeze()  # the core's long-lived objects no longer cost the collector time
+    gc.enable()
     samples: list[dict] = []
     lateness: list[float] = []
     dropped = 0
@@ -259,12 +261,14 @@ class LoopProcess:
             self.proc.start()
 
     def close(self, timeout: float = 5.0) -> None:
-        """End a process that got no factory (the server failed to start)."""
+        """Ask the process to end (a loop first puts its rig in the safe state); killed if
+        it has not within ``timeout`` s."""
         self.stop.set()
         if self.proc.pid is not None:
             self.proc.join(timeout)
             if self.proc.is_alive():
                 self.proc.kill()
+                self.proc.join(1.0)
 
 
 class LoopRuntime:
@@ -431,12 +435,7 @@ class LoopRuntime:
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop (the core puts the rig in its safe state) and the process."""
-        self._stop.set()
-        if self._proc.pid is not None:
-            self._proc.join(timeout)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(1.0)
+        self._process.close(timeout)
         if self._reader is not None:
             self._reader.join(2.0)
         self.running = False

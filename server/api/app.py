@@ -138,6 +138,8 @@ class Lab:
             names = ", ".join(sorted(self.store.presets))
             raise ValueError(f"preset: no preset named {name!r}; available: {names}")
         self.preset: Preset = self.store.presets[name]
+        if config.rig != "sim":  # a rig config's [model] is read now: a bad one fails here
+            _ = self.params
         self.latest: dict[str, Any] = {}
         self.events: deque[dict[str, Any]] = deque(maxlen=50)
         self.scene: Any = None

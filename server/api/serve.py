@@ -10,6 +10,7 @@ first.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import socket
@@ -99,6 +100,7 @@ def serve(args: argparse.Namespace) -> int:
         return 2
     loop = LoopProcess(preload=LAB_CORE_MODULES)
     loop.start()  # it imports the control code while this process imports the web side
+    gc.disable()  # imports make little garbage: collecting during them cost a tenth of them
     import uvicorn
 
     from server.api.app import ServerConfig, create_app
@@ -120,6 +122,9 @@ def serve(args: argparse.Namespace) -> int:
         sock.close()
         print(f"flyingball serve: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        gc.freeze()  # the modules' objects: the collector need not scan them again
+        gc.enable()
     server = uvicorn.Server(uvicorn_config(app, args.host, args.port))
     # uvicorn re-raises SIGTERM and Ctrl-C after its graceful shutdown; SIGTERM's default
     # action would end the process before Python's finalizers release the loop's queues.
