@@ -53,13 +53,15 @@ def test_second_start_offline_prints_the_address_first_and_answers(lab_start, tm
 
 @pytest.fixture
 def scratch_venv(tmp_path: Path) -> Path:
-    """A venv whose ``python -m pip ...`` appends its arguments to ``pip.log`` and exits
-    with the code in ``pip.exit`` (0 if absent); anything else runs the real Python."""
+    """A venv whose ``python`` counts its runs in ``runs.log``; ``python -m pip ...``
+    appends its arguments to ``pip.log`` and exits with the code in ``pip.exit`` (0 if
+    absent); anything else runs the real Python."""
     venv = tmp_path / "venv"
     (venv / "bin").mkdir(parents=True)
     python = venv / "bin" / "python"
     python.write_text(
         "#!/bin/sh\n"
+        f'echo run >>"{venv}/runs.log"\n'
         'if [ "$1" = -m ] && [ "$2" = pip ]; then\n'
         f'    echo "$*" >>"{venv}/pip.log"\n'
         f'    exit "$(cat "{venv}/pip.exit" 2>/dev/null || echo 0)"\n'
@@ -93,9 +95,12 @@ def test_ensure_venv_installs_once_then_runs_no_pip(scratch_venv):
         f"-m pip install -qq {build_requires}",
         "-m pip install -qq --no-build-isolation -e .",
     ]
+    runs = (scratch_venv / "runs.log").read_text().count("run")
     again = _ensure(scratch_venv)
     assert (again.returncode, again.stdout, again.stderr) == (0, "", "")
     assert len(_pip_calls(scratch_venv)) == 2  # no pip the second time
+    # nor any Python: nothing it would check changed since the install (0.1 s of CPU)
+    assert (scratch_venv / "runs.log").read_text().count("run") == runs
 
 
 def test_ensure_venv_reinstalls_for_a_missing_extra_or_changed_dependencies(scratch_venv):
