@@ -48,6 +48,7 @@ def served(data: Path, *args: str) -> Iterator[tuple[httpx.Client, subprocess.Po
         proc = _serve(data, port, "--rig", "emulated", *args, stdout=subprocess.PIPE)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0) as http:
+            _wait(http, lambda state: not state["viser_note"])  # the 3D view follows /healthz
             yield http, proc
     finally:
         proc.send_signal(signal.SIGTERM)
