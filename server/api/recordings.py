@@ -31,6 +31,8 @@ from server.telemetry import COLUMNS, csv_cell  # the columns of run.csv, writte
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
 FLUSH_PERIOD = 1.0  # s
+
+
 #: The columns the run summary needs, kept in memory at full precision while recording.
 _SUMMARY_COLUMNS = ("t", "mode", *sorted({c for cols in SOURCES.values() for c in cols}), "d_ref")
 _TEXT_COLUMNS = ("mode", "contact", "phase")
@@ -207,6 +209,7 @@ class Recorder:
         """Append samples; they reach the disk once the last flush is a second old."""
         if self._file is None:
             return
+
         for s in samples:
             self._pending.append([csv_cell(s.get(c, math.nan)) for c in COLUMNS])
             for c, values in self._columns.items():
