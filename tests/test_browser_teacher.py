@@ -140,4 +140,16 @@ def test_teacher_edits_a_preset_and_sees_the_run_graded(lab_server):
         assert shown["ball_lost"][1:] == ["false", "false", "PASS"]
         assert rec["id"] in page.inner_text("#results-id")
         page.locator("#results").screenshot(path=str(IMG / "criteria.png"))
+
+        # another exercise: the panel no longer shows class-pid's table as if it were its own
+        page.select_option("#preset-select", "test-balance")
+        page.click("#preset-activate")
+        lab_server.wait_for(lambda s: s["preset"] == "test-balance")
+        page.wait_for_selector("#results-id:has-text('no finished recording of this exercise')")
+        assert page.locator("#criteria-table tbody tr").count() == 0
+        page.select_option("#preset-select", "class-pid")  # back: its own results again
+        page.click("#preset-activate")
+        lab_server.wait_for(lambda s: s["preset"] == "class-pid")
+        page.wait_for_selector(f"#results-id:has-text('{rec['id']}')")
+        assert page.locator("#criteria-table tbody tr").count() == 3
         browser.close()

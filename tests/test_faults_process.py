@@ -89,7 +89,7 @@ def test_a_killed_server_leaves_a_readable_recording_missing_at_most_1_s(tmp_pat
         listed = {r["id"]: r for r in httpx.get(f"{base}/api/recordings").json()}
         served = httpx.get(f"{base}/api/recordings/{killed}.csv").text
         assert killed in listed and listed[killed]["active"] is False
-        assert len(_rows(served)) == len(rows)
+        assert listed[killed]["samples"] == len(_rows(served)) == len(rows)  # repaired sidecar
         termed, t_termed = _record_then_kill(base, proc, signal.SIGTERM)
     finally:
         if proc.poll() is None:

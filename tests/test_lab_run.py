@@ -214,7 +214,9 @@ def test_a_run_cut_short_by_a_safety_trip_fails_its_balance_criteria():
 
     preset = find_preset("thesis-pid")
     data = preset.to_dict()
-    data["sensor"]["latency"] = 0.25  # no frame for 250 ms: the supervisor levels the beam
+    # 9 frames in 10 lost: within the first second the ball goes unseen for 0.2 s (seven
+    # lost in a row) and the supervisor levels the beam (a long latency alone no longer does)
+    data["sensor"]["drop_rate"] = 0.9
     s = run_preset(Preset.from_dict(data), duration=1.0)
     rows = {c["name"]: c for c in s["criteria"]}
     assert not rows["settling_time"]["pass"]

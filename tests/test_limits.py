@@ -192,6 +192,27 @@ def test_a_full_disk_leaves_whole_rows_and_no_stray_file(tmp_path: Path) -> None
     assert sorted(p.suffix for p in folder.iterdir()) == [".csv", ".json"]
 
 
+def test_a_disk_full_later_keeps_the_rows_already_written(tmp_path: Path) -> None:
+    """Rows flushed before the disk filled stay whole; the rows of the failed flush are cut
+    back to the last whole row; no temporary file is left, even before the next start."""
+    recorder = Recorder(tmp_path)
+    rec_id = recorder.start("later", {})
+    recorder.write([_sample(k * 0.005) for k in range(10)])
+    recorder._flush()  # these 10 reach the disk
+    folder = tmp_path / "recordings"
+    kept = (folder / f"{rec_id}.csv").read_bytes()
+    recorder._file = _FullDisk(recorder._file, room=150)  # part of one more row fits
+    recorder.write([_sample(0.05 + k * 0.005) for k in range(100)])
+    with pytest.raises(OSError, match="No space"):
+        recorder.stop()
+    data = (folder / f"{rec_id}.csv").read_bytes()
+    assert data == kept and data.count(b"\r\n") == 11  # the header and 10 whole rows
+    assert not [p.name for p in folder.iterdir() if p.suffix not in (".csv", ".json")]
+    Recorder(tmp_path)  # the next start completes the sidecar from the file
+    meta = json.loads((folder / f"{rec_id}.json").read_text())
+    assert meta["samples"] == 10 and meta["stopped"]
+
+
 def test_a_failed_start_leaves_no_csv(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     recorder = Recorder(tmp_path)
 

@@ -152,3 +152,16 @@ def test_the_teachers_edit_of_the_running_preset_does_not_restart_it():
     assert core.status()["reference"]["d"] == 0.03  # clipped into the new range
     reply = core.apply({"type": "preset", "preset": edited, "restart": True})
     assert reply["restarted"] is True and len(core.program) == 3
+
+
+def test_every_shipped_preset_tells_a_first_time_student_what_to_do() -> None:
+    """The page's goal line is the preset's description: none is empty, none is a copy
+    of another preset's, and every exercise (ex01-ex08) has its handout."""
+    presets, errors = load_presets(shipped_presets_dir())
+    assert not errors and len(presets) >= 13
+    goals = {name: p.description.strip() for name, p in presets.items()}
+    assert all(len(goal) >= 30 for goal in goals.values()), goals
+    assert len(set(goals.values())) == len(goals)
+    for name, preset in presets.items():
+        if name.startswith("ex"):
+            assert preset.handout and (shipped_presets_dir() / preset.handout).is_file(), name

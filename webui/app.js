@@ -24,7 +24,7 @@ const app = {
   sliding: false, // the reference slider is being dragged
   presets: null, // GET /api/presets (teacher)
   editing: null, // the preset being edited: { name, base, fresh }
-  shownResults: "",
+  shownResults: null, // the recording whose results the panel shows
 };
 
 // say, errorText and request come from common.js (shared with the calibration page).
@@ -162,7 +162,9 @@ function onEvent(msg) {
 }
 
 function onState(st) {
+  const switched = app.state && app.state.preset !== st.preset;
   app.state = st;
+  if (switched) loadRecordings(); // another exercise: its own results, not the last one's
   setBadge("mode", `mode ${st.mode || "?"}${st.phase ? " / " + st.phase : ""}`);
   const ok = !st.safety || st.safety.ok;
   setBadge("safety", ok ? "safe" : `stopped: ${st.safety.reason}`, ok ? "on" : "off");
@@ -729,8 +731,19 @@ async function loadRecordings() {
     }
     ul.append(li);
   }
-  const last = list.find((r) => !r.active);
+  // the results shown are the newest finished run of the exercise now active, never
+  // another exercise's table left over from before the teacher switched presets
+  const preset = app.state ? app.state.preset : undefined;
+  const last = list.find((r) => !r.active && r.preset_name === preset);
   if (last && last.criteria && last.id !== app.shownResults) showResults(last);
+  else if (!last && app.shownResults !== null) clearResults();
+}
+
+function clearResults() {
+  app.shownResults = null;
+  $("results-id").textContent = "no finished recording of this exercise yet";
+  $("criteria-table").querySelector("tbody").innerHTML = "";
+  $("results-verdict").textContent = "";
 }
 
 // A criterion's value in the page's units (mm, %, s); null: not measured (e.g. never settled).
