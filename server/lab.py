@@ -32,7 +32,8 @@ from sim.params import Params
 ANGLE_LIMIT = 1.2
 
 
-#: commands refused while the teacher calibrates the camera (stop and hold still work)
+#: commands refused while the teacher calibrates the camera (stop and hold still work;
+#: either leaves the calibrate mode and cancels the step)
 _BLOCKED_WHILE_CALIBRATING = ("mode", "reference", "gains", "preset", "sim_reset", "sim_push")
 
 
@@ -140,9 +141,7 @@ class LabCore:
         self.t, self.t_next = t, t + self.period
         self._play_program(t)
         r = self.rig.read(t)
-        if self.calibration is not None and self.calibration.observe(
-            r, self.supervisor, self.period
-        ):
+        if self.calibration is not None and self.calibration.observe(r, self.supervisor):
             self._end_calibration()
         sup = self.supervisor
         tk = sup.step(r)
@@ -349,6 +348,8 @@ class LabCore:
                         )  # fmt: skip
                     self.calibration = CalibrationSession(self.rig)
                     self.program = []  # the exercise's program must not move the beam
+                    if mode == Mode.HOLD:  # stopped, the motor stays off until hold
+                        self.supervisor.calibrate(self.t, "camera calibration started")
                     self._events.append(
                         {
                             "kind": "calibration",
@@ -362,8 +363,8 @@ class LabCore:
                     return {"active": False}
                 raise CommandError("action", "no calibration in progress: start one first")
             if action == "finish":
-                if self.supervisor.mode == Mode.HOLD:
-                    self.calibration.finish()  # ends once the beam is level again
+                if self.supervisor.mode in (Mode.HOLD, Mode.CALIBRATE):
+                    self.calibration.finish(self.supervisor, self.t)  # ends once level
                 elif hasattr(self.rig, "place_ball"):
                     raise CommandError(
                         "mode", "finish in hold: the beam goes level and the ball is put back"
@@ -377,6 +378,8 @@ class LabCore:
 
     def _end_calibration(self) -> None:
         session, self.calibration = self.calibration, None
+        if self.supervisor.mode == Mode.CALIBRATE:
+            self.supervisor.request_mode("hold", self.t, "camera calibration finished")
         if hasattr(self.rig, "place_ball") and session.settled():  # emulated: ball back on
             self.rig.place_ball(self.preset.ball_initial)
         self._events.append(
@@ -407,9 +410,7 @@ class LabCore:
         self.preset = preset
         if changed:
             sup.set_gains(changed, self.t)
-        sup.machine.enabled = {Mode(m) for m in preset.modes} & (
-            set(sup.factories) | {Mode.STOP}
-        ) | {Mode.HOLD, Mode.STOP}
+        sup.machine.enabled = {Mode(m) for m in preset.modes} & set(sup.factories)
         sup.set_reference(min(max(sup.d_ref, preset.d_min), preset.d_max))
         if isinstance(self.rig, SimRig) and preset.sensor != old.sensor:
             self.rig.set_sensor(**preset.sensor)

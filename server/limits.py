@@ -5,7 +5,7 @@ The API's request models (``server.api.models``), the preset-file checks
 limits in ``/api/state`` and the OpenAPI schema are all built from these, so a range
 is written once and every path refuses a value outside it with the same words
 (:meth:`Limit.refusal`). The active preset narrows some of them (its gains' and
-reference's ranges); the mode names come from :class:`server.control.modes.Mode`, the
+reference's ranges); the mode names come from :data:`server.control.modes.USER_MODES`, the
 gains' widest ranges from ``server.control.gains``.
 """
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from server.control.gains import PIPELINE_GAINS, Gain
-from server.control.modes import Mode
+from server.control.modes import USER_MODES
 from sim.params import Params
 
 
@@ -51,8 +51,9 @@ class Limit:
         return {"min": self.lo, "max": self.hi, "unit": self.unit}
 
 
-#: Every mode a preset may allow and a command may ask for.
-MODES: tuple[str, ...] = tuple(m.value for m in Mode)
+#: Every mode a preset may allow and a command may ask for (not calibrate: only the
+#: calibration page enters it).
+MODES: tuple[str, ...] = tuple(m.value for m in USER_MODES)
 
 #: Every gain's widest range, whichever pipeline has it (a preset narrows it; the two
 #: pipelines share the cascade's gains).

@@ -53,6 +53,9 @@ def test_roles_lease_and_validation(lab_server):
         assert r.status_code == 422 and r.json()["field"] == "mode"
         r = http.post("/api/mode", json={"mode": "fly"}, headers=auth)
         assert r.status_code == 422  # pydantic names the allowed literals
+        r = http.post("/api/mode", json={"mode": "calibrate"}, headers=auth)
+        assert r.status_code == 422 and r.json()["field"] == "mode"  # the calibration page's
+        assert "'calibrate'" not in r.json()["message"]  # not among the modes it names
         r = http.put(
             "/api/reference",
             content=b'{"d": NaN}',

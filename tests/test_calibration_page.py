@@ -171,33 +171,48 @@ def test_the_sim_rig_has_no_camera_images(lab_server):
     assert "no camera images" in r.json()["detail"] and "--rig emulated" in r.json()["detail"]
 
 
-def test_the_beam_moves_only_in_hold_on_a_teachers_step():
-    """LabCore on the emulated rig, on the virtual clock: a stop cancels the step and the
-    beam stays put; finishing levels the beam and puts the ball back (no safety trip)."""
+def test_the_beam_moves_only_in_calibrate_mode_on_a_teachers_step():
+    """LabCore on the emulated rig, on the virtual clock: calibration is the supervisor's
+    calibrate mode (no mode request enters it, the ball-not-seen rule does not fire with
+    the ball removed); a stop cancels the step and the beam stays put; finishing levels
+    the beam, puts the ball back and ends in hold (no safety trip)."""
     core = LabCore(Preset.from_dict({"name": "x", "modes": ["hold", "balance"],
                                      "initial_mode": "hold"}), rig="emulated")  # fmt: skip
     ticks = iter(range(100_000))
+    modes = set()
 
     def run(seconds: float) -> None:
         for _ in range(round(seconds / core.period)):
-            core.tick(next(ticks) * core.period)
+            modes.add(core.tick(next(ticks) * core.period)["mode"])
 
     def cal(action: str, **kw) -> dict:
         return core.apply({"type": "calibration", "action": action, **kw})
 
     try:
         run(0.1)
+        with pytest.raises(CommandError, match="mode: ") as exc:
+            core.apply({"type": "mode", "mode": "calibrate"})
+        assert exc.value.field == "mode" and core.supervisor.mode.value == "hold"
         cal("start")
+        modes.clear()
         run(1.0)
         assert abs(core.rig.truth().theta) < 1e-3  # started: nothing moves by itself
+        assert modes == {"calibrate"}  # the ball is off the beam: no "ball not seen" hold
+        with pytest.raises(CommandError, match="mode: ") as exc:
+            core.apply({"type": "mode", "mode": "calibrate"})
+        assert exc.value.field == "mode"
         cal("move", step=3)  # 60 deg, at 2 rad/s
         run(0.25)
         theta = core.rig.truth().theta
         assert 0.3 < theta < 0.7  # turning
+        assert core.supervisor.mode.value == "calibrate" and modes == {"calibrate"}
         core.apply({"type": "mode", "mode": "stop"})
         run(0.05)
-        assert cal("status")["step"] is None  # the stop cancelled the step
-        with pytest.raises(CommandError, match="mode: the beam moves only in hold"):
+        status = cal("status")
+        assert core.supervisor.mode.value == "stop"
+        assert status["step"] is None and "step 3" in status["failure"]
+        assert "cancelled" in status["failure"]  # the stop cancelled the step
+        with pytest.raises(CommandError, match="mode: the beam moves only from hold"):
             cal("move", step=4)
         with pytest.raises(CommandError, match="mode: finish in hold"):
             cal("finish")
@@ -205,10 +220,11 @@ def test_the_beam_moves_only_in_hold_on_a_teachers_step():
             core.apply({"type": "mode", "mode": "balance"})
         core.apply({"type": "mode", "mode": "hold"})  # re-arm: hold levels the beam
         run(2.0)
-        assert abs(core.rig.truth().theta) < 0.02
+        assert abs(core.rig.truth().theta) < 0.02 and core.supervisor.mode.value == "hold"
         cal("move", step=3)
         run(2.0)
         assert core.rig.truth().theta == pytest.approx(np.pi / 3, abs=np.radians(1.0))
+        assert core.supervisor.mode.value == "calibrate"
         cal("finish")
         run(2.0)
         assert not cal("status")["active"]

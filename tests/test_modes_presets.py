@@ -35,6 +35,29 @@ def test_unknown_mode_and_disabled_mode():
         m.request("balance_round", 0.0, "x")
 
 
+def test_calibrate_is_the_labs_own_mode_never_a_mode_request():
+    """Calibrate is entered by the lab (the calibration page) from hold only, is never
+    offered as a user's mode, and leaves to hold or stop."""
+    m = ModeMachine(enabled={Mode.BALANCE})
+    assert "calibrate" not in m.allowed()
+    with pytest.raises(ModeError, match="cannot go from 'hold' to 'calibrate'") as err:
+        m.request("calibrate", 0.0, "student")
+    assert err.value.field == "mode"
+    m.request("balance", 0.1, "student")
+    with pytest.raises(ModeError, match="'balance' to 'calibrate'"):
+        m.request(Mode.CALIBRATE, 0.2, "calibration page", by_lab=True)
+    m.request("hold", 0.3, "student")
+    m.request(Mode.CALIBRATE, 0.4, "calibration page", by_lab=True)
+    assert m.mode == Mode.CALIBRATE and m.allowed() == ["hold", "stop"]
+    with pytest.raises(ModeError, match="allowed from 'calibrate': hold, stop"):
+        m.request("balance", 0.5, "student")
+    m.request("stop", 0.6, "button")
+    with pytest.raises(ModeError, match="'stop' to 'calibrate'"):
+        m.request(Mode.CALIBRATE, 0.7, "calibration page", by_lab=True)
+    with pytest.raises(PresetError, match="unknown mode 'calibrate'"):
+        Preset.from_dict({"name": "x", "modes": ["hold", "calibrate"]})
+
+
 def test_shipped_presets_load_and_round_trip():
     presets, errors = load_presets(shipped_presets_dir())
     assert errors == []

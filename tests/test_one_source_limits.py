@@ -16,7 +16,7 @@ import pytest
 import websockets
 
 from server.commands import CommandError
-from server.control.modes import Mode
+from server.control.modes import USER_MODES
 from server.lab import LabCore
 from server.presets import Preset, PresetError, shipped_presets_dir
 from sim import Params
@@ -155,7 +155,8 @@ def test_a_push_out_of_range_says_its_range_for_the_page(lab_server):
 
 
 def test_the_mode_names_are_the_mode_machines_on_every_path(lab_server):
-    names = [m.value for m in Mode]
+    names = [m.value for m in USER_MODES]  # calibrate: the calibration page's, no user's
+    assert "calibrate" not in names
     schema = httpx.get(f"{lab_server.url}/openapi.json").json()
     assert schema["components"]["schemas"]["ModeCommand"]["properties"]["mode"]["enum"] == names
     with lab_server.client() as http:

@@ -143,6 +143,7 @@ def test_strict_types_on_the_websocket_name_the_field(lab_server):
         ('{"type": "reference", "d": "0.02"}', "d"),
         ('{"type": "reference", "d": -Infinity}', "d"),
         ('{"type": "mode", "mode": "throw", "release": true}', "release"),
+        ('{"type": "mode", "mode": "calibrate"}', "mode"),  # the calibration page's own
     ]
 
     async def run():

@@ -1,9 +1,9 @@
 """What a mode's controller sees each tick (:class:`Estimate`) and returns (:class:`Action`).
 
-Every mode (hold, balance, balance_round, throw, revolve) is a :class:`Behaviour`: the
-supervisor feeds it the current estimate and turns its action into a motor command
-(a beam-angle reference goes through the cascade motor control; a torque goes to the
-motor directly, plus ``torque_ff``).
+Every mode (hold, balance, balance_round, throw, revolve, calibrate) is a
+:class:`Behaviour`: the supervisor feeds it the current estimate and turns its action
+into a motor command (a beam-angle reference goes through the cascade motor control; a
+torque goes to the motor directly, plus ``torque_ff``).
 """
 
 from __future__ import annotations

@@ -13,12 +13,21 @@ class Mode(StrEnum):
     THROW = "throw"  # approach, wind-up, launch, flight, catch, balance
     REVOLVE = "revolve"  # half turn carrying the ball over the rounded end
     STOP = "stop"  # motor off: the safe state
+    CALIBRATE = "calibrate"  # the camera calibration turns the beam to a marker, ball off
+
+
+#: The modes a user may ask for and a preset may list; calibrate is the lab's own (the
+#: calibration page enters it), so no mode request, preset or mode button offers it.
+USER_MODES: tuple[Mode, ...] = tuple(m for m in Mode if m != Mode.CALIBRATE)
+#: Every exercise has these, whatever its preset lists.
+_ALWAYS = frozenset({Mode.HOLD, Mode.STOP, Mode.CALIBRATE})
 
 
 #: Allowed transitions. STOP is reachable from everywhere and leaves only to HOLD
-#: (re-arming is a deliberate act); a throw or revolve that finishes moves to BALANCE.
+#: (re-arming is a deliberate act); a throw or revolve that finishes moves to BALANCE;
+#: CALIBRATE is entered from HOLD (the beam level, the motor on) and leaves to HOLD.
 TRANSITIONS: dict[Mode, frozenset[Mode]] = {
-    Mode.HOLD: frozenset({Mode.HOLD, Mode.BALANCE, Mode.BALANCE_ROUND, Mode.STOP}),
+    Mode.HOLD: frozenset({Mode.HOLD, Mode.BALANCE, Mode.BALANCE_ROUND, Mode.STOP, Mode.CALIBRATE}),
     Mode.BALANCE: frozenset(
         {Mode.HOLD, Mode.BALANCE, Mode.BALANCE_ROUND, Mode.THROW, Mode.REVOLVE, Mode.STOP}
     ),
@@ -26,6 +35,7 @@ TRANSITIONS: dict[Mode, frozenset[Mode]] = {
     Mode.THROW: frozenset({Mode.HOLD, Mode.BALANCE, Mode.STOP}),
     Mode.REVOLVE: frozenset({Mode.HOLD, Mode.BALANCE, Mode.STOP}),
     Mode.STOP: frozenset({Mode.HOLD, Mode.STOP}),
+    Mode.CALIBRATE: frozenset({Mode.HOLD, Mode.STOP, Mode.CALIBRATE}),
 }
 
 
@@ -55,26 +65,40 @@ class ModeMachine:
 
     def __init__(self, initial: Mode = Mode.HOLD, enabled: set[Mode] | None = None) -> None:
         self.mode = initial
-        self.enabled = set(Mode) if enabled is None else enabled | {Mode.HOLD, Mode.STOP}
+        self.enabled = set(Mode) if enabled is None else enabled
         self.log: list[Transition] = []
 
-    def allowed(self) -> list[str]:
-        return sorted(m.value for m in TRANSITIONS[self.mode] if m in self.enabled)
+    @property
+    def enabled(self) -> set[Mode]:
+        """The modes this exercise may enter: the preset's, and hold, stop and calibrate."""
+        return self._enabled
 
-    def check(self, requested: str | Mode) -> Mode:
-        """The mode ``requested`` names if it may be entered now, else :class:`ModeError`."""
+    @enabled.setter
+    def enabled(self, modes: set[Mode]) -> None:
+        self._enabled = set(modes) | _ALWAYS
+
+    def allowed(self) -> list[str]:
+        """The modes a user may ask for now (calibrate is never one)."""
+        return sorted(m.value for m in TRANSITIONS[self.mode] & self.enabled if m in USER_MODES)
+
+    def check(self, requested: str | Mode, by_lab: bool = False) -> Mode:
+        """The mode ``requested`` names if it may be entered now, else :class:`ModeError`.
+        Only the lab itself (``by_lab``) enters a mode that is not a user's."""
         value = requested.value if isinstance(requested, Mode) else requested
         try:
             target = Mode(value)
         except ValueError:
             raise ModeError(self.mode, str(value), self.allowed()) from None
-        if target not in TRANSITIONS[self.mode] or target not in self.enabled:
+        legal = target in TRANSITIONS[self.mode] and target in self.enabled
+        if not legal or not (by_lab or target in USER_MODES):
             raise ModeError(self.mode, target.value, self.allowed())
         return target
 
-    def request(self, requested: str | Mode, t: float, reason: str) -> Transition:
+    def request(
+        self, requested: str | Mode, t: float, reason: str, by_lab: bool = False
+    ) -> Transition:
         """Move to ``requested`` or raise :class:`ModeError`."""
-        target = self.check(requested)
+        target = self.check(requested, by_lab)
         tr = Transition(t, self.mode, target, reason)
         self.mode = target
         self.log.append(tr)

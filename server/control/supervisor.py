@@ -22,6 +22,7 @@ from typing import Any
 
 from server.control.balance import Hold, ThesisBalance
 from server.control.behaviour import Action, Behaviour, Estimate
+from server.control.calibration_move import CalibrationMove
 from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
 from server.control.modes import Mode, ModeMachine, Transition
 from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
@@ -95,6 +96,7 @@ class Supervisor:
         self.factories: dict[Mode, Callable[..., Behaviour]] = {
             Mode.HOLD: lambda **_: Hold(),
             Mode.BALANCE: lambda **_: self._balance(),
+            Mode.CALIBRATE: lambda **_: CalibrationMove(),
             **(behaviours or {}),
         }
         available = set(self.factories) | {Mode.STOP}
@@ -167,11 +169,27 @@ class Supervisor:
         return self.machine.mode
 
     def request_mode(self, mode: str, t: float, reason: str, **kwargs: Any) -> Transition:
-        """Enter ``mode`` (raises :class:`~server.control.modes.ModeError` if illegal)."""
-        target = self.machine.check(mode)
+        """Enter ``mode`` (raises :class:`~server.control.modes.ModeError` if illegal or
+        not a user's mode)."""
+        return self._enter(self.machine.check(mode), t, reason, **kwargs)
+
+    def calibrate(self, t: float, reason: str) -> Transition:
+        """Enter calibrate, the camera calibration's mode (from hold, else
+        :class:`~server.control.modes.ModeError`): the beam stays level until a step."""
+        return self._enter(self.machine.check(Mode.CALIBRATE, by_lab=True), t, reason)
+
+    def turn_beam(self, angle: float, t: float, reason: str) -> None:
+        """Turn the beam to ``angle``, rad, at :data:`~server.control.calibration_move.
+        RAMP_RATE` in calibrate mode (entered from hold first)."""
+        if self.machine.mode != Mode.CALIBRATE:
+            self.calibrate(t, reason)
+        assert isinstance(self.behaviour, CalibrationMove)
+        self.behaviour.turn_to(angle)
+
+    def _enter(self, target: Mode, t: float, reason: str, **kwargs: Any) -> Transition:
         # build first: a manoeuvre that cannot be planned leaves the mode unchanged
         behaviour = Hold() if target == Mode.STOP else self.factories[target](**kwargs)
-        tr = self.machine.request(target, t, reason)
+        tr = self.machine.request(target, t, reason, by_lab=True)  # checked by the caller
         self._mode_since = t
         self._revolve_done = False
         self.behaviour = behaviour
@@ -246,7 +264,8 @@ class Supervisor:
         # before the camera's first frame (a latency of up to 0.3 s) no mode has seen the
         # ball, and each behaviour keeps the beam level without one
         unseen = r.t - max(self._last_found_arrival, self._mode_since)
-        if r.camera is not None and mode not in (Mode.HOLD, Mode.THROW) and unseen > BALL_TIMEOUT:
+        ball_modes = mode not in (Mode.HOLD, Mode.THROW, Mode.CALIBRATE)  # calibrate: ball off
+        if r.camera is not None and ball_modes and unseen > BALL_TIMEOUT:
             self.request_mode("hold", r.t, f"ball not seen for more than {BALL_TIMEOUT * 1e3:g} ms")
             self.events.append(
                 {"kind": "safety", "t": r.t, "message": "ball not found: beam level"}

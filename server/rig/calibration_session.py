@@ -6,14 +6,16 @@ The web side gets a small JPEG on request (downscaled, white-balanced, the detec
 mask tinted green, upright), encoded on demand and at most every ``VIEW_INTERVAL`` s of
 loop time (faster requests get the last one), never inside a tick.
 
-The 12 steps of :func:`server.rig.calibration.marker_steps`: a step moves the beam in
-hold mode to its angle (a ramp of ``RAMP_RATE``, to the equivalent angle nearest the
-beam within the motor's limits) and, on the emulated rig, shows the marker in place of
-the ball. A capture waits until the beam has settled there, then takes the median pixel
-of ``SAMPLES`` detections (of at most ``MAX_FRAMES`` frames) from the rig's own detector;
-the marker's world point uses the beam angle the encoder measured while capturing.
-The beam only moves on a teacher's step command and only while the lab is in hold;
-leaving hold cancels the step (the beam stays where hold puts it).
+The 12 steps of :func:`server.rig.calibration.marker_steps`: a step turns the beam to
+its angle in the supervisor's calibrate mode (:mod:`server.control.calibration_move`: a
+ramp, to the equivalent angle nearest the beam within the motor's limits) and, on the
+emulated rig, shows the marker in place of the ball. A capture waits until the beam has
+settled there, then takes the median pixel of ``SAMPLES`` detections (of at most
+``MAX_FRAMES`` frames) from the rig's own detector; the marker's world point uses the
+beam angle the encoder measured while capturing. Starting in hold enters calibrate (the
+beam stays level); the beam only moves on a teacher's step command, from hold or
+calibrate. Leaving calibrate (a stop, or hold) cancels the step; the session goes on,
+and the next step, after hold has re-armed a stopped lab, enters calibrate again.
 
 White balance is a pair of colour gains (red, blue relative to green) applied to the
 detector's channel weights, so detection sees exactly the white-balanced image the view
@@ -31,7 +33,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from server.control.balance import Hold
 from server.control.modes import Mode
 from server.rig.calibration import (
     Calibration,
@@ -52,7 +53,6 @@ SETTING_LIMITS: dict[str, tuple[float, float]] = {
 STEPS = len(marker_steps())
 VIEW_SIZE = 240  # px, longer side of the view image
 VIEW_INTERVAL = 0.1  # s of loop time between two encodes
-RAMP_RATE = 2.0  # rad/s, how fast a step turns the beam
 SETTLE_ANGLE = math.radians(1.0)  # rad: the beam is at the step within this ...
 SETTLE_RATE = 0.05  # rad/s: ... and slower than this
 SETTLE_TIMEOUT = 10.0  # s a capture waits for the beam to settle
@@ -129,20 +129,18 @@ class CalibrationSession:
         return hardware
 
     # -- the tick ---------------------------------------------------------------------------
-    def observe(self, r: RigReading, supervisor: Any, period: float) -> bool:
-        """Follow one tick: ramp the hold level, collect capture frames. True when a
-        finishing session is done (the beam is level again)."""
+    def observe(self, r: RigReading, supervisor: Any) -> bool:
+        """Follow one tick: collect capture frames. True when a finishing session is done
+        (the beam is level again, or the lab left calibrate and cannot level it)."""
         self.reading = r
-        if supervisor.mode != Mode.HOLD or not isinstance(supervisor.behaviour, Hold):
-            if self.target is not None or self.capture is not None:
-                self._fail("the lab left hold mode: the step was cancelled")
-                self.step = self.target = None
-            return self.finishing  # a finishing session cannot level the beam: it ends
-        if self.target is None:
-            return False
-        hold = supervisor.behaviour
-        dl = self.target - hold.level
-        hold.level += max(-RAMP_RATE * period, min(RAMP_RATE * period, dl))
+        if supervisor.mode != Mode.CALIBRATE:
+            if self.step is not None:
+                self.failure = (
+                    f"step {self.step + 1}: the lab left calibrate mode for "
+                    f"{supervisor.mode.value}: the step was cancelled"
+                )
+            self.step = self.target = self.capture = None
+            return self.finishing
         settled = self.settled()
         if self.finishing:
             return settled
@@ -210,7 +208,7 @@ class CalibrationSession:
         if action == "settings":
             self.set_settings(c)
         elif action == "move":
-            self.move(self._step(c), supervisor)
+            self.move(self._step(c), supervisor, t)
         elif action == "capture":
             self.start_capture(self._step(c), t)
         elif action == "fit":
@@ -243,14 +241,18 @@ class CalibrationSession:
         weights = (w[0] * s["red_gain"], w[1], w[2] * s["blue_gain"])
         return dataclasses.replace(self.base, threshold=s["threshold"], weights=weights)
 
-    def move(self, step: int, supervisor: Any) -> None:
-        """Send the beam to ``step``'s angle (hold mode only) and show its marker."""
-        if supervisor.mode != Mode.HOLD:
+    def move(self, step: int, supervisor: Any, t: float) -> None:
+        """Send the beam to ``step``'s angle (from hold or calibrate) and show its marker."""
+        if supervisor.mode not in (Mode.HOLD, Mode.CALIBRATE):
             raise CalibrationError(
-                "mode", f"the beam moves only in hold mode (the lab is in {supervisor.mode.value})"
+                "mode",
+                f"the beam moves only from hold (the lab is in {supervisor.mode.value}): "
+                "put the lab in hold first",
             )
         angle, d = marker_steps()[step]
-        self.step, self.target = step, self._reachable(angle)
+        target = self._reachable(angle)
+        supervisor.turn_beam(target, t, f"calibration step {step + 1}")
+        self.step, self.target = step, target
         self.capture = None
         self.finishing = False
         if hasattr(self.rig, "marker"):  # emulated: the marker the teacher would uncover
@@ -302,11 +304,14 @@ class CalibrationSession:
         detector["weights"] = list(detector["weights"])
         return {"camera": self.result.to_table(), "detector": detector}
 
-    def finish(self) -> None:
-        """Level the beam (the nearest level angle); the session ends once it is there."""
+    def finish(self, supervisor: Any, t: float) -> None:
+        """Level the beam (the nearest level angle, in calibrate mode); the session ends
+        once it is there."""
         self.capture = None
         theta = self.reading.theta if self.reading is not None else 0.0
-        self.step, self.target = None, math.pi * round(theta / math.pi)
+        level = math.pi * round(theta / math.pi)
+        supervisor.turn_beam(level, t, "calibration finishing: beam level")
+        self.step, self.target = None, level
         self.finishing = True
         if hasattr(self.rig, "marker"):
             self.rig.marker = None

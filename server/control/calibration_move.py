@@ -1,0 +1,38 @@
+"""The calibrate mode's behaviour: the beam held at a target angle reached by a ramp.
+
+The camera calibration (:mod:`server.rig.calibration_session`) shows the camera a marker
+at each of 12 beam angles with the ball taken off, so like hold it ignores the ball; the
+session sets the target through :meth:`server.control.supervisor.Supervisor.turn_beam`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from server.control.behaviour import Action, Estimate
+
+RAMP_RATE = 2.0  # rad/s, how fast the beam turns to a new target
+
+
+class CalibrationMove:
+    """Beam at ``target`` (rad), reached at ``RAMP_RATE``; until a target is set, at the
+    level angle nearest the beam (as hold keeps it, so entering the mode moves nothing)."""
+
+    def __init__(self) -> None:
+        self.level = 0.0  # the beam-angle reference, rad
+        self.target: float | None = None
+
+    def start(self, est: Estimate) -> None:
+        self.level = math.pi * round(est.theta / math.pi)
+
+    def turn_to(self, angle: float) -> None:
+        """Ramp the beam from where the reference is to ``angle``, rad."""
+        self.target = angle
+
+    def update(self, est: Estimate, dt: float) -> Action:
+        if self.target is None or self.level == self.target:
+            return Action(theta_ref=self.level, phase="holding")
+        step = RAMP_RATE * dt
+        gap = self.target - self.level
+        self.level = self.target if abs(gap) <= step else self.level + math.copysign(step, gap)
+        return Action(theta_ref=self.level, phase="turning")
