@@ -228,6 +228,9 @@ function modeHint(st) {
     const sim = st.rig === "sim" ? "; on the simulator it also puts a fallen ball back" : "";
     return `Stopped${why}. Press hold to re-arm the rig${sim}. Then choose a mode.`;
   }
+  if (st.mode === "calibrate") {
+    return "The teacher is calibrating the camera (the ball is off the beam): the controls return when it finishes.";
+  }
   const next = st.limits.modes.find((m) => m !== "hold" && m !== "stop");
   if (st.mode === "hold" && next === "balance_round" && st.rig === "sim") {
     return "The ball is off the tip: press Reset ball to put it back there and balance it.";
