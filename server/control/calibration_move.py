@@ -9,21 +9,20 @@ from __future__ import annotations
 
 import math
 
+from server.control.balance import Hold
 from server.control.behaviour import Action, Estimate
 
 RAMP_RATE = 2.0  # rad/s, how fast the beam turns to a new target
 
 
-class CalibrationMove:
+class CalibrationMove(Hold):
     """Beam at ``target`` (rad), reached at ``RAMP_RATE``; until a target is set, at the
-    level angle nearest the beam (as hold keeps it, so entering the mode moves nothing)."""
+    level angle nearest the beam (hold's, so entering the mode moves nothing). ``level``
+    is the beam-angle reference, rad."""
 
     def __init__(self) -> None:
-        self.level = 0.0  # the beam-angle reference, rad
+        super().__init__()
         self.target: float | None = None
-
-    def start(self, est: Estimate) -> None:
-        self.level = math.pi * round(est.theta / math.pi)
 
     def turn_to(self, angle: float) -> None:
         """Ramp the beam from where the reference is to ``angle``, rad."""

@@ -186,10 +186,10 @@ class Supervisor:
         assert isinstance(self.behaviour, CalibrationMove)
         self.behaviour.turn_to(angle)
 
-    def _enter(self, target: Mode, t: float, reason: str, **kwargs: Any) -> Transition:
+    def _enter(self, entering: Mode, t: float, reason: str, /, **kwargs: Any) -> Transition:
         # build first: a manoeuvre that cannot be planned leaves the mode unchanged
-        behaviour = Hold() if target == Mode.STOP else self.factories[target](**kwargs)
-        tr = self.machine.request(target, t, reason, by_lab=True)  # checked by the caller
+        behaviour = Hold() if entering == Mode.STOP else self.factories[entering](**kwargs)
+        tr = self.machine.request(entering, t, reason, by_lab=True)  # checked by the caller
         self._mode_since = t
         self._revolve_done = False
         self.behaviour = behaviour
