@@ -21,7 +21,7 @@ from server.rig_io import MotorCommand, RigReading
 #: sixteen are the contract of run.csv (scripts read them); new ones go at the end.
 COLUMN_MEANINGS: dict[str, str] = {
     "t": "loop time, s (monotonic for the life of the server)",
-    "mode": "the supervisor's mode",
+    "mode": "the supervisor's mode (`calibrate` while the calibration page turns the beam)",
     "phase": "the mode's step, e.g. wind-up, flight",
     "contact": "truth: flat, rounded, flight or lost (unknown on hardware)",
     "theta": "beam angle from the encoder, rad",

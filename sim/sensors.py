@@ -105,6 +105,12 @@ class CameraSensor:
         """Change settings; frames already in transit keep their arrival times."""
         self.settings = settings
 
+    def discard(self) -> None:
+        """Forget every frame exposed so far (the simulated world was reset): the next
+        frame read is one exposed after now; the sequence numbers go on."""
+        self._in_transit.clear()
+        self.newest = None
+
     def due(self, t: float) -> bool:
         """A frame is to be captured at or before ``t``."""
         return self.next_capture <= t + 1e-12

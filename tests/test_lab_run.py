@@ -229,3 +229,19 @@ def test_a_refused_mode_names_the_field_once():
     with pytest.raises(CommandError) as err:
         lab.apply({"type": "mode", "mode": "throw"})
     assert str(err.value).startswith("mode: ") and "mode: mode" not in str(err.value)
+
+
+def test_switching_exercise_while_the_last_one_swings_starts_the_new_one_cleanly():
+    """Issue 14: activating ex08 while ex04 (which loses the ball by design) still moved the
+    beam stopped at 'beam angle 75 deg beyond the limit' and the program's throw was refused
+    from stop: the new controller balanced on frames exposed before the reset."""
+    from server.headless import find_preset
+
+    lab = LabCore(find_preset("ex04-ball-pid"), rig="sim")
+    run_virtual(lab, 6.0)
+    lab.drain_events()
+    lab.apply({"type": "preset", "preset": find_preset("ex08-the-throw").to_dict()})
+    run_virtual(lab, 10.0)
+    events = lab.drain_events()
+    assert lab.safety["ok"], lab.safety
+    assert any(e.get("finished") == "throw" for e in events), [e["message"] for e in events]

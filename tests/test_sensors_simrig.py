@@ -120,3 +120,28 @@ def test_the_rigs_physics_steps_agree_with_millisecond_steps_in_closed_loop():
     d_error, theta_error = np.abs(runs[0] - runs[1]).max(axis=0)
     assert d_error < 1e-7 and theta_error < 1e-6
     assert np.ptp(runs[0][:, 0]) > 0.04  # the ball moved: the step to 50 mm was taken
+
+
+def test_a_reset_discards_the_frames_of_the_world_before_it():
+    """A reset teleports the simulated world: frames exposed before it (still in transit
+    for the camera's latency) would show a ball that is no longer there, so the next frame
+    read is one exposed after the reset."""
+    rig = SimRig(seed=0)
+    rig.reset({"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.06, "d_dot": 0.0})
+    period = 0.005
+
+    def tick(k: int):
+        rig.command(MotorCommand(position=0.0, kp=2.0, kd=0.1))  # the beam held level
+        rig.advance(k * period)
+        return rig.read(k * period).camera
+
+    for k in range(40):  # 0.2 s: frames of the ball at 60 mm arrive
+        frame = tick(k)
+    assert frame.x == pytest.approx(0.06, abs=2e-3)
+    rig.reset({"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": -0.04, "d_dot": 0.0})
+    t_reset, first = rig.t, None
+    for k in range(40, 80):
+        frame = tick(k)
+        assert frame is None or frame.t_capture >= t_reset - 1e-12
+        first = first or frame
+    assert first is not None and first.x == pytest.approx(-0.04, abs=2e-3)

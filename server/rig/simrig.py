@@ -112,9 +112,12 @@ class SimRig:
         self.reset({"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0})
 
     def reset(self, x0: State | Mapping[str, Any]) -> None:
-        """Put the physics in state ``x0`` now (the sensors and the clock go on)."""
+        """Put the physics in state ``x0`` now. The clock and the sensors go on, but the
+        frames exposed before (in transit for the camera's latency) are discarded: they
+        show a world that is gone, and a new exercise's controller would act on them."""
         self._collect_events()
         self.plant.reset(x0, t=self.t)
+        self.camera.discard()
 
     def push(self, velocity: float) -> None:
         """A disturbance: add ``velocity`` (m/s, along the beam) to a ball on a face."""
