@@ -6,11 +6,13 @@ turns about the scene's y axis. The beam is its real stadium: flat faces of leng
 ``d1`` joined by half-round ends of radius ``r1``, ``w1`` wide. Only poses and small line
 sets are sent per update; the mesh is sent once. The scene is shared by every viewer and
 read-only: commands stay on the FastAPI side. A "Replay" panel in the viser GUI plays a
-recording back with a time slider.
+recording back with a time slider. It runs in its own process
+(:class:`server.scene_process.SceneProcess`): its viewers cost the web side nothing.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import csv
 import io
@@ -19,7 +21,6 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ import numpy as np
 import viser
 from viser import _messages
 
+from server.scene_process import TRAIL_LENGTH
 from server.telemetry import ball_position
 from sim import Params
 
@@ -36,10 +38,10 @@ CONTACT_COLOURS = {
     "flight": (220, 40, 40),
     "lost": (130, 130, 130),
 }
-TRAIL_LENGTH = 60  # points (2 s at 30 Hz)
 _NO_REPLAY = "(none)"
 log = logging.getLogger(__name__)
 VISER_MAX_MESSAGE = 64 * 1024  # bytes a viewer may send in one message (GUI updates: < 1 kB)
+MAX_VIEWERS = 64  # simultaneous connections to the viser port (a class); more are closed
 
 
 def stadium_mesh(d1: float, r1: float, w1: float, n_arc: int = 24) -> tuple[np.ndarray, np.ndarray]:
@@ -95,6 +97,35 @@ def _refuse_uploads_and_sharing(server: viser.ViserServer) -> None:
     ws.on_client_connect(limit_size)
 
 
+def _cap_viewers(server: viser.ViserServer) -> None:
+    """Close a connection beyond ``MAX_VIEWERS`` as soon as it opens (code 1013, "try
+    again later"): viser has no limit, and each viewer costs a copy of the scene."""
+    ws = server._websock_server
+    closing: set[asyncio.Task] = set()  # the event loop keeps only weak references
+
+    def refuse_beyond_cap(client: Any) -> None:
+        connection = ws._live_connections.get(client.client_id)
+        if connection is not None and len(ws._live_connections) > MAX_VIEWERS:
+            task = asyncio.get_running_loop().create_task(
+                connection.close(1013, f"at most {MAX_VIEWERS} viewers")
+            )
+            closing.add(task)
+            task.add_done_callback(closing.discard)
+
+    ws.on_client_connect(refuse_beyond_cap)
+
+
+def list_recordings(folder: Path | None) -> dict[str, Path]:
+    """{id: CSV path} of the recordings in ``folder`` with a sidecar, as the API lists them."""
+    if folder is None:
+        return {}
+    return {
+        meta.stem: meta.with_suffix(".csv")
+        for meta in folder.glob("*.json")
+        if meta.with_suffix(".csv").is_file()
+    }
+
+
 def read_recording(path: Path) -> dict[str, np.ndarray]:
     """The numeric columns of a recording CSV (empty cells become NaN)."""
     with path.open(newline="") as f:
@@ -110,14 +141,15 @@ def read_recording(path: Path) -> dict[str, np.ndarray]:
 
 
 class Scene:
-    """The 3D view of one lab; feed it with :meth:`update` (any thread)."""
+    """The 3D view of one lab; feed it with :meth:`update` (any thread). ``recordings``:
+    the folder the Replay panel lists."""
 
     def __init__(
         self,
         host: str = "0.0.0.0",
         port: int = 8080,
         params: Params | None = None,
-        recordings: Callable[[], dict[str, Path]] | None = None,
+        recordings: Path | None = None,
     ) -> None:
         self.params = p = params or Params.thesis()
         # viser prints a banner with its own port even when not verbose; the lab's first line
@@ -130,15 +162,15 @@ class Scene:
         self.server.gui.configure_theme(control_width="small", show_share_button=False)
         self.server.gui.main_panel.minimize()
         _refuse_uploads_and_sharing(self.server)
+        _cap_viewers(self.server)
         self._lock = threading.Lock()
-        self._recordings = recordings or dict
+        self._folder = recordings
         self._replay: dict[str, np.ndarray] | None = None
         self._wanted: dict[str, Any] = {}  # the replay worker's next job (newest wins)
         self._wake = threading.Event()
         self._worker: threading.Thread | None = None
         self._closed = False
         self._trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_LENGTH)
-        self.updates = 0
         scene = self.server.scene
         scene.set_up_direction("+z")
         scene.add_grid("/grid", width=0.4, height=0.4, cell_size=0.02, position=(0, 0, -0.1))
@@ -193,7 +225,6 @@ class Scene:
                 self.ball.color = colour
             pts = [(a, b) for a, b in trail if math.isfinite(a) and math.isfinite(b)]
             self.trail.points = _segments(pts)
-            self.updates += 1
 
     # -- replay ---------------------------------------------------------------------------
     def _add_replay_gui(self) -> None:
@@ -211,14 +242,14 @@ class Scene:
 
         @refresh.on_click
         def _(_: Any) -> None:
-            self._pick.options = (_NO_REPLAY, *sorted(self._recordings(), reverse=True))
+            self._pick.options = (_NO_REPLAY, *sorted(list_recordings(self._folder), reverse=True))
 
         @self._pick.on_update
         def _(event: Any) -> None:
             if event.client_id is None:
                 return  # our own assignment
             value = self._pick.value
-            if value != _NO_REPLAY and value not in self._recordings():
+            if value != _NO_REPLAY and value not in list_recordings(self._folder):
                 self._pick.value = _NO_REPLAY  # not a recording: refused, back to none
                 value = _NO_REPLAY
             self._request(load=None if value == _NO_REPLAY else value)
@@ -295,7 +326,7 @@ class Scene:
         if rec_id is None:
             self._replay = None
             return 0.0
-        data = read_recording(self._recordings()[rec_id])
+        data = read_recording(list_recordings(self._folder)[rec_id])
         if len(data["t"]) == 0:
             return 0.0
         t0 = data["t"][0]

@@ -1,17 +1,21 @@
 """The viser port as an anonymous client on the network would use it (issue 15, findings
-1 and 6): raw viser messages over a real WebSocket to the lab server's 3D view.
+1 and 6): raw viser messages over a real WebSocket to a 3D view.
 
 A time slider at -1e308 and 1500 Play presses start at most one worker thread and leave
 the slider within the recording; a dropdown value that is no recording is refused;
-uploads and share-link requests reach no handler; a message over 64 KiB closes only
-that connection.
+uploads and share-link requests reach no handler (these on a ``Scene`` in this process,
+whose state the tests read, listing the lab server's recordings). On the lab server's
+own 3D view (its child process): a message over 64 KiB closes only that connection, and
+a connection beyond ``MAX_VIEWERS`` is closed while the first ones are still served.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 import time
+from collections.abc import Iterator
 
 import httpx
 import msgspec
@@ -19,7 +23,7 @@ import pytest
 import viser
 import websockets
 
-from server.viz import VISER_MAX_MESSAGE
+from server.viz import MAX_VIEWERS, VISER_MAX_MESSAGE, Scene
 from tests.conftest import LabServer
 
 _PRESSES = 1500
@@ -63,6 +67,14 @@ async def _send(scene, messages: list[bytes]) -> None:
 
 
 @pytest.fixture(scope="module")
+def scene(lab_server: LabServer) -> Iterator[Scene]:
+    """A 3D view in this process, on a free port, listing the lab server's recordings."""
+    view = Scene("127.0.0.1", 0, recordings=lab_server.data_dir / "recordings")
+    yield view
+    view.close()
+
+
+@pytest.fixture(scope="module")
 def recording(lab_server: LabServer) -> str:
     with httpx.Client(base_url=lab_server.url, timeout=10) as http:
         auth = {"Authorization": f"Bearer {http.post('/api/driver', json={}).json()['token']}"}
@@ -73,10 +85,7 @@ def recording(lab_server: LabServer) -> str:
     return rec_id
 
 
-def test_a_hostile_slider_and_a_play_flood_cost_one_thread(
-    lab_server: LabServer, recording: str
-) -> None:
-    scene = lab_server.app.state.lab.scene
+def test_a_hostile_slider_and_a_play_flood_cost_one_thread(scene: Scene, recording: str) -> None:
     pick, slider = scene._pick, scene._slider
     play = _handle(scene, "Play")
     threads_before = threading.active_count()
@@ -103,10 +112,7 @@ def test_a_hostile_slider_and_a_play_flood_cost_one_thread(
     assert _wait(lambda: scene._replay is None)
 
 
-def test_a_dropdown_value_that_is_no_recording_is_refused(
-    lab_server: LabServer, recording: str
-) -> None:
-    scene = lab_server.app.state.lab.scene
+def test_a_dropdown_value_that_is_no_recording_is_refused(scene: Scene, recording: str) -> None:
     for hostile in ("../../etc/passwd", "x" * 5000):
         asyncio.run(_send(scene, [_update(scene._pick._impl.uuid, value=hostile)]))
         assert _wait(lambda: scene._pick.value == "(none)")
@@ -114,9 +120,8 @@ def test_a_dropdown_value_that_is_no_recording_is_refused(
 
 
 def test_uploads_and_share_requests_reach_no_handler(
-    lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
+    scene: Scene, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    scene = lab_server.app.state.lab.scene
     shares: list[str] = []
     monkeypatch.setattr(scene.server, "request_share_url", lambda *a, **k: shares.append("x"))
     slider = scene._slider._impl.uuid
@@ -137,7 +142,6 @@ def test_uploads_and_share_requests_reach_no_handler(
     asyncio.run(_send(scene, [msgspec.msgpack.encode(m) for m in (start, *parts, *share)]))
     assert scene.server.gui._current_file_upload_states == {}
     assert shares == []
-    assert httpx.get(f"{lab_server.url}/healthz").json()["ok"] is True
 
 
 def test_a_message_over_the_limit_closes_only_that_connection(lab_server: LabServer) -> None:
@@ -158,3 +162,28 @@ def test_a_message_over_the_limit_closes_only_that_connection(lab_server: LabSer
             return big.close_code, bystander.close_code
 
     assert asyncio.run(run()) == (1009, None)
+
+
+def test_a_connection_beyond_the_cap_is_closed_while_the_first_answers(
+    lab_server: LabServer,
+) -> None:
+    async def run() -> tuple[int | None, list[int | None]]:
+        url = f"ws://127.0.0.1:{lab_server.viser_port}"
+        # max_queue=None: a viewer that reads nothing still reads the pong
+        options = {"subprotocols": [f"viser-v{viser.__version__}"], "max_queue": None}
+        await asyncio.sleep(1.0)  # viser has let go of the connections of the tests before
+        async with contextlib.AsyncExitStack() as stack:
+            viewers = [
+                await stack.enter_async_context(websockets.connect(url, **options))
+                for _ in range(MAX_VIEWERS)
+            ]
+            extra = await stack.enter_async_context(websockets.connect(url, **options))
+            with pytest.raises(websockets.ConnectionClosed):
+                while True:
+                    await asyncio.wait_for(extra.recv(), 10)
+            await asyncio.wait_for(await viewers[0].ping(), 5)  # the first is still served
+            return extra.close_code, [v.close_code for v in viewers]
+
+    extra, viewers = asyncio.run(run())
+    assert extra == 1013  # try again later
+    assert viewers == [None] * MAX_VIEWERS

@@ -215,12 +215,12 @@ class Lab:
         self._scene_start.start()
 
     def _open_scene(self) -> None:
-        from server.viz import Scene
+        from server.scene_process import SceneProcess
 
         cfg = self.config
-        try:
-            self.scene = Scene(
-                cfg.viser_host, cfg.viser_port, params=self.params, recordings=self.recording_paths
+        try:  # its own process: its viewers cost the web side (and STOP) nothing
+            self.scene = SceneProcess(
+                cfg.viser_host, cfg.viser_port, params=self.params, recordings=self.recorder.folder
             )
             self.scene_note = ""
         except Exception as exc:  # the lab works without it: say why on the page
@@ -241,9 +241,6 @@ class Lab:
         self.wait_scene()  # a 3D view still starting is closed once it runs
         if self.scene is not None:
             self.scene.close()
-
-    def recording_paths(self) -> dict[str, Path]:
-        return {r["id"]: self.recorder.path(r["id"], ".csv") for r in self.recorder.list()}
 
     # -- batches from the loop --------------------------------------------------------------
     def _on_batch(self, batch: dict[str, Any]) -> None:
