@@ -6,8 +6,9 @@ turns about the scene's y axis. The beam is its real stadium: flat faces of leng
 ``d1`` joined by half-round ends of radius ``r1``, ``w1`` wide. Only poses and small line
 sets are sent per update; the mesh is sent once. The scene is shared by every viewer and
 read-only: commands stay on the FastAPI side. A "Replay" panel in the viser GUI plays a
-recording back with a time slider. It runs in its own process
-(:class:`server.scene_process.SceneProcess`): its viewers cost the web side nothing.
+recording back with a time slider. The lab runs it in its own process
+(:class:`server.scene_process.SceneProcess`): its viewers take neither the web side's
+GIL nor its memory.
 """
 
 from __future__ import annotations
