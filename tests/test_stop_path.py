@@ -18,6 +18,7 @@ import pytest
 
 import server.commands
 from server.api import app as app_module
+from server.api.lab_state import _PLANNERS
 from tests.conftest import LabServer
 
 _STUCK = 45  # commands held in the planner: more than anyio's 40 worker threads
@@ -65,7 +66,7 @@ def test_stop_reaches_the_loop_while_commands_are_stuck_planning(
             )
             for _ in range(_STUCK)
         ]
-        for _ in range(app_module._PLANNERS):  # the planners are busy, the rest wait
+        for _ in range(_PLANNERS):  # the planners are busy, the rest wait
             assert entered.acquire(timeout=20)
         before = lab.runtime.stop_applied
         stop = httpx.post(f"{lab_server.url}/api/stop", json={"reason": "flood"}, timeout=10)
