@@ -13,7 +13,6 @@ import gzip
 import hashlib
 import importlib
 import json
-import math
 import re
 import time
 import tomllib
@@ -32,7 +31,18 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from server.api import models
 from server.api.auth import AuthError
-from server.api.errors import BODY, COMMAND, GUARD, TEACHER, BodyLimit, responses, too_large
+from server.api.deps import bearer
+from server.api.errors import (
+    BODY,
+    COMMAND,
+    GUARD,
+    TEACHER,
+    BodyLimit,
+    responses,
+    too_large,
+    unprocessable,
+    with_range,
+)
 from server.api.guard import (
     STATE_CHANGING,
     Buckets,
@@ -57,31 +67,7 @@ _IMPORT_MAX_BYTES = 64 * 1024  # a preset file is a few kB
 TELEMETRY_STALE = 1.0  # s without a batch from the loop (30 a second) before healthz fails
 
 
-def _bearer(request: Request) -> str | None:
-    header = request.headers.get("authorization", "")
-    return header[7:].strip() or None if header.lower().startswith("bearer ") else None
-
-
-def _unprocessable(
-    field: str, message: str, bounds: tuple[float, float, str] | None = None
-) -> JSONResponse:
-    body: dict[str, Any] = {
-        "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
-        "field": field,
-        "message": f"{field}: {message}",
-    }
-    return JSONResponse(_with_range(body, bounds), status_code=422)
-
-
-def _with_range(body: dict[str, Any], bounds: tuple[float, float, str] | None) -> dict[str, Any]:
-    """A 422 body (or WebSocket error) with the allowed range, which the page shows in its
-    own units (mm, deg)."""
-    if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
-        body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
-    return body
-
-
-_CALIBRATION = "server.api.calibration"
+_CALIBRATION = "server.api.routers.calibration"
 _CALIBRATION_PATHS = ("/calibration", "/api/calibration", "/api/calibration/{action:path}")
 
 
@@ -167,7 +153,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         if request.url.path == "/api/gains" and field != "body":
             field = f"gains.{field}"  # the body is the gains object itself
         body = {"detail": json_safe(errors), "field": field, "message": f"{field}: {words}"}
-        return JSONResponse(_with_range(body, models.field_range(exc.errors())), 422)
+        return JSONResponse(with_range(body, models.field_range(exc.errors())), 422)
 
     @app.exception_handler(AuthError)
     async def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
@@ -175,11 +161,11 @@ def create_app(config: ServerConfig) -> FastAPI:
 
     @app.exception_handler(PresetError)
     async def _preset_error(request: Request, exc: PresetError) -> JSONResponse:
-        return _unprocessable(exc.field, exc.message, exc.bounds)
+        return unprocessable(exc.field, exc.message, exc.bounds)
 
     @app.exception_handler(CommandRejected)
     async def _rejected(request: Request, exc: CommandRejected) -> JSONResponse:
-        return _unprocessable(exc.field, exc.message)
+        return unprocessable(exc.field, exc.message)
 
     @app.exception_handler(LoopUnavailable)
     async def _unavailable(request: Request, exc: LoopUnavailable) -> JSONResponse:
@@ -189,7 +175,7 @@ def create_app(config: ServerConfig) -> FastAPI:
     async def _timeout(request: Request, exc: TimeoutError) -> JSONResponse:
         return JSONResponse({"detail": "the control loop did not answer in time"}, 503)
 
-    token_dep = Depends(_bearer)
+    token_dep = Depends(bearer)
     # the teacher's camera calibration page; the simulated rig has no camera to calibrate
     # (its page says which command has one), so there it comes just after the address
     stand_ins = []
@@ -411,7 +397,7 @@ def create_app(config: ServerConfig) -> FastAPI:
         try:
             path = lab.recorder.path(rec_id, suffix)
         except ValueError as exc:
-            return _unprocessable("id", str(exc).removeprefix("recording id: "))
+            return unprocessable("id", str(exc).removeprefix("recording id: "))
         except KeyError:
             return JSONResponse({"detail": f"no recording {rec_id!r}"}, 404)
         return FileResponse(path, media_type=media, filename=path.name)
@@ -531,7 +517,7 @@ def _ws_error(
     bounds: tuple[float, float, str] | None = None,
 ) -> None:  # fmt: skip
     body = {"type": "error", "id": msg_id, "status": status, "field": field, "message": message}
-    lab.hub.send(client, json.dumps(_with_range(body, bounds)))
+    lab.hub.send(client, json.dumps(with_range(body, bounds)))
 
 
 def _unbind(lab: Lab, client: Any) -> None:

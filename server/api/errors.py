@@ -4,11 +4,13 @@ Every error but 422 is ``{"detail": "<what went wrong, for the user>"}`` (413 ad
 limit); 422 names the field (:class:`FieldErrorBody`). Routes declare their codes with
 :func:`responses`, so the OpenAPI schema lists what each can really return and the
 schemathesis fuzz test can check status codes and error bodies against it.
-:class:`BodyLimit` refuses request bodies over a size before the app reads them.
+:func:`unprocessable` is the 422 the app's own checks answer; :class:`BodyLimit` refuses
+request bodies over a size before the app reads them.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -98,6 +100,26 @@ def too_large(max_bytes: int) -> JSONResponse:
             break
     detail = f"the request body is larger than the limit of {size}"
     return JSONResponse({"detail": detail, "max_bytes": max_bytes}, status_code=413)
+
+
+def unprocessable(
+    field: str, message: str, bounds: tuple[float, float, str] | None = None
+) -> JSONResponse:
+    """The 422 answer naming ``field`` (and its allowed range, if given)."""
+    body: dict[str, Any] = {
+        "detail": [{"loc": ["body", field], "msg": message, "type": "value_error"}],
+        "field": field,
+        "message": f"{field}: {message}",
+    }
+    return JSONResponse(with_range(body, bounds), status_code=422)
+
+
+def with_range(body: dict[str, Any], bounds: tuple[float, float, str] | None) -> dict[str, Any]:
+    """A 422 body (or WebSocket error) with the allowed range, which the page shows in its
+    own units (mm, deg)."""
+    if bounds is not None and math.isfinite(bounds[0]) and math.isfinite(bounds[1]):
+        body["range"] = {"min": bounds[0], "max": bounds[1], "unit": bounds[2]}
+    return body
 
 
 class BodyLimit:

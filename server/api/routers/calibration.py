@@ -13,16 +13,18 @@ from __future__ import annotations
 import asyncio
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter
 from fastapi.responses import FileResponse, HTMLResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server import tomlio
 from server.api.auth import AuthError
+from server.api.deps import Teacher
 from server.api.errors import BODY, responses
+from server.api.lab_state import Lab
 from server.api.models import bounded
 from server.jsonsafe import json_safe
 from server.limits import Limit
@@ -35,7 +37,7 @@ from server.rig.calibration_session import (
 )
 from server.runtime import CommandRejected, LoopUnavailable
 
-WEBUI = Path(__file__).resolve().parents[2] / "webui"
+WEBUI = Path(__file__).resolve().parents[3] / "webui"
 #: fields whose refusal means "not now" (409) rather than "bad value" (422)
 _STATE_FIELDS = ("rig", "action", "mode", "steps")
 _POLL = 0.1  # s between status polls while a capture runs
@@ -44,23 +46,6 @@ router = APIRouter()
 STATE = responses(401, 403, 409, 503)  # what a teacher's calibration command can answer
 WITH_BODY = responses(*BODY, 401, 403, 409, 503)
 JPEG = {200: {"content": {"image/jpeg": {}}, "description": "the camera view"}}
-
-
-def _app() -> Any:
-    """The app module (it imports this one, so it is imported when first needed)."""
-    from server.api import app
-
-    return app
-
-
-def _teacher(request: Request) -> Any:
-    """The lab, once the request's token is the teacher's (401 / 403 otherwise)."""
-    lab = request.app.state.lab
-    lab.auth.require_teacher(_app()._bearer(request))
-    return lab
-
-
-Teacher = Annotated[Any, Depends(_teacher)]
 
 
 class _Body(BaseModel):
@@ -87,7 +72,7 @@ class StepBody(_Body):
     step: int = Field(ge=1, le=STEPS, strict=True, description=f"marker step, 1..{STEPS}")
 
 
-async def _call(lab: Any, action: str, timeout: float = 2.0, **args: Any) -> Any:
+async def _call(lab: Lab, action: str, timeout: float = 2.0, **args: Any) -> Any:
     """One calibration command to the loop; a refusal about the state becomes a 409."""
     if lab.runtime is None:
         raise LoopUnavailable("the control loop is not running")
@@ -101,7 +86,7 @@ async def _call(lab: Any, action: str, timeout: float = 2.0, **args: Any) -> Any
     return result if action == "view" else json_safe(result)  # the view holds bytes
 
 
-def config_path(lab: Any) -> Path:
+def config_path(lab: Lab) -> Path:
     """Where the calibration is saved: the rig config, or the data folder's
     ``emulated-rig.toml`` for the emulated rig."""
     rig = lab.config.rig
