@@ -17,8 +17,8 @@ import httpx
 import pytest
 
 import server.commands
-from server.api import app as app_module
 from server.api.lab_state import _PLANNERS
+from server.api.routers.status import TELEMETRY_STALE
 from tests.conftest import LabServer
 
 _STUCK = 45  # commands held in the planner: more than anyio's 40 worker threads
@@ -148,7 +148,7 @@ def test_healthz_is_false_while_telemetry_is_stale(
         assert _wait(lambda: health()["ok"] is False)
         stale = health()
         assert stale["loop"] is True and stale["telemetry_fresh"] is False
-        assert stale["telemetry_age"] >= app_module.TELEMETRY_STALE
+        assert stale["telemetry_age"] >= TELEMETRY_STALE
     finally:
         release.set()
         monkeypatch.setattr(runtime, "_on_batch", on_batch)

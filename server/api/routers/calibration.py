@@ -26,6 +26,7 @@ from server.api.deps import Teacher
 from server.api.errors import BODY, responses
 from server.api.lab_state import Lab
 from server.api.models import bounded
+from server.api.routers.pages import WEBUI
 from server.jsonsafe import json_safe
 from server.limits import Limit
 from server.rig.calibration import Calibration, save_calibration
@@ -37,7 +38,6 @@ from server.rig.calibration_session import (
 )
 from server.runtime import CommandRejected, LoopUnavailable
 
-WEBUI = Path(__file__).resolve().parents[3] / "webui"
 #: fields whose refusal means "not now" (409) rather than "bad value" (422)
 _STATE_FIELDS = ("rig", "action", "mode", "steps")
 _POLL = 0.1  # s between status polls while a capture runs

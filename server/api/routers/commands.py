@@ -1,0 +1,48 @@
+"""Commands to the loop over REST: reference, gains, mode, STOP and the simulated rig's
+reset, push and sensor settings (the WebSocket's ``command`` messages do the same)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from server.api import models
+from server.api.deps import LabDep, Token
+from server.api.errors import BODY, COMMAND, responses
+
+router = APIRouter()
+
+
+@router.put("/api/reference", responses=responses(*COMMAND))
+async def put_reference(body: models.ReferenceCommand, lab: LabDep, token: Token):
+    return {"ok": True, "result": await lab.command(body, token)}
+
+
+@router.put("/api/gains", responses=responses(*COMMAND))
+async def put_gains(body: models.GainValues, lab: LabDep, token: Token):
+    cmd = models.GainsCommand(values=body)
+    return {"ok": True, "result": await lab.command(cmd, token)}
+
+
+@router.post("/api/mode", responses=responses(*COMMAND))
+async def post_mode(body: models.ModeCommand, lab: LabDep, token: Token):
+    return {"ok": True, "result": await lab.command(body, token)}
+
+
+@router.post("/api/stop", responses=responses(*BODY, 503))
+async def post_stop(lab: LabDep, body: models.StopCommand | None = None):
+    return {"ok": True, "result": await lab.command(body or models.StopCommand(), None)}
+
+
+@router.post("/api/sim/reset", responses=responses(*COMMAND, 409))
+async def sim_reset(body: models.SimResetCommand, lab: LabDep, token: Token):
+    return {"ok": True, "result": await lab.command(body, token)}
+
+
+@router.post("/api/sim/push", responses=responses(*COMMAND, 409))
+async def sim_push(body: models.SimPushCommand, lab: LabDep, token: Token):
+    return {"ok": True, "result": await lab.command(body, token)}
+
+
+@router.put("/api/sim/sensor", responses=responses(*COMMAND))
+async def sim_sensor(body: models.SensorCommand, lab: LabDep, token: Token):
+    return {"ok": True, "result": await lab.command(body, token)}
