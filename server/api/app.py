@@ -56,6 +56,7 @@ def _include_late(app: FastAPI, stand_ins: list[Any], router: Any) -> None:
     that matches a request answers it, so the place matters)."""
     routes = app.router.routes
     at, end = routes.index(stand_ins[0]), len(routes)
+    _declare_guard(router)
     app.include_router(router)
     new = routes[end:]
     del routes[end:]
@@ -156,7 +157,9 @@ def create_app(config: ServerConfig) -> FastAPI:
     if config.rig == "sim":
         stand_ins = _stand_ins(app, "the calibration page", _CALIBRATION_PATHS)
     else:
-        app.include_router(importlib.import_module(_CALIBRATION).router)
+        calibration = importlib.import_module(_CALIBRATION).router
+        _declare_guard(calibration)
+        app.include_router(calibration)
     for concern in (status, roles, commands, presets, recordings, ws, pages):
         _declare_guard(concern.router)
     for concern in (status, roles, commands, presets, recordings, ws):
