@@ -240,7 +240,12 @@ def test_journey_through_the_preset(lab, pages, name):
             continue
         with student.expect_response("**/api/mode") as response:
             student.click(f"#mode-buttons button[data-mode={mode}]")
-        assert response.value.json()["result"]["mode"] == mode  # the loop entered it
+        answer = response.value.json()
+        if "result" not in answer:  # the ball moved on meanwhile (it left the tip in hold)
+            assert answer["field"] == "mode", answer  # refused, naming why
+            assert _follow_the_page(student, lab) == mode  # the page's advice gets there
+        else:
+            assert answer["result"]["mode"] == mode  # the loop entered it
         _observer_shows_mode(observer, lab)
 
     # -- STOP, then back to a running exercise by following the page ---------------------------
