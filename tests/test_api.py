@@ -201,3 +201,22 @@ def test_strict_types_are_a_422_naming_the_field(lab_server):
         r = http.put("/api/gains", json={"dead_zone": True, "kp": 0.006}, headers=auth)
         assert r.status_code == 200 and r.json()["result"]["gains"]["kp"] == 0.006
         http.delete("/api/driver", headers=auth)
+
+
+def test_the_driver_is_named_as_they_ask_never_by_an_unchecked_string(lab_server):
+    """Issue 14: the class saw the driver as an IP address. A name is optional, 1-40
+    printable characters; anything else is a 422 naming ``name`` and changes nothing."""
+    with lab_server.client() as http:
+        for bad in ("", "   ", "x" * 41, "Anna\nBob", 42, True):
+            r = http.post("/api/driver", json={"name": bad})
+            assert r.status_code == 422 and r.json()["field"] == "name", (bad, r.text)
+        assert http.get("/api/state").json()["driver"] is None
+        token = http.post("/api/driver", json={"name": "  Anna  "}).json()["token"]
+        assert http.get("/api/state").json()["driver"] == {"owner": "Anna"}
+        r = http.post("/api/driver", json={"name": "Bob"})
+        assert r.status_code == 409 and "Anna is driving" in r.json()["detail"]
+        events = [e["message"] for e in http.get("/api/events").json()]
+        assert "Anna drives" in events
+        http.request("DELETE", "/api/driver", headers={"Authorization": f"Bearer {token}"})
+        http.post("/api/driver")  # no name: the address stands in
+        assert http.get("/api/state").json()["driver"]["owner"].startswith("a student at ")

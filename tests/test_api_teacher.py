@@ -173,16 +173,28 @@ def test_the_exercise_program_is_recorded_and_graded(lab_server):
         second = http.get("/api/state").json()["recording"]
         assert second and second != rec_id
         http.put("/api/reference", json={"d": 0.01}, headers=teacher)  # a person takes over
-        interrupted = _wait_stopped(http, second)
-        events = [e["message"] for e in http.get("/api/events").json()]
-        http.post("/api/presets/test-balance/activate", headers=teacher)
+        for _ in range(100):  # a run cut short is not kept: no half-run grade in the list
+            listed = [r["id"] for r in http.get("/api/recordings").json()]
+            if second not in listed:
+                break
+            time.sleep(0.1)
+        assert listed == [rec_id]
+        assert http.get(f"/api/recordings/{second}.csv").status_code == 404
+        assert http.post("/api/presets/programmed/activate", headers=teacher).status_code == 200
+        third = http.get("/api/state").json()["recording"]
+        http.post("/api/presets/test-balance/activate", headers=teacher)  # the teacher moves on
         assert http.get("/api/state").json()["recording"] is None
+        assert [r["id"] for r in http.get("/api/recordings").json()] == [rec_id]
+        events = [e["message"] for e in http.get("/api/events").json()]
 
     assert entry["preset_name"] == "programmed" and entry["passed"] is not None
     assert [c["name"] for c in entry["criteria"]] == ["ball_lost", "rms_error"]
     # ends with the first batch past the program's 2 s (batches are about 33 ms apart)
     assert 1.9 <= summary["duration"] <= 2.2
     assert [round(s["reference"], 3) for s in summary["steps"]][-1] == 0.02
-    assert interrupted["criteria"] is not None
-    assert f"recording {second} stopped: the program was stopped by a command" in events
+    assert (
+        f"the program's recording {second} was not kept: the program was stopped by a command"
+        in events
+    )
+    assert f"the program's recording {third} was not kept: the exercise changed" in events
     assert f"recording {rec_id} stopped: the program finished" in events

@@ -29,8 +29,8 @@ def browser():
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         context = b.new_context(viewport={"width": 1280, "height": 1100})
-        yield context  # one context: plotly's bundle is fetched once; each page has its own
-        b.close()  # sessionStorage, so each tab is its own client
+        yield context  # one context: plotly's bundle is fetched once; its tabs share the
+        b.close()  # driver's lease (localStorage), as a student's tabs do
 
 
 def _points(page) -> int:
@@ -76,8 +76,34 @@ def test_page_drives_the_lab(lab_server, browser):
     page.close()
 
 
+def test_a_drivers_second_tab_drives_too_and_the_class_sees_their_name(lab_server, browser):
+    """Issue 14: a student's own second tab was told someone else drives, and the class saw
+    an IP address. The tabs of one browser share the lease; the name typed is shown."""
+    context = browser.browser.new_context()  # a browser of its own
+    context.route(f"**:{lab_server.viser_port}/**", lambda route: route.abort())
+    first = context.new_page()
+    first.goto(lab_server.url)
+    first.wait_for_selector("#conn.on")
+    first.fill("#driver-name", "Anna")
+    first.click("#driver-btn")
+    first.wait_for_function("document.querySelector('#role').textContent === 'driver'")
+    assert lab_server.state()["driver"] == {"owner": "Anna"}
+    second = context.new_page()  # the same student opens the lab again
+    second.goto(lab_server.url)
+    second.wait_for_function("document.querySelector('#role').textContent === 'driver'")
+    assert second.input_value("#driver-name") == "Anna"
+    first.close()  # one tab goes: the lease stays with the other
+    second.wait_for_timeout(500)
+    assert lab_server.state()["driver"] == {"owner": "Anna"}
+    second.click("#driver-btn")  # release
+    lab_server.wait_for(lambda s: s["driver"] is None)
+    context.close()
+
+
 def test_two_browsers_race_for_the_lease(lab_server, browser):
-    pages = [browser.new_page() for _ in range(2)]
+    # two browsers (contexts): the tabs of one share the lease through localStorage
+    contexts = [browser.browser.new_context() for _ in range(2)]
+    pages = [context.new_page() for context in contexts]
     for page in pages:  # no 3D view here: two software-rendered WebGL views starve 2 cores
         page.route(f"**:{lab_server.viser_port}/**", lambda route: route.abort())
         page.goto(lab_server.url)
@@ -97,7 +123,8 @@ def test_two_browsers_race_for_the_lease(lab_server, browser):
     pages[roles.index("driver")].close()  # the winner's tab goes away
     state = lab_server.wait_for(lambda s: s["driver"] is None)
     assert state["driver"] is None  # the lease ended with its WebSocket
-    loser.close()
+    for context in contexts:
+        context.close()
 
 
 def test_a_click_on_the_beam_strip_sets_the_reference_there(lab_server, browser):

@@ -163,7 +163,7 @@ def test_a_cross_site_form_post_cannot_take_the_lease(lab_server: LabServer) -> 
 def test_x_forwarded_for_is_not_trusted_by_default(lab_server: LabServer) -> None:
     with _client(lab_server, "127.0.0.5") as http:
         lease = http.post("/api/driver", json={}, headers={"X-Forwarded-For": "6.6.6.6"})
-        assert lab_server.state()["driver"] == {"owner": "driver at 127.0.0.5"}
+        assert lab_server.state()["driver"] == {"owner": "a student at 127.0.0.5"}
         http.delete("/api/driver", headers={"Authorization": f"Bearer {lease.json()['token']}"})
         codes = [
             http.post(

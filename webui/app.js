@@ -11,7 +11,7 @@ const PLOTTED = { t: 1, d: 1000, d_measured: 1000, d_ref: 1000, theta: DEG, thet
 const noColumns = () => Object.fromEntries(Object.keys(PLOTTED).map((k) => [k, []]));
 
 const app = {
-  token: sessionStorage.getItem("fbb-token"),
+  token: localStorage.getItem("fbb-token"), // the driver's lease, shared by this browser's tabs
   teacher: sessionStorage.getItem("fbb-teacher"),
   role: "observer",
   state: null,
@@ -203,7 +203,7 @@ function setRole(role) {
   app.role = role;
   if (role !== "driver" && app.token && role !== "teacher") {
     app.token = null;
-    sessionStorage.removeItem("fbb-token");
+    localStorage.removeItem("fbb-token");
   }
   setBadge("role", role, role === "observer" ? "" : "on");
   $("driver-btn").textContent = role === "driver" ? "Release driver" : "Request driver";
@@ -256,14 +256,16 @@ $("driver-btn").onclick = async () => {
   if (app.role === "driver") {
     await command("DELETE", "/api/driver");
     app.token = null;
-    sessionStorage.removeItem("fbb-token");
+    localStorage.removeItem("fbb-token");
     setRole(app.teacher ? "teacher" : "observer");
     return;
   }
   try {
-    const res = await api("POST", "/api/driver", undefined, null);
+    const name = $("driver-name").value.trim();
+    localStorage.setItem("fbb-name", name);
+    const res = await api("POST", "/api/driver", name ? { name } : undefined, null);
     app.token = res.token;
-    sessionStorage.setItem("fbb-token", res.token);
+    localStorage.setItem("fbb-token", res.token);
     if (app.ws && app.ws.readyState === WebSocket.OPEN) {
       app.ws.send(JSON.stringify({ type: "auth", id: "auth", token: res.token }));
     }
@@ -834,4 +836,12 @@ plotLoop();
 connect();
 loadHandout().catch((e) => say(e.message));
 setRole(app.token ? "driver" : app.teacher ? "teacher" : "observer");
+$("driver-name").value = localStorage.getItem("fbb-name") || "";
+// another tab of this browser took or released the lease: this one follows
+window.addEventListener("storage", (ev) => {
+  if (ev.key !== "fbb-token") return;
+  app.token = ev.newValue;
+  if (app.token) refreshRole();
+  else setRole(app.teacher ? "teacher" : "observer");
+});
 loadPresets().then(loadRecordings).catch((e) => say(e.message)); // the criteria's kinds first

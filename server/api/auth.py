@@ -84,13 +84,15 @@ class AuthError(Exception):
 @dataclass
 class Lease:
     token: str
-    owner: str  # a label for the UI (client address)
+    owner: str  # who holds it (the client address): a revoke's cool-down applies to it
     last_seen: float  # the token's last use (a command, an auth, a heartbeat)
     ws_bound: int = 0  # open WebSocket connections that authenticated with this token
     last_command: float = 0.0  # the driver's last command (idle expiry)
+    name: str = ""  # how the class sees the driver (the owner if not given)
 
     def __post_init__(self) -> None:
         self.last_command = self.last_command or self.last_seen
+        self.name = self.name or self.owner
 
 
 @dataclass
@@ -167,19 +169,19 @@ class Auth:
             return lease
         return None
 
-    def acquire(self, owner: str, now: float | None = None) -> str:
+    def acquire(self, owner: str, now: float | None = None, name: str = "") -> str:
         """Take the lease; :class:`AuthError` 409 while someone else holds it."""
         now = time.monotonic() if now is None else now
         self.expire(now)
         if self.lease is not None:
-            raise AuthError(409, f"{self.lease.owner} is driving; ask them or the teacher")
+            raise AuthError(409, f"{self.lease.name} is driving; ask them or the teacher")
         self.revoked = {o: t for o, t in self.revoked.items() if t > now}
         if owner in self.revoked:
             wait = self.revoked[owner] - now
             raise AuthError(
                 409, f"the teacher ended your lease; you may drive again in {wait:.0f} s"
             )
-        self.lease = Lease("d-" + secrets.token_urlsafe(24), owner, now)
+        self.lease = Lease("d-" + secrets.token_urlsafe(24), owner, now, name=name)
         return self.lease.token
 
     def release(self, token: str | None, now: float | None = None) -> bool:
@@ -226,4 +228,4 @@ class Auth:
             raise AuthError(403, "only the teacher can do this (or the session expired)")
 
     def driver_info(self) -> dict | None:
-        return None if self.lease is None else {"owner": self.lease.owner}
+        return None if self.lease is None else {"owner": self.lease.name}

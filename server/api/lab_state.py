@@ -246,7 +246,7 @@ class Lab:
             self.publish_event(event)
         if self.program_run is not None:
             if any(e.get("kind") == "program" for e in batch["events"]):
-                self.end_program_run("the program was stopped by a command")
+                self.end_program_run("the program was stopped by a command", keep=False)
             elif samples and samples[-1]["t"] >= self.program_run[1]:
                 self.end_program_run("the program finished")
 
@@ -290,10 +290,18 @@ class Lab:
         message = f"recording {rec_id} started: the exercise's program, {self.preset.length:g} s"
         self.publish_event({"kind": "recording", "message": message})
 
-    def end_program_run(self, why: str) -> None:
-        """Stop the program's recording (if it still runs): its summary is computed."""
+    def end_program_run(self, why: str, keep: bool = True) -> None:
+        """Stop the program's recording (if it still runs): its summary is computed. A run
+        cut short (``keep=False``: a command took over, the exercise changed) is deleted,
+        so activations and take-overs leave no half-run, failing grades in everyone's
+        list; the event log says so."""
         run, self.program_run = self.program_run, None
         if run is None or self.recorder.active != run[0]:
+            return
+        if not keep:
+            self.recorder.discard()
+            message = f"the program's recording {run[0]} was not kept: {why}"
+            self.publish_event({"kind": "recording", "message": message})
             return
         try:
             self.recorder.stop()
@@ -422,7 +430,7 @@ class Lab:
         )  # fmt: skip
         fut = self.runtime.submit(cmd)
         if restart:
-            self.end_program_run("the exercise changed")
+            self.end_program_run("the exercise changed", keep=False)
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
         what = "activated" if restart else "updated by the teacher (the run goes on)"

@@ -164,6 +164,16 @@ class CommandMessage(_Strict):
 WsMessage = Annotated[AuthMessage | CommandMessage, Field(discriminator="type")]
 
 
+class DriverRequest(_Strict):
+    """Who asks for the lease: the name the class sees while they drive (optional; without
+    one the page says "a student at" their address)."""
+
+    name: str | None = Field(
+        None, min_length=1, max_length=40, pattern=r"^[^\x00-\x1f\x7f]*\S[^\x00-\x1f\x7f]*$",
+        description="1-40 printable characters, not only spaces",
+    )  # fmt: skip
+
+
 class LeaseIdle(_Strict):
     """Teacher: how long a driver may hold the lease without sending a command."""
 

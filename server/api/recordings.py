@@ -267,6 +267,20 @@ class Recorder:
         _atomic_write(self.folder / f"{rec_id}.json", json.dumps(self._meta, indent=2))
         return rec_id
 
+    def discard(self) -> str | None:
+        """End the active recording and delete it (a run the lab started by itself and
+        that did not finish: nobody asked for it); returns its id."""
+        rec_id = self.active
+        if rec_id is None or self._file is None:
+            return None
+        with contextlib.suppress(OSError):
+            self._file.close()
+        self._file, self.active = None, None
+        self._pending, self._columns, self._events = [], {}, []
+        for suffix in (".csv", ".json"):
+            (self.folder / f"{rec_id}{suffix}").unlink(missing_ok=True)
+        return rec_id
+
     def list(self) -> list[dict[str, Any]]:
         """Every recording's sidecar (newest first), with its CSV size."""
         out = []

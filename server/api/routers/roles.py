@@ -14,11 +14,15 @@ from server.api.errors import BODY, responses
 router = APIRouter()
 
 
-@router.post("/api/driver", responses=responses(409))
-async def take_lease(request: Request, lab: LabDep) -> dict[str, Any]:
-    owner = request.client.host if request.client else "someone"
-    token = lab.auth.acquire(f"driver at {owner}")
-    lab.publish_event({"kind": "driver", "message": f"{owner} drives", "driver": owner})
+@router.post("/api/driver", responses=responses(*BODY, 409))
+async def take_lease(
+    request: Request, lab: LabDep, body: models.DriverRequest | None = None
+) -> dict[str, Any]:
+    """Take the lease; ``name`` is how the class sees the driver (else their address)."""
+    address = request.client.host if request.client else "someone"
+    name = body.name.strip() if body is not None and body.name else f"a student at {address}"
+    token = lab.auth.acquire(f"driver at {address}", name=name)
+    lab.publish_event({"kind": "driver", "message": f"{name} drives", "driver": name})
     return {"token": token, "expires_in": lab.auth.lease_timeout}
 
 
