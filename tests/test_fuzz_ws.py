@@ -8,8 +8,12 @@ order, the server keeps its loop (``GET /api/loop``), and the rate limit is per 
 from __future__ import annotations
 
 import asyncio
+import base64
+import contextlib
 import itertools
 import json
+import os
+import socket
 import time
 
 import httpx
@@ -237,3 +241,45 @@ def test_many_connections_opened_and_dropped_leave_no_client_behind(lab_server):
     state = httpx.get(f"{lab_server.url}/api/state").json()
     assert state["clients"] == 0
     assert state["loop_running"] is True
+
+
+def _masked_text_frame(text: str) -> bytes:
+    """One client-to-server WebSocket text frame (RFC 6455: masked, payload < 126 B)."""
+    payload, mask = text.encode(), os.urandom(4)
+    assert len(payload) < 126
+    return (
+        bytes([0x81, 0x80 | len(payload)])
+        + mask
+        + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    )
+
+
+def test_a_flooding_client_that_never_reads_is_cut_off_at_once(lab_server):
+    """uvicorn answers the lab's close of a flood (1008) by waiting up to 10 s for the
+    client's close reply, reading and parsing everything the client sends meanwhile; a
+    flooder never replies, so one client kept the web side parsing at full speed and
+    STOP's answer waited (benchmarks/stop_latency.py --only ws: p99 311 ms). The lab
+    closes the connection right after its close frame instead."""
+    host, port = lab_server.url.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)), timeout=10)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall(
+        f"GET /ws HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        .encode()
+    )  # fmt: skip
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(4096)
+    assert head.startswith(b"HTTP/1.1 101")
+    frame = _masked_text_frame('{"type": "command", "command": {"type": "reference", "d": 0}}')
+    with contextlib.suppress(OSError):  # the server may cut us off while we still send
+        sock.sendall(frame * 400)  # the burst of 40, 100 refusals, then the close: and more
+    sock.settimeout(5.0)  # uvicorn alone: 10 s of close_timeout before the socket ends
+    received = b""
+    with contextlib.suppress(ConnectionResetError):
+        while chunk := sock.recv(65536):
+            received += chunk
+    sock.close()
+    assert b"too many messages" in received  # the close frame's reason came first
+    assert httpx.get(f"{lab_server.url}/healthz").json()["ok"] is True

@@ -20,12 +20,14 @@ import contextlib
 import socket
 import time
 from collections import OrderedDict
+from typing import Any
 from urllib.parse import urlsplit
 
 import h11
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
 #: a browser needs about 7 (6 HTTP + the WebSocket); a class behind one NAT address, 30 times that
 MAX_CONNECTIONS_PER_CLIENT = 256
@@ -34,6 +36,25 @@ COMMAND_RATE = 30.0  # state-changing requests per second per client address, on
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _EXEMPT = ("/api/stop",)  # STOP: always allowed, never limited
 _TOML_BODY = ("/api/presets/import",)  # a preset file's text; the route needs the teacher
+
+
+#: The close code of a WebSocket the lab refuses to serve on (flood, cross-origin, slow).
+POLICY_CLOSE = 1008
+
+
+class ImpatientWebSockets(WebSocketsSansIOProtocol):
+    """uvicorn's WebSocket protocol (``ws=``), except that a connection the lab closes
+    for its policy (:data:`POLICY_CLOSE`: a flood, a foreign origin, a client that does
+    not read) is closed at once after the close frame. uvicorn waits up to 10 s for the
+    client's reply and meanwhile reads and parses everything it sends: a flooding client
+    that never reads kept the web side parsing at full speed (64 % of a core for one
+    client) and STOP's answer waited behind it (p99 311 ms)."""
+
+    async def send(self, message: Any) -> None:  # type: ignore[override]
+        await super().send(message)
+        closing = message.get("type") == "websocket.close"
+        if closing and message.get("code") == POLICY_CLOSE and not self.transport.is_closing():
+            self.transport.close()  # the close frame is flushed first; nothing more is read
 
 
 def guarded_h11(

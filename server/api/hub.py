@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 from starlette.websockets import WebSocket
 
+from server.api.guard import POLICY_CLOSE
+
 
 @dataclass(eq=False)
 class Client:
@@ -77,6 +79,6 @@ class Hub:
             client.closed = True
             self.clients.discard(client)
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(client.ws.close(1008, "client too slow"), 1.0)
+                await asyncio.wait_for(client.ws.close(POLICY_CLOSE, "client too slow"), 1.0)
         except Exception:  # the connection is gone; the receive side cleans up
             client.closed = True

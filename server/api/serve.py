@@ -53,7 +53,7 @@ def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
     (uvicorn's default trusts it from 127.0.0.1)."""
     import uvicorn
 
-    from server.api.guard import guarded_h11
+    from server.api.guard import ImpatientWebSockets, guarded_h11
 
     forwarded = os.environ.get(FORWARDED_ENV, "").strip()
     return uvicorn.Config(
@@ -62,6 +62,7 @@ def uvicorn_config(app: object, host: str, port: int) -> uvicorn.Config:
         port=port,
         log_level="warning",
         http=guarded_h11(),
+        ws=ImpatientWebSockets,
         ws_max_size=WS_MAX_SIZE,
         ws_ping_interval=10.0,
         ws_ping_timeout=10.0,

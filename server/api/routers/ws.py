@@ -15,7 +15,7 @@ from server.api import models
 from server.api.auth import AuthError
 from server.api.deps import LabDep
 from server.api.errors import with_range
-from server.api.guard import origin_allowed
+from server.api.guard import POLICY_CLOSE, origin_allowed
 from server.api.lab_state import Lab
 from server.presets import PresetError
 from server.runtime import CommandRejected, LoopUnavailable
@@ -32,7 +32,7 @@ router = APIRouter()
 async def ws_endpoint(websocket: WebSocket, lab: LabDep) -> None:
     host = websocket.headers.get("host")
     if not origin_allowed(websocket.headers.get("origin"), host, lab.allowed_hosts):
-        await websocket.close(code=1008, reason="cross-origin WebSocket refused")
+        await websocket.close(code=POLICY_CLOSE, reason="cross-origin WebSocket refused")
         return
     await websocket.accept()
     address = websocket.client.host if websocket.client else "?"
@@ -50,7 +50,7 @@ async def ws_endpoint(websocket: WebSocket, lab: LabDep) -> None:
             if allowance < 1.0:
                 violations += 1
                 if violations > _WS_MAX_VIOLATIONS:
-                    await websocket.close(code=1008, reason="too many messages")
+                    await websocket.close(code=POLICY_CLOSE, reason="too many messages")
                     break
                 _ws_error(lab, client, None, 429, "rate", "too many messages; slow down")
                 continue
