@@ -22,11 +22,13 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import viser
+import websockets.asyncio.server
 from viser import _messages
 
 from server.scene_process import TRAIL_LENGTH
@@ -79,8 +81,8 @@ def _segments(points: list[tuple[float, float]]) -> np.ndarray:
 def _refuse_uploads_and_sharing(server: viser.ViserServer) -> None:
     """Make the viser port as closed as the API: no file uploads (a client may aim one at
     any GUI element, and viser buffers it), no share-link tunnel (hiding the button does
-    not stop a raw ``ShareUrlRequest``), no message over ``VISER_MAX_MESSAGE`` bytes
-    (viser allows 50 MB). viser 1.1 has no switch for these: its handlers are removed."""
+    not stop a raw ``ShareUrlRequest``). viser 1.1 has no switch for these: its handlers
+    are removed."""
     ws = server._websock_server
     for message in (
         _messages.FileTransferStartUpload,
@@ -90,12 +92,23 @@ def _refuse_uploads_and_sharing(server: viser.ViserServer) -> None:
     ):
         ws.unregister_handler(message)
 
-    def limit_size(client: Any) -> None:
-        connection = ws._live_connections.get(client.client_id)
-        if connection is not None:  # checked per frame from the next one on
-            connection.protocol.max_message_size = VISER_MAX_MESSAGE
 
-    ws.on_client_connect(limit_size)
+@contextlib.contextmanager
+def _viewer_messages_capped() -> Iterator[None]:
+    """While a ViserServer starts: its WebSocket server reads no message over
+    ``VISER_MAX_MESSAGE`` bytes, a connection's first one included (viser 1.1 passes
+    ``max_size`` 50 MB to ``websockets.asyncio.server.serve`` and has no setting for it;
+    a limit set per connection once it opened came one message late)."""
+    original = websockets.asyncio.server.serve
+
+    def capped(*args: Any, **kwargs: Any) -> Any:
+        return original(*args, **{**kwargs, "max_size": VISER_MAX_MESSAGE})
+
+    websockets.asyncio.server.serve = capped
+    try:
+        yield
+    finally:
+        websockets.asyncio.server.serve = original
 
 
 def _cap_viewers(server: viser.ViserServer) -> None:
@@ -155,7 +168,7 @@ class Scene:
         self.params = p = params or Params.thesis()
         # viser prints a banner with its own port even when not verbose; the lab's first line
         # must be the address to open (flyingball serve prints it), so the banner is dropped.
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), _viewer_messages_capped():
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
         # A small panel that starts minimized leaves the beam visible on a phone; no share

@@ -152,8 +152,7 @@ def test_a_message_over_the_limit_closes_only_that_connection(lab_server: LabSer
             websockets.connect(url, subprotocols=protocols) as bystander,
             websockets.connect(url, subprotocols=protocols, max_size=None) as big,
         ):
-            await asyncio.sleep(0.3)
-            await big.send(b"\0" * (VISER_MAX_MESSAGE + 1))
+            await big.send(b"\0" * (VISER_MAX_MESSAGE + 1))  # its first message
             with pytest.raises(websockets.ConnectionClosed):
                 while True:
                     await asyncio.wait_for(big.recv(), 5)
