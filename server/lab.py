@@ -65,7 +65,8 @@ class LabCore:
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
-        self._phase = ""  # the last tick's manoeuvre phase (status and telemetry agree)
+        #: the last tick's mode and manoeuvre phase (status and telemetry agree)
+        self._phase: tuple[Mode | None, str] = (None, "")
         self.configure(preset, revolve=revolve)
 
     # -- configuration ----------------------------------------------------------------------
@@ -158,7 +159,7 @@ class LabCore:
             self._trip(f"the motor would refuse the command: {exc}")
             cmd = MotorCommand(stop=True)
         self.rig.command(cmd)
-        self._phase = tk.action.phase
+        self._phase = (sup.mode, tk.action.phase)
         truth = None
         if self._truth is not None:
             world = self._truth.truth()
@@ -431,8 +432,10 @@ class LabCore:
     # -- views ------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         sup = self.supervisor
+        mode, phase = self._phase  # a mode entered since the last tick has no phase yet
         return {
-            "t": self.t, "mode": sup.mode.value, "phase": self._phase, "gains": dict(sup.gains),
+            "t": self.t, "mode": sup.mode.value, "phase": phase if mode == sup.mode else "",
+            "gains": dict(sup.gains),
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
             "calibrating": self.calibration is not None,

@@ -156,6 +156,11 @@ def _wait_stopped(http, rec_id: str) -> dict:
 def test_the_exercise_program_is_recorded_and_graded(lab_server):
     with lab_server.client() as http:
         teacher = _teacher(http)
+        earlier = {r["id"] for r in http.get("/api/recordings").json()}  # other tests'
+
+        def listed() -> list[str]:
+            return [r["id"] for r in http.get("/api/recordings").json() if r["id"] not in earlier]
+
         preset = http.get("/api/presets/test-balance").json()
         preset.update(
             name="programmed",
@@ -174,17 +179,16 @@ def test_the_exercise_program_is_recorded_and_graded(lab_server):
         assert second and second != rec_id
         http.put("/api/reference", json={"d": 0.01}, headers=teacher)  # a person takes over
         for _ in range(100):  # a run cut short is not kept: no half-run grade in the list
-            listed = [r["id"] for r in http.get("/api/recordings").json()]
-            if second not in listed:
+            if second not in listed():
                 break
             time.sleep(0.1)
-        assert listed == [rec_id]
+        assert listed() == [rec_id]
         assert http.get(f"/api/recordings/{second}.csv").status_code == 404
         assert http.post("/api/presets/programmed/activate", headers=teacher).status_code == 200
         third = http.get("/api/state").json()["recording"]
         http.post("/api/presets/test-balance/activate", headers=teacher)  # the teacher moves on
         assert http.get("/api/state").json()["recording"] is None
-        assert [r["id"] for r in http.get("/api/recordings").json()] == [rec_id]
+        assert listed() == [rec_id]
         events = [e["message"] for e in http.get("/api/events").json()]
 
     assert entry["preset_name"] == "programmed" and entry["passed"] is not None

@@ -115,11 +115,11 @@ def test_the_teacher_page_says_why_a_revolve_is_disabled(tmp_path, monkeypatch):
         page.wait_for_selector("#teacher-tools:not([hidden])")
         page.select_option("#preset-select", "revolve")
         page.click("#preset-activate")
-        page.wait_for_function(
-            "document.getElementById('messages').textContent.includes('revolve is disabled')",
+        said = page.wait_for_function(  # the text when it said so (a later message may follow)
+            "(() => { const t = document.getElementById('messages').textContent;"
+            " return t.includes('revolve is disabled') && t; })()",
             timeout=120_000,
-        )
-        said = page.inner_text("#messages")
+        ).json_value()
         assert "no half turn for b2=0.0002" in said
         state = http.get("/api/state").json()
         assert state["preset"] == "revolve" and state["loop_running"]

@@ -245,3 +245,15 @@ def test_switching_exercise_while_the_last_one_swings_starts_the_new_one_cleanly
     events = lab.drain_events()
     assert lab.safety["ok"], lab.safety
     assert any(e.get("finished") == "throw" for e in events), [e["message"] for e in events]
+
+
+def test_a_mode_entered_between_ticks_shows_no_phase_of_the_mode_before():
+    """The command's reply carries the status: right after a throw was entered (before its
+    first tick) the observers' badge said 'throw / balancing', the balance's phase."""
+    lab = core(modes=["balance", "throw"], reference={"d": -0.05, "ball": -0.05})
+    run_virtual(lab, 0.5)
+    assert lab.status()["phase"] == "balancing"
+    lab.apply({"type": "mode", "mode": "throw", "release": -0.05, "target": 0.05})
+    assert lab.status()["mode"] == "throw" and lab.status()["phase"] == ""
+    run_virtual(lab, 0.01)
+    assert lab.status()["phase"] == "approach"
