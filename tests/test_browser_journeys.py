@@ -358,6 +358,41 @@ def test_the_teacher_edits_the_running_preset_while_a_student_drives(lab, pages)
     assert student.inner_text("#role") == "driver"
 
 
+def test_a_student_records_replays_and_downloads_a_run(lab, pages):
+    """Record on the page, stop, replay it in the plots (the slider moves through it, Back
+    to live leaves it), download its CSV through the page's link: the contract columns,
+    as many rows as the list says."""
+    from server.telemetry import COLUMNS
+
+    student = pages["student"]
+    assert _follow_the_page(student, lab) in RUNNING
+    student.click("#rec-start")
+    state = _wait(lab, lambda s: bool(s["recording"]))
+    rec_id, t0 = state["recording"], state["t"]
+    _wait(lab, lambda s: s["t"] > t0 + 2.0)  # two seconds of the run
+    student.click("#rec-stop")
+    _wait(lab, lambda s: not s["recording"])
+    item = student.locator("#rec-list li", has_text=f"{rec_id}.csv")
+    item.locator("button", has_text="replay").click()
+    student.wait_for_selector("#replay-bar:not([hidden])")
+    student.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
+    duration = float(student.get_attribute("#replay-slider", "max"))
+    assert 1.9 <= duration <= 4.0, duration  # the replay spans the recording, from its start
+    student.fill("#replay-slider", f"{duration / 2:.2f}")
+    student.wait_for_function(
+        "t => document.querySelector('#replay-time').textContent.startsWith(t)",
+        arg=f"{duration / 2:.2f}",
+    )
+    student.click("#replay-live")
+    student.wait_for_selector("#replay-bar", state="hidden")
+    with student.expect_download() as download:
+        item.locator("a", has_text=f"{rec_id}.csv").click()
+    lines = Path(download.value.path()).read_text().strip().splitlines()
+    listed = {r["id"]: r for r in httpx.get(f"{lab}/api/recordings").json()}[rec_id]
+    assert lines[0].split(",") == list(COLUMNS)
+    assert len(lines) - 1 == listed["samples"] >= 380  # 200 Hz for about 2 s
+
+
 def test_goal_line_controls_above_the_fold_and_screenshots(lab, pages):
     """Each size's screenshot goes to docs/img/; at 1366x768 the goal, the mode buttons,
     the reference, every unlocked gain with Apply, and STOP need no scrolling."""
