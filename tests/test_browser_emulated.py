@@ -114,11 +114,14 @@ def test_the_teacher_page_says_why_a_revolve_is_disabled(tmp_path, monkeypatch):
         page.click("#login-form button")
         page.wait_for_selector("#teacher-tools:not([hidden])")
         page.select_option("#preset-select", "revolve")
+        page.evaluate(  # every text the status line shows: a later message may replace one
+            """() => { window.said = []; const el = document.getElementById('messages');
+              new MutationObserver(() => said.push(el.textContent)).observe(el,
+              {childList: true, characterData: true, subtree: true}); }"""
+        )
         page.click("#preset-activate")
-        said = page.wait_for_function(  # the text when it said so (a later message may follow)
-            "(() => { const t = document.getElementById('messages').textContent;"
-            " return t.includes('revolve is disabled') && t; })()",
-            timeout=120_000,
+        said = page.wait_for_function(  # planning the rig's turns first: slow on a busy machine
+            "() => window.said.find(t => t.includes('revolve is disabled'))", timeout=240_000
         ).json_value()
         assert "no half turn for b2=0.0002" in said
         state = http.get("/api/state").json()
