@@ -92,6 +92,17 @@ def test_a_drivers_second_tab_drives_too_and_the_class_sees_their_name(lab_serve
     second.goto(lab_server.url)
     second.wait_for_function("document.querySelector('#role').textContent === 'driver'")
     assert second.input_value("#driver-name") == "Anna"
+    other = browser.browser.new_context()  # a classmate's browser asks and is told who
+    other.route(f"**:{lab_server.viser_port}/**", lambda route: route.abort())
+    classmate = other.new_page()
+    classmate.goto(lab_server.url)
+    classmate.wait_for_selector("#conn.on")
+    classmate.click("#driver-btn")
+    classmate.wait_for_function(
+        "document.querySelector('#messages').textContent.includes('Anna is driving')"
+    )
+    assert classmate.inner_text("#role") == "observer"
+    other.close()
     first.close()  # one tab goes: the lease stays with the other
     second.wait_for_timeout(500)
     assert lab_server.state()["driver"] == {"owner": "Anna"}

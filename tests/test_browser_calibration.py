@@ -40,6 +40,15 @@ def test_teacher_calibrates_on_the_page(tmp_path):
         page.click("#start-btn")  # the lab is balancing: the page puts it in hold first
         page.wait_for_function("document.getElementById('cam').naturalWidth === 240")
         page.wait_for_function("!document.getElementById('next-btn').disabled")
+        student = browser.new_page()  # a student's lab page meanwhile: it says why
+        viser = http.get("/api/state").json()["viser_port"]
+        student.route(f"**:{viser}/**", lambda route: route.abort())  # no 3D view needed
+        student.goto(f"{http.base_url}/")
+        student.wait_for_function(
+            "document.getElementById('mode-hint').textContent.includes('calibrating the camera')"
+        )
+        assert "calibrate" in student.inner_text("#mode")
+        student.close()
 
         page.eval_on_selector(
             "#threshold",
