@@ -260,7 +260,7 @@ def test_journey_through_the_preset(lab, pages, name):
         # no controller holds the ball on the tip, solutions.toml; it falls in 0.5 s)
         student.wait_for_timeout(500)
         state = _state(lab)
-        assert state["mode"] in RUNNING and state["sample"]["contact"] != "lost", state["mode"]
+        assert state["mode"] in RUNNING and state["sample"]["contact"] != "lost", state["safety"]
 
     # -- the observer cannot command ----------------------------------------------------------
     assert observer.inner_text("#role") == "observer"
