@@ -91,7 +91,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     from server.rig.base import RigFault
     from server.rig.config import RigConfig
-    from server.rig.identify import DEFAULT_LEVELS, MoteusIO, PlantIO, run_identification
+    from server.rig.identify import (
+        DEFAULT_LEVELS,
+        VALIDATION_HOLD,
+        VALIDATION_LEVELS,
+        MoteusIO,
+        PlantIO,
+        run_identification,
+    )
     from server.rig.moteus_emu import REPLY_TIMEOUT, EmulatedMoteus, lost_beam_plant
     from server.rig.motor import SyncMoteusMotor
     from server.rig.motor_config import MotorConfig
@@ -100,7 +107,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     dt = 0.005  # s, the thesis's sample period
     params = Params.from_toml(args.params) if args.params else Params.thesis()
     free_spin = dict(angle_min=-1e4, angle_max=1e4)  # the beam turns many revolutions
-    seconds = len(DEFAULT_LEVELS) * args.hold
+    seconds = (len(DEFAULT_LEVELS) + len(VALIDATION_LEVELS) * VALIDATION_HOLD) * args.hold
     with contextlib.ExitStack() as stack:
         if args.rig == "sim":
             motor_io = PlantIO(lost_beam_plant(params), dt)
@@ -129,7 +136,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
                 return 1
             motor_io = MoteusIO(motor, dt)
         print(f"identify on the {args.rig} rig: {len(DEFAULT_LEVELS)} torque levels x "
-              f"{args.hold:g} s = {seconds:g} s at {1e3 * dt:g} ms")  # fmt: skip
+              f"{args.hold:g} s to fit, then {len(VALIDATION_LEVELS)} others x "
+              f"{VALIDATION_HOLD * args.hold:g} s to check the fit ({seconds:g} s in all) "
+              f"at {1e3 * dt:g} ms")  # fmt: skip
         try:
             result = run_identification(motor_io, hold=args.hold, dt=dt)
         except RigFault as exc:
@@ -146,6 +155,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         print(f"wrote {result.plot(out / 'identification.png')}")
+    if not result.accepted:
+        print(
+            "flyingball identify: model (4.2) does not explain the second waveform; look for "
+            "what brakes the beam unevenly (a rubbing cable, a loose coupling) and run it again"
+        )
+    if args.save and not result.accepted:
+        print(f"not saved: the check failed ({args.save} keeps what it had)")
+        return 1
     if args.save:
         if _confirm(f"Store I1 and b1 as [identification] in {args.save}?", args.yes):
             source = "hardware" if args.rig not in ("sim", "emulated") else args.rig

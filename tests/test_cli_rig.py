@@ -38,8 +38,10 @@ def test_identify_emulated_recovers_i1_b1_writes_plot_and_saves(tmp_path, capsys
     out = capsys.readouterr().out
     truth = Params.thesis()
     assert _figure(r"I1 = ([\d.e+-]+) kg m\^2, b1", out) == pytest.approx(truth.I1, rel=0.02)
-    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad \(RMS", out) == pytest.approx(truth.b1, rel=0.02)
+    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad,", out) == pytest.approx(truth.b1, rel=0.02)
     assert _figure(r"R\^2 = ([\d.]+)", out) > 0.999
+    assert _figure(r"check on a second waveform: .*R\^2 = ([\d.]+)", out) > 0.999
+    assert "passed (R^2 >= 0.98)" in out
     png = tmp_path / "out" / "identification.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     stored = RigConfig.load(config)
@@ -57,7 +59,7 @@ def test_identify_sim_uses_the_params_file_and_asks_before_saving(tmp_path, caps
     argv = ["identify", "--params", str(tmp_path / "p.toml"), "--hold", "0.5"]
     assert main([*argv, "--save", str(config)]) == 0  # no terminal and no --yes
     out = capsys.readouterr().out
-    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad \(RMS", out) == pytest.approx(params.b1, rel=0.02)
+    assert _figure(r"b1 = ([\d.e+-]+) N m s/rad,", out) == pytest.approx(params.b1, rel=0.02)
     assert "not saved" in out
     assert read_table(config, "identification") == {}
 
@@ -235,7 +237,7 @@ def test_an_unknown_model_key_lists_the_valid_ones(tmp_path):
 
 def test_the_model_table_survives_the_tools_rewrites(tmp_path, monkeypatch):
     """calibrate, identify --save and MotorConfig.save rewrite the file from its content."""
-    from server.rig.identify import IdentificationResult
+    from server.rig.identify import IdentificationResult, ModelCheck
 
     config = tmp_path / "rig.toml"
     config.write_text(MOTOR + MODEL)
@@ -245,7 +247,7 @@ def test_the_model_table_survives_the_tools_rewrites(tmp_path, monkeypatch):
     assert main(argv) == 0
     RigConfig.load(config).motor.replace(zero_offset=0.5).save(config)
     t = np.array([0.0, 1.0])
-    IdentificationResult(9.1e-4, 4.2e-4, 0.01, 0.999, t, t, t, t).save(config, "test")
+    IdentificationResult(9.1e-4, 4.2e-4, ModelCheck(0.01, 0.999, t, t, t, t)).save(config, "test")
     rig = RigConfig.load(config)
     assert rig.calibration is not None and rig.motor.zero_offset == 0.5
     assert rig.model == tomllib.loads(MODEL)["model"]

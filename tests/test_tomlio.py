@@ -20,7 +20,7 @@ from server.rig.calibration import (
     marker_world_points,
     save_calibration,
 )
-from server.rig.identify import IdentificationResult
+from server.rig.identify import IdentificationResult, ModelCheck
 from server.rig.motor import MotorConfig
 from server.tomlio import dumps, read_table, update_table
 from sim.camera import CameraModel
@@ -223,7 +223,7 @@ def test_the_calibration_saves_keep_a_teachers_comments_and_values(tmp_path):
     save_calibration(path, calibration)
     MotorConfig.load(path).replace(zero_offset=0.25, direction=-1).save(path)
     t = np.array([0.0, 1.0])
-    IdentificationResult(9.1e-4, 4.2e-4, 0.01, 0.999, t, t, t, t).save(path, "test")
+    IdentificationResult(9.1e-4, 4.2e-4, ModelCheck(0.01, 0.999, t, t, t, t)).save(path, "test")
     after = path.read_text()
     lines = after.splitlines()
     # every line nobody changed is still there, byte for byte and in its order
