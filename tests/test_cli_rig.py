@@ -111,7 +111,7 @@ def test_check_rig_passes_on_the_emulated_rig(capsys):
     assert main(["check-rig", "--rig", "emulated", "--frames", "20"]) == 0
     out = capsys.readouterr().out
     lines = _lines(out)
-    assert len(lines) == 6 and all("[PASS]" in line for line in lines.values())
+    assert len(lines) == 7 and all("[PASS]" in line for line in lines.values())
     assert _figure(r"frame rate\s+([\d.]+) Hz", out) == pytest.approx(1 / 0.03, abs=0.05)
     # 30 ms of latency plus the emulated camera's arrival jitter (mean 2 ms): 32.0 measured
     assert 30.5 < _figure(r"latency\s+mean ([\d.]+) ms", out) < 34.0
@@ -147,7 +147,7 @@ def test_check_rig_reports_a_missing_homography(tmp_path, capsys):
     out = capsys.readouterr().out
     lines = _lines(out)
     assert "[FAIL]" in lines["homography"] and "missing: no [camera] table" in lines["homography"]
-    assert sum("[PASS]" in line for line in lines.values()) == 5, out
+    assert sum("[PASS]" in line for line in lines.values()) == 6, out
     assert out.rstrip().endswith("FAILED: homography")
 
 
@@ -317,7 +317,8 @@ def test_check_rig_on_a_config_without_hardware_names_every_missing_part(tmp_pat
     )
     assert main(["check-rig", "--rig", str(config), "--frames", "5"]) == 1
     lines = _lines(capsys.readouterr().out)
-    assert len(lines) == 6 and all("[FAIL]" in line for line in lines.values())
+    assert len(lines) == 7 and all("[FAIL]" in line for line in lines.values())
+    assert "not run: the motor is unreachable" in lines["loop delay"]
     assert "cannot open the fdcanusb transport" in lines["motor reachable"]
     assert "no-fdcanusb" in lines["motor reachable"]
     assert "VideoFileSource path: no such file" in lines["detection rate"]

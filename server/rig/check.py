@@ -10,7 +10,12 @@ Checks, in this order:
 4. encoder moves: a position step of 0.05 rad from level and back. Position mode
    throughout, gains at half the controller's configured kp/kd, torque within
    min(0.05 N m, the torque limit);
-5. homography present, with its date and reprojection error.
+5. homography present, with its date and reprojection error;
+6. the loop's whole delay, camera to command (:mod:`server.rig.loop_delay`): the beam
+   moves under the ball at rest in the middle, and the ball's image is timed against
+   the encoder. Fails when the frames' capture stamps, which the delay-compensating
+   estimators use, are off from what the camera's reaction shows by more than
+   :data:`MAX_STAMP_ERROR`.
 
 A check that cannot run (no motor, no camera) fails with the reason. The checks drive a
 :class:`RigProbe`; :func:`hardware_probe` and :func:`emulated_probe` build one.
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,20 +33,25 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+from server.loop import run_realtime, run_virtual
+from server.rig.base import Rig
 from server.rig.calibration import Calibration
 from server.rig.config import RigConfig
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig, config_options
 from server.rig.hardware import HardwareRig
+from server.rig.loop_delay import DelayProbe
 from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
 from server.rig.motor_config import MotorConfig
 from server.rig_io import CameraMeasurement, MotorCommand
+from sim import Params
 from sim.camera import CameraModel
 
 MIN_FRAME_RATE = 25.0  # Hz; the thesis's camera ran at 33 Hz (30 ms)
 MAX_LATENCY = 0.06  # s, mean exposure-to-measurement delay
 MIN_DETECTION_RATE = 0.9  # fraction of frames with the ball found
 MAX_REPROJECTION_MM = 1.0  # RMS reprojection error of the homography, mm
+MAX_STAMP_ERROR = 0.01  # s, stamped minus measured camera latency (half an exposure included)
 ENCODER_STEP = 0.05  # rad
 ENCODER_HOLD = 0.3  # s at the step and again back at the start
 ENCODER_TORQUE = 0.05  # N m, largest torque of the encoder check
@@ -74,6 +85,10 @@ class RigProbe:
     wait: Callable[[float], None]
     calibration: Calibration | None
     homography_note: str = ""  # replaces the calibration line (the emulated camera)
+    #: runs a loop core for its ``duration`` on this rig's clock (the loop-delay check):
+    #: ``delay(make_core)`` with ``make_core(rig)``; None: cannot run here
+    delay: Callable[[Callable[[Rig], DelayProbe]], DelayProbe] | None = None
+    params: Params = field(default_factory=Params.thesis)
     motor_error: str = ""
     camera_error: str = ""
     close: Callable[[], None] = field(default=lambda: None)
@@ -175,6 +190,31 @@ def check_encoder(probe: RigProbe, start: MotorState | None) -> CheckResult:
     return CheckResult(name, ok, figure)
 
 
+def check_loop_delay(probe: RigProbe) -> CheckResult:
+    """Time the camera against the encoder (see :mod:`server.rig.loop_delay`)."""
+    name = "loop delay"
+    if probe.delay is None or probe.motor is None or probe.measure is None:
+        return CheckResult(name, False, "not run: needs the motor and the camera")
+    try:
+        probe_core = probe.delay(lambda rig: DelayProbe(rig, probe.params))
+        result = probe_core.result()
+    except (MotorFault, ValueError) as exc:
+        return CheckResult(name, False, f"not measured: {exc}")
+    off = result.stamp_error
+    figure = result.line()
+    if abs(off) > MAX_STAMP_ERROR:
+        figure += (
+            f"; the frames' capture stamps are {1e3 * off:+.0f} ms off (limit "
+            f"{1e3 * MAX_STAMP_ERROR:g} ms): the estimators compensate the wrong delay. "
+            f"An opencv camera: set [camera_source] latency = {result.latency:.3f}"
+        )
+    figure += (
+        f". Exercise 7 at this rig's delay: flyingball run --preset "
+        f"ex07-delay-and-the-rounded-end --set sensor.latency={result.latency:.3f}"
+    )
+    return CheckResult(name, abs(off) <= MAX_STAMP_ERROR, figure)
+
+
 def check_homography(probe: RigProbe, now: datetime | None = None) -> CheckResult:
     """The [camera] calibration: present, its date, its reprojection error."""
     name = "homography"
@@ -208,7 +248,11 @@ def run_checks(probe: RigProbe, frames: int = 60) -> list[CheckResult]:
         except MotorFault as exc:
             state = None
             motor = CheckResult(motor.name, False, f"the level hold tripped the motor: {exc}")
-    return [motor, *camera, check_encoder(probe, state), check_homography(probe)]
+    encoder = check_encoder(probe, state)
+    delay = check_loop_delay(probe) if state is not None else CheckResult(
+        "loop delay", False, "not run: the motor is unreachable"
+    )  # fmt: skip
+    return [motor, *camera, encoder, check_homography(probe), delay]
 
 
 #: The checks' gentle position gains, N m/rad and N m s/rad (a beam step settles within
@@ -273,6 +317,26 @@ def hardware_probe(config: RigConfig) -> RigProbe:
                 raise RuntimeError("the stream ended")
             return rig.ingest(frame)
 
+    delay = None
+    if camera is not None and motor is not None:
+
+        def delay(make: Callable[[Rig], DelayProbe]) -> DelayProbe:
+            """The real-time loop with the camera in its own thread, as the lab runs."""
+            model = config.calibration.camera() if config.calibration else CameraModel.default()
+            live = HardwareRig(motor, camera, BallDetector(config.detector), model)
+            core = make(live)
+            stop = threading.Event()
+            timer = threading.Timer(core.duration, stop.set)
+            timer.start()
+            try:
+                stats = run_realtime(core, stop)
+            finally:
+                timer.cancel()
+                live.close()
+            if stats.tripped:
+                raise ValueError(stats.tripped)
+            return core
+
     def close() -> None:
         if camera is not None:
             camera.close()
@@ -281,7 +345,8 @@ def hardware_probe(config: RigConfig) -> RigProbe:
 
     return RigProbe(
         str(config.path), motor, measure, time.sleep, config.calibration,
-        motor_error=motor_error, camera_error=camera_error, close=close,
+        motor_error=motor_error, camera_error=camera_error, close=close, delay=delay,
+        params=config.params(),
     )  # fmt: skip
 
 
@@ -303,14 +368,21 @@ def emulated_probe(config: RigConfig | None = None, seed: int = 0) -> RigProbe:
             rig.advance(emu.t + TICK)
         return rig.measurement
 
+    def delay(make: Callable[[Rig], DelayProbe]) -> DelayProbe:
+        core = make(rig)
+        run_virtual(core, core.duration)
+        return core
+
+    params = rig.plant.params
     if config is None:
         return RigProbe(
             "emulated", rig.motor, measure, wait, None, close=rig.close,
             homography_note="emulated camera: its exact model, no calibration needed",
+            delay=delay, params=params,
         )  # fmt: skip
     return RigProbe(
         f"emulated with {config.path}", rig.motor, measure, wait, config.calibration,
-        close=rig.close,
+        close=rig.close, delay=delay, params=params,
     )  # fmt: skip
 
 

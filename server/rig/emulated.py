@@ -112,6 +112,9 @@ class EmulatedRig:
         )
         self.limits = self.hardware.limits
         self.camera_stalled = False  # fault injection: True stops new frames
+        #: fault injection: the frames are stamped this much before their exposure, s (a
+        #: camera whose configured latency is wrong)
+        self.stamp_error = 0.0
         #: calibration: a marker on the beam's axis this far from the pivot (m) is what the
         #: camera shows in place of the ball; None: the ball as the plant has it
         self.marker: float | None = None
@@ -233,11 +236,12 @@ class EmulatedRig:
         ball's path over it (one point if it stood still; None if it was not in sight)."""
         theta = self._views[len(self._views) // 2][0]
         path = np.array([ball for _, ball in self._views if ball is not None])
+        stamp = self._t_exposed - self.stamp_error
         if not len(path):
-            return self._t_exposed, theta, None
+            return stamp, theta, None
         if np.ptp(path, axis=0).max() < _STILL:
-            return self._t_exposed, theta, path.mean(axis=0)
-        return self._t_exposed, theta, path
+            return stamp, theta, path.mean(axis=0)
+        return stamp, theta, path
 
     # -- helpers ----------------------------------------------------------------------------
     def _run_to(self, t: float) -> None:
