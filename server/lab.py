@@ -17,6 +17,7 @@ from server.commands import CommandError, throw_plans, warm_revolve
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
+from server.control.transforms import ENDS
 from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
@@ -28,7 +29,8 @@ from server.rigs import initial_state, make_rig
 from server.telemetry import make_sample
 from sim.params import Params
 
-#: Beyond this beam angle in a flat mode the rig stops, rad.
+#: Beyond this beam angle from the level of the face that is up (0 for the top face, pi
+#: for the bottom one after a revolve) the rig stops in balance, rad.
 ANGLE_LIMIT = 1.2
 
 
@@ -150,8 +152,9 @@ class LabCore:
         if not r.motor_ok and self.safety["ok"]:
             self._trip(f"motor: {r.fault or 'not responding'}")
             cmd = MotorCommand(stop=True)
-        elif tk.mode == Mode.BALANCE and abs(r.theta) > ANGLE_LIMIT:
-            self._trip(f"beam angle {math.degrees(r.theta):.0f} deg beyond the limit")
+        elif tk.mode == Mode.BALANCE and abs(r.theta - sup.frame.level) > ANGLE_LIMIT:
+            tilt = math.degrees(r.theta - sup.frame.level)
+            self._trip(f"beam angle {tilt:.0f} deg beyond the limit")
             cmd = MotorCommand(stop=True)
         try:  # the Rig contract: the same check before every rig commands
             self.rig.limits.check(cmd)
@@ -254,6 +257,10 @@ class LabCore:
         for key in ("release", "target"):
             if c.get(key) is not None:
                 kwargs[key] = self.preset.check_reference(c[key])
+        if c.get("end") is not None:
+            if c["end"] not in ENDS:
+                raise CommandError("end", f"must be one of {', '.join(ENDS)}, got {c['end']!r}")
+            kwargs["end"] = c["end"]
         if mode == "stop":
             return self._cmd_stop({"reason": c.get("reason", "stop requested")})
         if mode == "throw" and c.get("plan") is not None:

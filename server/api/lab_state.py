@@ -373,6 +373,8 @@ class Lab:
                         out[key] = p.check_reference(value)
                     except PresetError as exc:
                         raise PresetError(key, exc.message, exc.bounds) from None
+            if cmd.end is not None:
+                out["end"] = cmd.end
             return out
         if isinstance(cmd, models.SensorCommand):  # the model checked each one's range
             out = {"type": "sensor"}

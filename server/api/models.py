@@ -27,6 +27,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from server import limits
+from server.control.transforms import ENDS
 from server.limits import Limit
 
 #: A finite JSON number (an integer is taken as a float); never a boolean or a string.
@@ -94,6 +95,11 @@ class ModeCommand(_Strict):
     )
     target: bounded(limits.REFERENCE, check=False) | None = Field(
         None, description="throw: landing point on the beam, m"
+    )
+    end: Literal[ENDS] | None = Field(
+        None,
+        description="revolve: the end the ball goes over, as the beam is seen now "
+        "(default right)",
     )
 
 

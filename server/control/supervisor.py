@@ -8,6 +8,11 @@ capture times (so T_c is the camera's, not the preset's nominal one), hands an
 :class:`Action` into a :class:`MotorCommand`: a beam-angle reference through the cascade
 motor loop of section 7.1, or a torque.
 It also runs the mode state machine and the ball-lost safety rule.
+
+The ball modes run in the :class:`~server.control.face_frame.FaceFrame` of the face that
+is up when they are entered (the revolve's also of the end it goes over): balance after
+a revolve balances the turned beam about its level angle, pi, with the preset's
+pipeline and gains, and the revolve goes over either end from either face.
 """
 
 from __future__ import annotations
@@ -24,12 +29,15 @@ from server.control.balance import Hold, ThesisBalance
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.calibration_move import CalibrationMove
 from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
+from server.control.face_frame import FaceFrame
 from server.control.modes import Mode, ModeMachine, Transition
 from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 from server.control.transforms import end_angle, signed_distance
 from server.rig_io import MotorCommand, RigReading
 from sim.params import Params
 
+#: The modes that run in the frame of the face up (the others: in the world's).
+FRAMED_MODES = (Mode.BALANCE, Mode.THROW, Mode.REVOLVE)
 #: A ball-controlling mode that has had no frame with the ball for this long (counted
 #: from the frame's arrival, whatever the camera's latency) levels the beam.
 BALL_TIMEOUT = 0.2
@@ -108,6 +116,9 @@ class Supervisor:
         self._last_found_arrival = -math.inf
         self._frame_seq = -1
         self._frame_coords = (math.nan, math.nan)
+        self._theta_capture = 0.0  # the beam angle at the newest frame's exposure, rad
+        #: the current mode's frame (the face up when it was entered; see FaceFrame)
+        self.frame = FaceFrame()
         self._mode_since = 0.0
         self._revolve_done = False
         self._build()
@@ -143,26 +154,33 @@ class Supervisor:
 
     def _balance(self) -> Behaviour:
         if self.pipeline == "thesis":
-            b = ThesisBalance(self.gains, self.period)
-        else:
-            from server.control.lqr_balance import LqrBalance
+            return ThesisBalance(self.gains, self.period)
+        from server.control.lqr_balance import LqrBalance
 
-            b = LqrBalance(self.gains, self.params, self.period)
-        b.d_ref = self.d_ref
-        return b
+        return LqrBalance(self.gains, self.params, self.period)
+
+    def _build_behaviour(self, mode: Mode, frame: FaceFrame, kwargs: dict[str, Any]) -> Behaviour:
+        """``mode``'s behaviour in ``frame``: ball positions (the reference, a revolve's
+        ``target``) taken from the beam frame into the controller's."""
+        if "target" in kwargs:
+            kwargs = {**kwargs, "target": frame.reference(kwargs["target"])}
+        behaviour = self.factories[mode](**kwargs)
+        if hasattr(behaviour, "d_ref"):
+            behaviour.d_ref = frame.reference(self.d_ref)
+        return behaviour
 
     def set_gains(self, values: dict[str, Any], t: float) -> None:
         """Apply validated gains; the current mode restarts with them."""
         self.gains.update(values)
         self._build()
         if self.machine.mode in (Mode.BALANCE, Mode.HOLD):
-            self.behaviour = self.factories[self.machine.mode]()
+            self.behaviour = self._build_behaviour(self.machine.mode, self.frame, {})
             self._pending_start = True
 
     def set_reference(self, d: float) -> None:
         self.d_ref = d
         if hasattr(self.behaviour, "d_ref"):
-            self.behaviour.d_ref = d
+            self.behaviour.d_ref = self.frame.reference(d)
 
     @property
     def mode(self) -> Mode:
@@ -186,10 +204,28 @@ class Supervisor:
         assert isinstance(self.behaviour, CalibrationMove)
         self.behaviour.turn_to(angle)
 
+    def _frame_for(self, mode: Mode, end: str) -> FaceFrame:
+        """The frame ``mode`` runs in from the beam's angle now (ValueError naming
+        ``end``, or a throw off the top face, naming ``mode``)."""
+        if mode not in FRAMED_MODES:
+            return FaceFrame()
+        theta = self._history[-1][1] if self._history else 0.0
+        frame = FaceFrame.at(theta, end if mode == Mode.REVOLVE else "right")
+        if mode == Mode.THROW and frame.face != "top":
+            raise ValueError(
+                "mode: the throw is planned for the top face up; revolve the beam back first"
+            )
+        return frame
+
     def _enter(self, entering: Mode, t: float, reason: str, /, **kwargs: Any) -> Transition:
         # build first: a manoeuvre that cannot be planned leaves the mode unchanged
-        behaviour = Hold() if entering == Mode.STOP else self.factories[entering](**kwargs)
+        frame = self._frame_for(entering, kwargs.pop("end", "right"))
+        if entering == Mode.STOP:
+            behaviour: Behaviour = Hold()
+        else:
+            behaviour = self._build_behaviour(entering, frame, kwargs)
         tr = self.machine.request(entering, t, reason, by_lab=True)  # checked by the caller
+        self.frame = frame
         self._mode_since = t
         self._revolve_done = False
         self.behaviour = behaviour
@@ -219,7 +255,7 @@ class Supervisor:
         self._last_found_capture = cam.t_capture
         self._last_found_arrival = cam.t_available
         if self._frame_seq != cam.seq:  # coordinates of a frame are computed once
-            theta_c = self._theta_at(cam.t_capture, r.theta)
+            theta_c = self._theta_capture = self._theta_at(cam.t_capture, r.theta)
             self._frame_seq = cam.seq
             self._frame_coords = (
                 signed_distance(cam.x, cam.y, theta_c),
@@ -259,7 +295,7 @@ class Supervisor:
         if mode == Mode.STOP:
             return Tick(MotorCommand(stop=True), Action(phase="stopped"), est, math.nan, mode)
         if self._pending_start:
-            self.behaviour.start(est)
+            self.behaviour.start(self.frame.estimate(est, self._theta_capture))
             self._pending_start = False
         # before the camera's first frame (a latency of up to 0.3 s) no mode has seen the
         # ball, and each behaviour keeps the beam level without one
@@ -272,7 +308,8 @@ class Supervisor:
             )
             self.behaviour.start(est)
             self._pending_start = False
-        action = self.behaviour.update(est, self.period)
+        view = self.frame.estimate(est, self._theta_capture)  # the behaviour's frame
+        action = self.frame.action(self.behaviour.update(view, self.period))
         if action.note:
             self.events.append({"kind": "control", "t": r.t, "message": action.note})
         if action.failed:
@@ -291,13 +328,13 @@ class Supervisor:
             tau = action.torque + action.torque_ff
             theta_ref = math.nan if action.theta_ref is None else action.theta_ref
         elif self.gains.get("position_mode"):  # the motor controller closes the angle loop
-            theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
+            theta_ref = self.frame.level if action.theta_ref is None else action.theta_ref
             cmd = position_mode_command(
                 self.cascade.gains, theta_ref, action.theta_dot_ref, action.torque_ff
             )
             return Tick(cmd, action, est, theta_ref, mode)
         else:
-            theta_ref = 0.0 if action.theta_ref is None else action.theta_ref
+            theta_ref = self.frame.level if action.theta_ref is None else action.theta_ref
             tau = self.cascade.update(
                 theta_ref, r.theta, r.theta_dot, self.period,
                 theta_dot_ref=action.theta_dot_ref, torque_ff=action.torque_ff,
