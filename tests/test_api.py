@@ -187,6 +187,10 @@ def test_strict_types_are_a_422_naming_the_field(lab_server):
         for body in (b'{"mode": "throw", "target": false}', b'{"mode": "throw", "target": "1"}'):
             r = http.post("/api/mode", content=body, headers=auth)
             assert r.status_code == 422 and r.json()["field"] == "target", (body, r.json())
+        for body in (b'{"mode": "revolve", "end": "up"}', b'{"mode": "revolve", "end": 1}'):
+            r = http.post("/api/mode", content=body, headers=auth)  # the end it goes over
+            assert r.status_code == 422 and r.json()["field"] == "end", (body, r.json())
+            assert "'right'" in r.json()["message"] and "'left'" in r.json()["message"]
         r = http.put("/api/reference", json={"d": 0.07}, headers=auth)  # out of range:
         limits = before["limits"]  # the range for the page to show in its units
         assert r.json()["range"] == {"min": limits["d_min"], "max": limits["d_max"], "unit": "m"}

@@ -78,6 +78,11 @@ HOSTILE = [
         "mode",
     ),
     (
+        '{"type": "command", "command": {"type": "mode", "mode": "revolve", "end": "top"}}',
+        422,
+        "end",
+    ),
+    (
         '{"type": "command", "command": {"type": "stop", "reason": 5}}',
         422,
         "reason",

@@ -20,6 +20,8 @@ from server.control.modes import Mode
 from server.headless import find_preset
 from server.lab import ANGLE_LIMIT, LabCore
 from server.plans import family_for
+from server.rig.emulated import build_emulated_rig
+from server.rigs import initial_state
 from sim import Params, Plant, State
 
 DEFAULT = Params.thesis()
@@ -191,3 +193,30 @@ def test_the_throw_is_refused_on_the_turned_beam(family):
         assert core.supervisor.mode == Mode.BALANCE
     finally:
         core.close()
+
+
+def test_there_and_back_on_the_emulated_rig(family):
+    """The same journey on real moteus over a virtual CAN bus and the rendered camera
+    (its noise, shake, blur and jitter): right, balance and hold on the turned face,
+    back over the left end, balance on the original face."""
+    preset = find_preset("revolve")
+    rig = build_emulated_rig(DEFAULT, seed=1, x0=initial_state(preset))
+    core, log = LabCore(preset, rig=rig, seed=1, params=DEFAULT, revolve=family), []
+    try:
+        _ticks(core, 1.9, log)
+        end = _revolve(core, log)
+        assert abs(end["theta"] - math.pi) < 0.05
+        core.apply({"type": "mode", "mode": "balance"})
+        _settled(core, log, -0.02, math.pi, 4.0)
+        core.apply({"type": "mode", "mode": "hold"})
+        held = _ticks(core, 1.0, log)
+        assert held["contact"] == "flat" and abs(held["theta"] - math.pi) < 0.02
+        core.apply({"type": "mode", "mode": "balance"})
+        _settled(core, log, 0.0, math.pi, 3.0)
+        back = _revolve(core, log, end="left")
+        assert abs(back["theta"]) < 0.05
+        core.apply({"type": "mode", "mode": "balance"})
+        _settled(core, log, 0.03, 0.0, 4.0)
+    finally:
+        core.close()
+    assert not [e for e in log if e["kind"] == "safety"]

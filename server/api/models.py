@@ -98,8 +98,7 @@ class ModeCommand(_Strict):
     )
     end: Literal[ENDS] | None = Field(
         None,
-        description="revolve: the end the ball goes over, as the beam is seen now "
-        "(default right)",
+        description="revolve: the end the ball goes over, as the beam is seen now (default right)",
     )
 
 
