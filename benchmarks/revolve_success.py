@@ -17,17 +17,22 @@ nominal set (the revolve fits the ball friction on its approach). The sets:
 - ``dynamics``: m2, I1, b1, b2 by 5 %, the geometry exact.
 
 Complete: the supervisor logs "revolve finished" (the ball within 3 mm of 50 mm on the
-other face for 0.5 s). Two nominal sets: the default parameters (the thesis's tuned
+other face for 0.5 s). ``--end left`` runs the mirror image (the ball balanced at -70 mm,
+the revolve over the left end to -50 mm); ``--back`` then balances 1 s on the turned face
+and revolves back over the end on the viewer's left (the one the ball came over):
+complete when both turns finish. Two nominal sets: the default parameters (the thesis's tuned
 frictions, what the lab runs) and the same with the ball friction b2 as identified
 (eq. 4.1). Target: at least 95 % complete on the default set.
 
     .venv/bin/python benchmarks/revolve_success.py [--seeds N] [--perturb measured|all|dynamics]
+        [--end right|left] [--back]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import sys
 import time
 
@@ -64,20 +69,57 @@ def perturbed(base: Params, seed: int, tolerances: dict[str, float]) -> Params:
     )
 
 
+def mirrored(preset: Preset) -> Preset:
+    """``preset`` with the ball, its references and the revolve's target at -d (the
+    revolve then goes over the left end: the benchmark requests it, see :func:`trial`)."""
+    program = tuple(
+        dataclasses.replace(
+            ev,
+            d=None if ev.d is None else -ev.d,
+            target=None if ev.target is None else -ev.target,
+        )
+        for ev in preset.program
+    )
+    return dataclasses.replace(
+        preset, d_initial=-preset.d_initial, ball_initial=-preset.ball_initial, program=program
+    )
+
+
+def _request_revolves(core: LabCore, end: str) -> list[tuple[float, dict]]:
+    """Take the program's revolve out of ``core``'s program: ``(time, command)`` to send
+    instead, over ``end``."""
+    events = [ev for ev in core.program if ev.mode == "revolve"]
+    core.program = [ev for ev in core.program if ev.mode != "revolve"]
+    return [(ev.t, {"type": "mode", "mode": "revolve", "end": end, "target": ev.target,
+                    "program": True}) for ev in events]  # fmt: skip
+
+
 def trial(
-    preset: Preset, nominal: Params, seed: int, tolerances: dict[str, float]
+    preset: Preset,
+    nominal: Params,
+    seed: int,
+    tolerances: dict[str, float],
+    end: str = "right",
+    back: bool = False,
 ) -> tuple[bool, float, str, float]:
     """``(complete, min normal force in the turn (N), outcome, friction fit error)`` of one
-    lab run; the fit's error is relative to the plant's b2 / (m2 r2^2) (NaN: no fit)."""
+    lab run; the fit's error is relative to the plant's b2 / (m2 r2^2) (NaN: no fit).
+    ``end``: the end the program's revolve goes over; ``back``: revolve back after it."""
     settings = SensorSettings(torque_limit=nominal.torque_limit, **preset.sensor)
     plant = perturbed(nominal, seed, tolerances)
     rig = SimRig(plant, settings, seed, x0=initial_state(preset))
     core = LabCore(preset, rig=rig, params=nominal)
     truth = (plant.b2 / plant.m2 / plant.rr**2) / (nominal.b2 / nominal.m2 / nominal.rr**2)
     n_turn, outcome, fit_error = [], "timed out", float("nan")
+    sends = _request_revolves(core, end) if end != "right" or back else []
+    turns = 2 if back else 1
+    length = preset.length + (8.0 if back else 0.0)
     try:
-        for k in range(round(preset.length / core.period)):
-            sample = core.tick(k * core.period)
+        for k in range(round(length / core.period)):
+            t = k * core.period
+            while sends and sends[0][0] <= t + 1e-9:
+                core.apply(sends.pop(0)[1])
+            sample = core.tick(t)
             if sample["phase"] == "turn":
                 if not n_turn:  # the approach fitted the friction in the tick before
                     fitted = core.supervisor.behaviour.friction_scale
@@ -86,8 +128,15 @@ def trial(
             events = [e for e in core.drain_events() if e["kind"] != "physics"]
             messages = [e["message"] for e in events]
             if any(e.get("finished") == "revolve" for e in events):
-                outcome = "done"
-                break
+                turns -= 1
+                if not turns:
+                    outcome = "done"
+                    break
+                # balance on the turned face for 1 s, then back over the viewer's left end
+                core.apply({"type": "mode", "mode": "balance", "program": True})
+                back_at = t + 1.0
+                sends = [(back_at, {"type": "mode", "mode": "revolve", "end": "left",
+                                    "program": True})]  # fmt: skip
             failed = [m.partition("revolve failed: ")[2] for m in messages if "revolve failed" in m]
             if failed or not core.safety["ok"]:
                 outcome = failed[0] if failed else core.safety["reason"]
@@ -105,15 +154,25 @@ def main() -> int:
         help="measured: dynamics 5 %%, geometry 1 %%; all: the seven by 5 %%; dynamics: m2, "
         "I1, b1, b2 by 5 %%",
     )  # fmt: skip
+    ap.add_argument("--end", choices=("right", "left"), default="right",
+                    help="left: the mirror image, over the left end")  # fmt: skip
+    ap.add_argument("--back", action="store_true",
+                    help="then balance on the turned face and revolve back")  # fmt: skip
     args = ap.parse_args()
     tolerances = PERTURBED[args.perturb]
     print(f"perturbed by U(+-tol) ({args.perturb}): "
-          + ", ".join(f"{k} {tol:.0%}" for k, tol in tolerances.items()))  # fmt: skip
+          + ", ".join(f"{k} {tol:.0%}" for k, tol in tolerances.items())
+          + f"; over the {args.end} end" + (" and back" if args.back else ""))  # fmt: skip
     t0 = time.perf_counter()
     rates = {}
     preset = find_preset("revolve")
+    if args.end == "left":
+        preset = mirrored(preset)
     for name, nominal in NOMINAL.items():
-        results = [trial(preset, nominal, seed, tolerances) for seed in range(args.seeds)]
+        results = [
+            trial(preset, nominal, seed, tolerances, args.end, args.back)
+            for seed in range(args.seeds)
+        ]
         rate = sum(r[0] for r in results) / args.seeds
         n_done = [r[1] for r in results if r[0]]
         n_all = [r[1] for r in results if r[1] == r[1]]
@@ -134,8 +193,10 @@ def main() -> int:
             )
     ok = rates["default"] >= TARGET
     print(f"({time.perf_counter() - t0:.0f} s)")
+    case = args.perturb + ("" if args.end == "right" else ", left")
+    case += ", back" if args.back else ""
     print(
-        f"revolve ({args.perturb}): default parameters {rates['default']:.0%}, identified b2 "
+        f"revolve ({case}): default parameters {rates['default']:.0%}, identified b2 "
         f"{rates['identified b2']:.0%} complete (target >= {TARGET:.0%} on the default): "
         + ("PASS" if ok else "FAIL")
     )
