@@ -29,8 +29,11 @@ COLUMN_MEANINGS: dict[str, str] = {
     "theta_dot": "beam rate from the encoder, rad/s",
     "ball_x": "truth: ball centre x, m (empty on hardware)",
     "ball_y": "truth: ball centre y, m (empty on hardware)",
-    "d": "truth: ball position d on the top face, m (empty on hardware)",
-    "d_ref": "ball reference, m",
+    "d": (
+        "truth: ball position d on the face it is on (beam-frame x: after a revolve, "
+        "positive towards the viewer's left), m (empty on hardware)"
+    ),
+    "d_ref": "ball reference, m (beam-frame d, as `d`)",
     "d_measured": "camera: d of the newest frame, m (empty without the ball)",
     "alpha": "truth: ball angle on the right end, rad (empty on hardware)",
     "tau": "torque the motor reports (the model's applied torque on the sim), N m",

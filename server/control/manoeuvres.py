@@ -112,7 +112,8 @@ def manoeuvre_factories(
 
     ``balance_round`` expects the ball on the tip of the right end (a preset whose
     initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
-    balancing on the other face, where it stays until another mode is requested.
+    balancing on the other face, where it stays until another mode is requested
+    (``balance`` then balances that face: the supervisor's face frame).
     """
 
     def throw(

@@ -11,7 +11,7 @@ class Mode(StrEnum):
     BALANCE = "balance"  # ball on the flat part at any reference
     BALANCE_ROUND = "balance_round"  # ball on the tip of the rounded end, theta = pi/2
     THROW = "throw"  # approach, wind-up, launch, flight, catch, balance
-    REVOLVE = "revolve"  # half turn carrying the ball over the rounded end
+    REVOLVE = "revolve"  # half turn carrying the ball over a rounded end (either)
     STOP = "stop"  # motor off: the safe state
     CALIBRATE = "calibrate"  # the camera calibration turns the beam to a marker, ball off
 

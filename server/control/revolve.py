@@ -11,6 +11,10 @@ to the range that keeps the model's normal force above :data:`N_MARGIN`
 estimator follows the ball across the face/end edges): ``wait`` (level the beam until it
 is calm), ``approach`` (face LQR to the plan's start point by the corner), ``turn`` (the
 plan), ``balance`` (``FaceBalancer`` on the bottom face, now on top, at theta = pi).
+
+It is written for the top face up and the right end; the supervisor runs it in the
+:class:`~server.control.face_frame.FaceFrame` of the face up and the end requested, so
+the one planned family carries the ball over either end from either face.
 """
 
 from __future__ import annotations
