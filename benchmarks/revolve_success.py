@@ -19,7 +19,8 @@ nominal set (the revolve fits the ball friction on its approach). The sets:
 Complete: the supervisor logs "revolve finished" (the ball within 3 mm of 50 mm on the
 other face for 0.5 s). ``--end left`` runs the mirror image (the ball balanced at -70 mm,
 the revolve over the left end to -50 mm); ``--back`` then balances 1 s on the turned face
-and revolves back over the end on the viewer's left (the one the ball came over):
+and revolves back over the end the ball came over (after a turn over the right end it
+is on the viewer's left, and the other way round):
 complete when both turns finish. Two nominal sets: the default parameters (the thesis's tuned
 frictions, what the lab runs) and the same with the ball friction b2 as identified
 (eq. 4.1). Target: at least 95 % complete on the default set.
@@ -132,10 +133,10 @@ def trial(
                 if not turns:
                     outcome = "done"
                     break
-                # balance on the turned face for 1 s, then back over the viewer's left end
+                # balance on the turned face for 1 s, then back over the end it came over
                 core.apply({"type": "mode", "mode": "balance", "program": True})
-                back_at = t + 1.0
-                sends = [(back_at, {"type": "mode", "mode": "revolve", "end": "left",
+                other = "left" if end == "right" else "right"
+                sends = [(t + 1.0, {"type": "mode", "mode": "revolve", "end": other,
                                     "program": True})]  # fmt: skip
             failed = [m.partition("revolve failed: ")[2] for m in messages if "revolve failed" in m]
             if failed or not core.safety["ok"]:
