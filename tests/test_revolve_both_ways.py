@@ -21,8 +21,10 @@ from server.headless import find_preset
 from server.lab import ANGLE_LIMIT, LabCore
 from server.plans import family_for
 from server.rig.emulated import build_emulated_rig
+from server.rig.simrig import SimRig
 from server.rigs import initial_state
 from sim import Params, Plant, State
+from sim.sensors import SensorSettings
 
 DEFAULT = Params.thesis()
 
@@ -220,3 +222,46 @@ def test_there_and_back_on_the_emulated_rig(family):
     finally:
         core.close()
     assert not [e for e in log if e["kind"] == "safety"]
+
+
+def test_an_exercise_started_on_the_turned_beam_balances_it_and_revolves_back(family):
+    """The revolve preset started with the bottom face up (a rig left turned): its
+    initial balance holds the ball there, its program's revolve (over the right end as
+    seen) turns the beam on to 2 pi, the top face up again."""
+    preset = find_preset("revolve")
+    x0 = State("flat", math.pi, 0.0, d=0.05, d_dot=0.0, face="bottom")
+    rig = SimRig(DEFAULT, SensorSettings(**preset.sensor), seed=0, x0=x0)
+    core, log = LabCore(preset, rig=rig, params=DEFAULT, revolve=family), []
+    try:
+        sample = _ticks(core, 1.9, log)
+        assert core.safety["ok"] and sample["mode"] == "balance"
+        assert sample["d"] == pytest.approx(0.07, abs=0.005)  # the preset's reference,
+        assert sample["ball_x"] == pytest.approx(-0.07, abs=0.005)  # on the viewer's left
+        for _ in range(round(8.0 / core.period)):
+            sample = core.tick(core.t_next)
+            log.extend(core.drain_events())
+            assert core.safety["ok"], core.safety
+            if any(e.get("finished") == "revolve" for e in log):
+                break
+        assert abs(sample["theta"] - 2 * math.pi) < 0.05 and sample["contact"] == "flat"
+        assert sample["d"] == pytest.approx(0.05, abs=0.005)  # the program's target
+    finally:
+        core.close()
+
+
+def test_a_throw_with_the_top_face_up_a_turn_on_runs_about_2_pi():
+    """After two revolves the same way the top face is up at 2 pi: the throw runs about
+    that level (it does not unwind the turn) and the ball lands and is balanced."""
+    preset = find_preset("throw")
+    x0 = State("flat", 2 * math.pi, 0.0, d=-0.05, d_dot=0.0)
+    rig = SimRig(DEFAULT, SensorSettings(**preset.sensor), seed=0, x0=x0)
+    core, log = LabCore(preset, rig=rig, params=DEFAULT), []
+    try:
+        samples = [_ticks(core, 0.01, log) for _ in range(round(preset.length / 0.01))]
+    finally:
+        core.close()
+    assert not [e for e in log if e["kind"] == "safety"]
+    assert any(e.get("finished") == "throw" for e in log)
+    theta = np.array([s["theta"] for s in samples])
+    assert np.abs(theta - 2 * math.pi).max() < 1.2
+    assert samples[-1]["contact"] == "flat" and abs(samples[-1]["d"] - 0.05) < 0.01

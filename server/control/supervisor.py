@@ -29,7 +29,7 @@ from server.control.balance import Hold, ThesisBalance
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.calibration_move import CalibrationMove
 from server.control.cascade import CascadeController, CascadeGains, position_mode_gains
-from server.control.face_frame import FaceFrame
+from server.control.face_frame import FaceFrame, level_near
 from server.control.modes import Mode, ModeMachine, Transition
 from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 from server.control.transforms import end_angle, signed_distance
@@ -237,6 +237,14 @@ class Supervisor:
         )  # fmt: skip
         return tr
 
+    def _settle_frame(self, theta: float) -> None:
+        """The level of the face up as the mode starts: a mode entered before the first
+        reading (the exercise's initial one, on a beam left turned) took 0."""
+        level = level_near(theta)
+        if self.machine.mode in FRAMED_MODES and level != self.frame.level:
+            self.frame = replace(self.frame, level=level)
+            self.set_reference(self.d_ref)
+
     # -- the tick ---------------------------------------------------------------------------
     def estimate(self, r: RigReading) -> Estimate:
         """The raw measurement in the thesis's coordinates, at the capture-time angle."""
@@ -295,6 +303,7 @@ class Supervisor:
         if mode == Mode.STOP:
             return Tick(MotorCommand(stop=True), Action(phase="stopped"), est, math.nan, mode)
         if self._pending_start:
+            self._settle_frame(est.theta)
             self.behaviour.start(self.frame.estimate(est, self._theta_capture))
             self._pending_start = False
         # before the camera's first frame (a latency of up to 0.3 s) no mode has seen the
