@@ -9,11 +9,13 @@ face at a reference, hold, revolve back over either end, balance on the original
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from server.commands import CommandError
 from server.control.behaviour import Action, Estimate
 from server.control.face_frame import FaceFrame
 from server.control.modes import Mode
@@ -184,14 +186,20 @@ def test_the_angle_limit_on_the_turned_beam_is_measured_from_its_level(family):
 
 
 def test_the_throw_is_refused_on_the_turned_beam(family):
-    """Its plans are for the top face up; the beam stays balancing."""
+    """Its plans are for the top face up: refused naming ``mode``, the beam balancing on;
+    an ``end`` that is not one is refused naming ``end``."""
     core, log = _core(family), []
     try:
         _revolve(core, log)
         core.apply({"type": "mode", "mode": "balance"})
+        core.preset = dataclasses.replace(core.preset, modes=(*core.preset.modes, "throw"))
         core.supervisor.machine.enabled |= {Mode.THROW}
-        with pytest.raises(ValueError, match="mode: the throw is planned for the top face"):
-            core.supervisor.request_mode("throw", core.t, "test")
+        with pytest.raises(CommandError, match="the throw is planned for the top face") as exc:
+            core.apply({"type": "mode", "mode": "throw"})
+        assert exc.value.field == "mode"
+        with pytest.raises(CommandError, match="one of right, left") as exc:
+            core.apply({"type": "mode", "mode": "revolve", "end": "top"})
+        assert exc.value.field == "end"
         assert core.supervisor.mode == Mode.BALANCE
     finally:
         core.close()

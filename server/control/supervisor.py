@@ -205,16 +205,14 @@ class Supervisor:
         self.behaviour.turn_to(angle)
 
     def _frame_for(self, mode: Mode, end: str) -> FaceFrame:
-        """The frame ``mode`` runs in from the beam's angle now (ValueError naming
-        ``end``, or a throw off the top face, naming ``mode``)."""
+        """The frame ``mode`` runs in from the beam's angle now (ValueError for an ``end``
+        that is not one, or a throw off the top face)."""
         if mode not in FRAMED_MODES:
             return FaceFrame()
         theta = self._history[-1][1] if self._history else 0.0
         frame = FaceFrame.at(theta, end if mode == Mode.REVOLVE else "right")
         if mode == Mode.THROW and frame.face != "top":
-            raise ValueError(
-                "mode: the throw is planned for the top face up; revolve the beam back first"
-            )
+            raise ValueError("the throw is planned for the top face up: revolve the beam back")
         return frame
 
     def _enter(self, entering: Mode, t: float, reason: str, /, **kwargs: Any) -> Transition:
