@@ -273,3 +273,26 @@ def test_a_throw_with_the_top_face_up_a_turn_on_runs_about_2_pi():
     theta = np.array([s["theta"] for s in samples])
     assert np.abs(theta - 2 * math.pi).max() < 1.2
     assert samples[-1]["contact"] == "flat" and abs(samples[-1]["d"] - 0.05) < 0.01
+
+
+def test_the_thesis_pipeline_balances_the_turned_beam_within_its_tilt_limit():
+    """The thesis-pid exercise on a beam left turned: its PID's steps (0, then 50 mm at
+    6 s) are followed on the bottom face, the beam-angle reference within the preset's
+    tilt limit of pi, and d = 50 mm is 50 mm on the viewer's left."""
+    preset = find_preset("thesis-pid")
+    x0 = State("flat", math.pi, 0.0, d=0.0, d_dot=0.0, face="bottom")
+    rig = SimRig(DEFAULT, SensorSettings(**preset.sensor), seed=0, x0=x0)
+    core, log = LabCore(preset, rig=rig, params=DEFAULT), []
+    try:
+        samples = [_ticks(core, 0.01, log) for _ in range(1200)]
+        tilt = core.supervisor.gains["tilt_limit"]
+    finally:
+        core.close()
+    assert not [e for e in log if e["kind"] == "safety"]
+    refs = np.array([s["theta_ref"] for s in samples])
+    assert np.abs(refs - math.pi).max() <= tilt + 1e-9
+    assert np.abs(refs - math.pi).max() > 0.5 * tilt  # the step did tilt the beam
+    last = samples[-1]
+    assert last["mode"] == "balance" and last["contact"] == "flat"
+    assert last["d"] == pytest.approx(0.05, abs=0.003)
+    assert last["ball_x"] == pytest.approx(-0.05, abs=0.003)
