@@ -63,8 +63,10 @@ class FaceFrame:
         return self.sign * (theta - self.level)
 
     def estimate(self, est: Estimate, theta_capture: float) -> Estimate:
-        """``est`` in the controller's frame; ``theta_capture``: the beam angle when the
-        newest frame was exposed (its ``d`` and ``alpha`` are recomputed there)."""
+        """The supervisor's raw estimate ``est`` in the controller's frame;
+        ``theta_capture``: the beam angle when the newest frame was exposed (the frame's
+        ``d`` and ``alpha`` are recomputed there; the raw estimate has no filtered
+        ``alpha``, and the end it would be on may be another one here, so it is NaN)."""
         if self.identity:
             return est
         s, k = self.sign, self.d_sign
