@@ -105,8 +105,17 @@ class LabCore:
         self._check_rig_takes(supervisor)  # refused before anything changes
         if hasattr(self, "preset") and isinstance(self.rig, SimRig):
             self.rig.set_sensor(**preset.sensor)
+            self.rig.set_model(preset.model)
             self.rig.reset(initial_state(preset))
             self.safety = {"ok": True, "reason": ""}
+        elif isinstance(self.rig, SimRig):
+            self.rig.set_model(preset.model)
+        elif preset.model != "exact":
+            self._events.append({
+                "kind": "preset", "t": self.t,
+                "message": f"model: {preset.model!r} applies to the simulated rig only; the "
+                f"{self.rig.kind} rig is the real world (its physics are its own)",
+            })  # fmt: skip
         self.preset = preset
         self.plans = throw_plans(preset, self.params) if plans is None else plans
         self.revolve = revolve
@@ -423,6 +432,8 @@ class LabCore:
         if isinstance(self.rig, SimRig) and preset.sensor != old.sensor:
             self.rig.set_sensor(**preset.sensor)
             sup.camera_period = preset.sensor["frame_period"]
+        if isinstance(self.rig, SimRig):
+            self.rig.set_model(preset.model)
         self.plans = throw_plans(preset, self.params) if plans is None else plans
         if revolve is not None:  # the revolve's trackers (or why there are none) as sent
             self.revolve = revolve
@@ -445,6 +456,7 @@ class LabCore:
             "gains": dict(sup.gains),
             "reference": {"d": sup.d_ref}, "preset": self.preset.name, "safety": dict(self.safety),
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
+            "model": self.rig.model if isinstance(self.rig, SimRig) else "",
             "calibrating": self.calibration is not None,
             "run_start": self._program_start,  # loop time the exercise (re)started, s
         }  # fmt: skip

@@ -21,6 +21,7 @@ from typing import Any
 from server import limits, tomlio
 from server.control.gains import PIPELINE_GAINS, Gain
 from server.limits import MODES, SENSOR, SENSOR_DEFAULTS, Limit
+from sim.model import MODELS
 
 NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 CRITERIA = {
@@ -82,6 +83,10 @@ class Preset:
     handout: str = ""
     description: str = ""
     source: str = ""  # file the preset came from
+    #: the simulated world's equations: "exact" or "thesis" (chapter 5's energies, its
+    #: simplifications kept), so an exercise can compare the two in closed loop; the
+    #: controllers are the same either way. Only the simulated rig has a choice.
+    model: str = "exact"
 
     # -- loading ------------------------------------------------------------------------
     @classmethod
@@ -103,7 +108,7 @@ class Preset:
         """Validate a mapping in the TOML layout (see ``lab_exercises/README.md``)."""
         known = {
             "name", "title", "pipeline", "modes", "initial_mode", "gains", "reference",
-            "sensor", "program", "duration", "criteria", "handout", "description",
+            "sensor", "program", "duration", "criteria", "handout", "description", "model",
         }  # fmt: skip
         _no_unknown("preset", data, known)
         name = data.get("name")
@@ -151,12 +156,15 @@ class Preset:
         handout = data.get("handout", "")
         if handout and not re.fullmatch(r"[\w.-]+\.md", handout):
             raise PresetError("handout", "must be a Markdown file name in lab_exercises/")
+        model = data.get("model", "exact")
+        if model not in MODELS:
+            raise PresetError("model", f"must be one of {', '.join(MODELS)}, got {model!r}")
         return cls(
             name=name, title=data.get("title", name), pipeline=pipeline, modes=modes,
             initial_mode=initial_mode, gains=gains, d_min=d_min, d_max=d_max,
             d_initial=d_initial, ball_initial=ball, sensor=sensor, program=program,
             duration=duration, criteria=criteria, handout=handout,
-            description=data.get("description", ""), source=source,
+            description=data.get("description", ""), source=source, model=model,
         )  # fmt: skip
 
     # -- derived ------------------------------------------------------------------------
@@ -220,6 +228,8 @@ class Preset:
                 out[key] = getattr(self, key)
         if self.duration:
             out["duration"] = self.duration
+        if self.model != "exact":
+            out["model"] = self.model
         out["gains"] = {
             k: {kk: vv for kk, vv in asdict(g).items() if vv not in ("", math.inf, -math.inf)}
             for k, g in self.gains.items()

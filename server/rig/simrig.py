@@ -51,8 +51,11 @@ class SimRig:
         #: the default moteus motor's limits, so the simulation refuses what it would
         self.limits = MotorConfig().command_limits()
         self.rng = np.random.default_rng(seed)
-        kernel = "numba" if compiled else "python"
-        self.plant = Plant(self.params, model=model, x0=x0, max_step=physics_step, kernel=kernel)
+        self._plant_options = {
+            "max_step": physics_step,
+            "kernel": "numba" if compiled else "python",
+        }
+        self.plant = Plant(self.params, model=model, x0=x0, **self._plant_options)
         self.substep = substep
         self.camera = CameraSensor(self.settings, self.rng)
         self.encoder = Encoder(self.settings.encoder_counts)
@@ -118,6 +121,19 @@ class SimRig:
         self._collect_events()
         self.plant.reset(x0, t=self.t)
         self.camera.discard()
+
+    @property
+    def model(self) -> str:
+        """The equations the simulated world runs: ``exact`` or the thesis's."""
+        return self.plant.dyn.model
+
+    def set_model(self, model: str) -> None:
+        """Run the world on other equations (``sim.model.MODELS``) from its state now."""
+        if model != self.model:
+            self._collect_events()
+            state = self.plant.state
+            self.plant = Plant(self.params, model=model, x0=state, **self._plant_options)
+            self.plant.t = self.t
 
     def push(self, velocity: float) -> None:
         """A disturbance: add ``velocity`` (m/s, along the beam) to a ball on a face."""
