@@ -42,9 +42,13 @@ COLUMN_MEANINGS: dict[str, str] = {
     "ball_x_measured": "camera: ball centre x of the newest frame, m",
     "ball_y_measured": "camera: ball centre y of the newest frame, m",
     "alpha_measured": "camera: ball angle on the right end of the newest frame, rad",
-    "d_estimate": "controller: the ball position the mode used (its filter's), m",
+    "d_estimate": "controller: the ball position the mode used (its filter's: the thesis "
+    "pipeline's moving mean, the LQR's Kalman filter), m",
     "d_dot_estimate": "controller: the ball velocity the mode used, m/s",
     "tau_command": "controller: the torque commanded (feed-forward in position mode), N m",
+    "d_estimator": "controller, thesis pipeline: the estimator's (7.2)-(7.3) d between "
+    "frames, before the moving mean (d_estimate is after it: Fig. 7.2's three curves "
+    "with d_measured), m",
 }
 COLUMNS = tuple(COLUMN_MEANINGS)
 #: The columns only a simulated world has.
@@ -94,6 +98,7 @@ def make_sample(
         "d_estimate": _first(action.d_est, est.d),
         "d_dot_estimate": _first(action.d_dot_est, est.d_dot),
         "tau_command": NAN if cmd.stop else cmd.torque,
+        "d_estimator": action.d_estimator,
     }  # fmt: skip
     if truth is not None:
         sample.update(truth)

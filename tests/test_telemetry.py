@@ -171,3 +171,27 @@ def test_the_3d_view_draws_a_real_rigs_ball_where_the_camera_saw_it(hardware_run
     replay = read_recording(path)
     assert np.isfinite(replay["ball_x"][-100:]).all()
     assert replay["ball_x"][-1] == pytest.approx(rows[-1]["ball_x_measured"], abs=1e-8)
+
+
+def test_fig_7_2_is_drawn_from_the_columns_raw_camera_estimator_and_moving_mean():
+    """Issue 16: the telemetry carries what the controller used, so Fig. 7.2 (raw camera
+    d, the estimator's d between frames, the moving mean) comes from a recording."""
+    lab = LabCore(find_preset("thesis-pid"))
+    samples: list[dict] = []
+    run_virtual(lab, 2.0, on_sample=samples.append)
+    raw = np.array([s["d_measured"] for s in samples[100:]])
+    between = np.array([s["d_estimator"] for s in samples[100:]])
+    mean = np.array([s["d_estimate"] for s in samples[100:]])
+    assert np.isfinite(raw).all() and np.isfinite(between).all() and np.isfinite(mean).all()
+    # the camera's d holds for a frame (30 ms = 6 ticks); the estimator moves every tick
+    # between frames; the moving mean of six is smoother than the estimator
+    assert np.mean(np.diff(raw) == 0) > 0.7
+    assert np.mean(np.diff(between) == 0) < 0.3
+    assert np.std(np.diff(mean)) < np.std(np.diff(between))
+    assert "Fig. 7.2" in COLUMN_MEANINGS["d_estimator"]
+    # the LQR pipeline's Kalman state is in d_estimate / d_dot_estimate; no estimator (7.2)
+    lqr = LabCore(find_preset("lqr"))
+    rows: list[dict] = []
+    run_virtual(lqr, 1.0, on_sample=rows.append)
+    assert all(math.isnan(s["d_estimator"]) for s in rows)
+    assert np.isfinite([s["d_dot_estimate"] for s in rows[50:]]).all()

@@ -53,7 +53,11 @@ class ThesisBalance:
             return Action(theta_ref=0.0, d_ref=self.d_ref, phase="no ball")
         new = est.frame_seq != self._seq
         self._seq = est.frame_seq
-        d = self.mean.update(self.estimator.update(est.d_measured, new, est.frame_period))
+        between = self.estimator.update(est.d_measured, new, est.frame_period)
+        d = self.mean.update(between)
         self.d_filtered = d
         theta_ref = self.pid.update(self.d_ref, d, dt)
-        return Action(theta_ref=theta_ref, d_ref=self.d_ref, phase="balancing", d_est=d)
+        return Action(
+            theta_ref=theta_ref, d_ref=self.d_ref, phase="balancing", d_est=d,
+            d_estimator=between,
+        )  # fmt: skip

@@ -52,6 +52,9 @@ class Action:
     d_ref: float = NAN  # the ball reference this tick (for telemetry), m
     d_est: float = NAN  # the ball position the mode's own filter used, m (NaN: none)
     d_dot_est: float = NAN  # and its velocity, m/s
+    #: the thesis pipeline's estimator (7.2)-(7.3) output before its moving mean, m (the
+    #: middle curve of Fig. 7.2; NaN for other modes)
+    d_estimator: float = NAN
     phase: str = ""  # sub-step shown to users, e.g. "wind-up", "flight"
     done: bool = False  # the manoeuvre finished; the supervisor moves on
     failed: str = ""  # non-empty: the manoeuvre failed, with the reason

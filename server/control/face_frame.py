@@ -96,4 +96,5 @@ class FaceFrame:
             theta_dot_ref=s * a.theta_dot_ref,
             torque=None if a.torque is None else s * a.torque, torque_ff=s * a.torque_ff,
             d_ref=k * a.d_ref, d_est=k * a.d_est, d_dot_est=k * a.d_dot_est,
+            d_estimator=k * a.d_estimator,
         )  # fmt: skip
