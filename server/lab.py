@@ -27,6 +27,7 @@ from server.rig.simrig import SimRig
 from server.rig_io import CommandRefused, MotorCommand
 from server.rigs import initial_state, make_rig
 from server.telemetry import make_sample
+from server.twin import Twin
 from sim.params import Params
 
 #: Beyond this beam angle from the level of the face that is up (0 for the top face, pi
@@ -66,6 +67,8 @@ class LabCore:
         #: a simulated or emulated rig knows the true state (telemetry shows it)
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
+        #: the lab's model run forward beside the rig (prediction, residual, events)
+        self.twin = Twin(self.params, self.period)
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
         #: the last tick's mode and manoeuvre phase (status and telemetry agree)
         self._phase: tuple[Mode | None, str] = (None, "")
@@ -182,6 +185,7 @@ class LabCore:
         d_ref = tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref
         sample = make_sample(t, tk.mode.value, r, tk.estimate, tk.action, tk.theta_ref, d_ref,
                              cmd, truth)  # fmt: skip
+        sample.update(self.twin.update(sample, cmd, tk.estimate))
         self.rig.advance(t + self.period)
         return sample
 
@@ -462,7 +466,7 @@ class LabCore:
         }  # fmt: skip
 
     def drain_events(self) -> list[dict[str, Any]]:
-        out = self.supervisor.drain_events() + self._events
+        out = self.supervisor.drain_events() + self._events + self.twin.drain_events()
         self._events = []
         if self._truth is not None:
             new = self.rig.events[self._physics_seen :]

@@ -46,6 +46,10 @@ COLUMN_MEANINGS: dict[str, str] = {
     "pipeline's moving mean, the LQR's Kalman filter), m",
     "d_dot_estimate": "controller: the ball velocity the mode used, m/s",
     "tau_command": "controller: the torque commanded (feed-forward in position mode), N m",
+    "theta_twin": "model: the beam angle the lab's model predicts for now, run forward "
+    "from the estimate of up to 0.5 s before on the reported torques (empty without a "
+    "ball on a face to start from), rad",
+    "d_twin": "model: the ball position the model predicts for now, likewise, m",
     "d_estimator": "controller, thesis pipeline: the estimator's (7.2)-(7.3) d between "
     "frames, before the moving mean (d_estimate is after it: Fig. 7.2's three curves "
     "with d_measured), m",

@@ -1,0 +1,155 @@
+"""The model beside the rig: a digital twin that predicts, and says where the rig left it.
+
+Every :data:`HORIZON` seconds the twin takes the loop's estimate of the state (the beam
+from the encoder, the ball from the twin's own delay-compensating Kalman filter, the
+LQR pipeline's, whatever pipeline the exercise runs) and runs the lab's model forward on
+the loop's commands, tick by tick, until the next restart: a noise-free simulated rig
+(:class:`~server.rig.simrig.SimRig`, its motor controller's position loop included, so a
+position-mode command acts as it does inside the motor). Each tick it gives
+its prediction for now (``theta_twin``, ``d_twin``); at the end of each horizon it
+compares the prediction with the measurement (the encoder, the camera's newest d at its
+capture time). Where the two part by more than :data:`THETA_BOUND` or :data:`D_BOUND`
+it raises an event: a teaching tool (where the model is wrong) and a fault detector (a
+slipping coupling, a ball that sticks). Without a ball on a face to start from (no ball
+seen, the ball on an end or in flight) there is no prediction: the ball's weight acts on
+the beam, and a beam-only model would part from the rig at once.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from server.control.behaviour import Estimate
+from server.control.kalman import BallKalman
+from server.rig.simrig import SimRig
+from server.rig_io import MotorCommand
+from sim import Params, linearize
+from sim.sensors import SensorSettings
+
+NAN = math.nan
+#: Seconds each prediction runs before the twin starts again from the estimate.
+HORIZON = 0.3
+#: Residuals at a horizon's end beyond which the rig has left its model: beam angle, rad;
+#: ball position, m. The camera's noise and the filters' errors stay well within them on
+#: the simulated and the emulated rig (tests/test_twin.py).
+THETA_BOUND = 0.05
+D_BOUND = 0.01
+#: At most one event per this many seconds (a rig that left its model stays left).
+EVENT_GAP = 5.0
+
+
+class Twin:
+    """The model run forward beside one rig (see the module docstring)."""
+
+    def __init__(self, params: Params, period: float, model: str = "exact") -> None:
+        self.params, self.period = params, period
+        settings = SensorSettings(torque_limit=params.torque_limit, noise=0.0)
+        self._world = SimRig(params, settings, model=model, compiled=False)
+        self._running = False
+        self._t0 = -math.inf
+        self._path: list[tuple[float, float]] = []  # (t, predicted d) since the restart
+        self._last_event = -math.inf
+        A, B = linearize("balancing", params)
+        self._kalman = BallKalman(A, B)
+        self._seen = False  # the filter has had a frame with the ball since it last lost it
+        self._prev: tuple[float, float, float] | None = None  # last tick's theta, rate, tau
+        self._seq = -1
+        self.events: list[dict[str, Any]] = []
+        #: the newest horizon's residuals (measured - predicted): beam rad, ball m
+        self.residual = {"theta": NAN, "d": NAN}
+
+    def update(self, sample: dict[str, Any], cmd: MotorCommand, est: Estimate) -> dict[str, float]:
+        """The twin's columns for one tick: ``sample`` its telemetry (``t``, ``mode``,
+        ``theta``, ``theta_dot``, ``tau``, ``d_measured``), ``cmd`` its motor command,
+        ``est`` the supervisor's estimate (the newest frame's number and capture time)."""
+        t = float(sample["t"])
+        self._track(sample, est)
+        if self._running and t - self._t0 >= HORIZON - 1e-9:
+            self._judge(sample, est.t_capture)
+            self._running = False
+        if not self._running:
+            self._running = self._seed(sample)
+            self._t0 = t
+            self._path = []
+        if not self._running:
+            return {"theta_twin": NAN, "d_twin": NAN}
+        world = self._world
+        st = world.truth()
+        predicted = {"theta_twin": st.theta, "d_twin": st.d if st.contact == "flat" else NAN}
+        self._path.append((t, predicted["d_twin"]))
+        world.command(cmd)
+        world.advance(world.t + self.period)
+        return predicted
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        out, self.events = self.events, []
+        return out
+
+    def _track(self, s: dict[str, Any], est: Estimate) -> None:
+        """The ball's (d, d_dot) now from the camera's delayed frames and the encoder,
+        on the tick's clock; a ball no frame sees any more is forgotten."""
+        k = self._kalman
+        theta, omega, tau = float(s["theta"]), float(s["theta_dot"]), float(s["tau"])
+        if self._seen and self._prev is not None:
+            th0, om0, tau0 = self._prev
+            k.predict(0.5 * (th0 + theta), 0.5 * (om0 + omega), tau0, self.period)
+        self._prev = (theta, omega, tau if math.isfinite(tau) else 0.0)
+        if est.frame_seq == self._seq:
+            return
+        self._seq = est.frame_seq
+        if not est.ball_found or not math.isfinite(est.d_measured):
+            self._seen = False
+        elif not self._seen:
+            k.reset(est.d_measured, 0.0, est.t)
+            self._seen = True
+        else:
+            k.correct(est.d_measured, est.t_capture, est.frame_seq)
+
+    def _ball(self, s: dict[str, Any]) -> tuple[float, float]:
+        """The ball's d and d_dot now from the twin's filter (NaN before a frame)."""
+        if not self._seen:
+            return NAN, NAN
+        return self._kalman.d, self._kalman.d_dot
+
+    def _seed(self, s: dict[str, Any]) -> bool:
+        """Put the twin's world at the estimate; False when the ball is not known to be
+        on a face (or the motor is off)."""
+        theta, omega = float(s["theta"]), float(s["theta_dot"])
+        d, d_dot = self._ball(s)
+        if s.get("mode") == "stop" or not all(map(math.isfinite, (theta, omega, d, d_dot))):
+            return False
+        if abs(d) > 0.5 * self.params.d1:
+            return False
+        face = "top" if math.cos(theta) >= 0 else "bottom"
+        self._world.reset({"contact": "flat", "theta": theta, "theta_dot": omega, "d": d,
+                           "d_dot": d_dot, "face": face})  # fmt: skip
+        return True
+
+    def _judge(self, s: dict[str, Any], t_cap: float) -> None:
+        """Compare the ended horizon's prediction with the measurement; raise an event
+        when they part beyond the bounds."""
+        theta_res = float(s["theta"]) - self._world.truth().theta
+        d_res = NAN
+        d_cam = float(s.get("d_measured", NAN))
+        times = np.array([p[0] for p in self._path])
+        if math.isfinite(d_cam) and len(times) and times[0] <= t_cap <= times[-1]:
+            d_pred = float(np.interp(t_cap, times, [p[1] for p in self._path]))
+            d_res = d_cam - d_pred
+        self.residual = {"theta": theta_res, "d": d_res}
+        parted = []
+        if abs(theta_res) > THETA_BOUND:
+            parted.append(f"the beam {theta_res:+.3f} rad (bound {THETA_BOUND:g})")
+        if math.isfinite(d_res) and abs(d_res) > D_BOUND:
+            parted.append(f"the ball {1e3 * d_res:+.1f} mm (bound {1e3 * D_BOUND:g} mm)")
+        t = float(s["t"])
+        if parted and t - self._last_event >= EVENT_GAP:
+            self._last_event = t
+            self.events.append({
+                "kind": "twin", "t": t,
+                "message": f"the rig left its model: {' and '.join(parted)} off the "
+                f"prediction {HORIZON:g} s ahead",
+                "theta_residual": theta_res, "d_residual": d_res,
+            })  # fmt: skip
