@@ -174,8 +174,10 @@ class EmulatedRig:
 
     @property
     def tau(self) -> float:
-        """Torque on the beam the emulated controller applies now, N m."""
-        return self.emulator.direction * self.emulator.torque
+        """Torque on the beam the emulated controller applies now (its torque constant's
+        error included), N m."""
+        emu = self.emulator
+        return emu.direction * emu.torque_scale * emu.torque
 
     def truth(self) -> State:
         return self.plant.state
@@ -263,6 +265,7 @@ def build_emulated_rig(
     motor_config: MotorConfig | None = None,
     detector: BallDetector | None = None,
     substep: float = 1e-3,
+    torque_scale: float = 1.0,
 ) -> EmulatedRig:
     """An emulated rig on a fresh virtual CAN channel.
 
@@ -273,7 +276,8 @@ def build_emulated_rig(
     torque limit of ``params`` and a 1 s reply timeout, since the emulator's thread
     shares a possibly busy CPU (see REPLY_TIMEOUT), and lockstep timing
     does not need it); ``detector``: the ball detector (default: :class:`BallDetector`'s
-    defaults).
+    defaults); ``torque_scale``: the shaft's torque over the one the controller reports
+    (a torque-constant error, see :class:`EmulatedMoteus`).
     """
     params = params or Params.thesis()
     if not (math.isfinite(frame_period) and 1e-3 <= frame_period <= 1.0):
@@ -293,6 +297,7 @@ def build_emulated_rig(
         torque_limit=params.torque_limit,
         direction=config.direction,
         zero_offset=config.zero_offset,
+        torque_scale=torque_scale,
     )
     try:
         motor = SyncMoteusMotor(config, emulator.make_transport)

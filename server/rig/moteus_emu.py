@@ -21,7 +21,9 @@ What it models (in moteus units: revolutions, rev/s, N m, at the motor shaft):
   ``servo.timeout_mode = 12`` (``-kd v`` limited to ``timeout_max_torque``);
 - faults: :meth:`inject_fault` puts it in FAULT (1) with that code until a stop;
 - CAN trouble: :meth:`drop_replies` swallows the next ``n`` replies, :attr:`silent`
-  stops answering altogether (commands are still applied, as a lost reply would be).
+  stops answering altogether (commands are still applied, as a lost reply would be);
+- a torque-constant error: the shaft gets ``torque_scale`` times the torque the
+  controller computes and reports (1: exact), which ``flyingball identify-torque`` finds.
 
 The physics runs in lockstep (``advance(dt)``, called by the test or the loop's
 virtual clock: deterministic) or in real time in its own thread (``realtime=True``).
@@ -95,6 +97,7 @@ class EmulatedMoteus:
         timeout_max_torque: float = 0.2,  # servo.timeout_max_torque_Nm, N m
         direction: int = 1,
         zero_offset: float = 0.0,  # shaft angle with the beam level, rad
+        torque_scale: float = 1.0,  # actual shaft torque / reported torque
         temperature: float = 31.5,  # board temperature, deg C
         voltage: float = 24.0,  # bus voltage, V
         control_period: float = 2.5e-4,  # torque update period under feedback, s
@@ -112,6 +115,9 @@ class EmulatedMoteus:
         ):  # fmt: skip
             if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+        number = isinstance(torque_scale, int | float) and not isinstance(torque_scale, bool)
+        if not (number and 0.5 <= torque_scale <= 2.0):
+            raise ValueError(f"torque_scale: must be within [0.5, 2], got {torque_scale!r}")
         self.plant = plant or lost_beam_plant()
         self.controller_id = controller_id
         self.kp, self.kd = kp, kd
@@ -119,12 +125,13 @@ class EmulatedMoteus:
         self.default_timeout = default_timeout
         self.timeout_max_torque = timeout_max_torque
         self.direction, self.zero_offset = direction, zero_offset
+        self.torque_scale = torque_scale
         self.temperature, self.voltage = temperature, voltage
         self.control_period = control_period
         self.t = 0.0  # emulator clock, s
         self.mode = int(moteus.Mode.STOPPED)
         self.fault = 0
-        self.torque = 0.0  # last applied shaft torque, N m
+        self.torque = 0.0  # last shaft torque the controller computed and reports, N m
         self.silent = False
         self.received: deque[can.Message] = deque(maxlen=64)  # newest frames addressed to us
         self.commands = 0  # frames applied
@@ -193,7 +200,7 @@ class EmulatedMoteus:
                     h = min(h, self.control_period)
                 tau = self._shaft_torque()
                 self.torque = tau
-                self.plant.step(self.direction * tau, h)
+                self.plant.step(self.direction * self.torque_scale * tau, h)
                 self.t += h
 
     def _has_feedback(self) -> bool:
