@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from typing import Any
 
 
 def _cmd_linearize(args: argparse.Namespace) -> int:
@@ -156,6 +158,104 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _measurement_rig(args: argparse.Namespace, what: str) -> tuple | None:
+    """The rig of identify-ball / identify-torque: ``(rig, hands, params, realtime,
+    source)``; None when the teacher does not confirm the hardware's motion."""
+    from server.rig.config import RigConfig, build_hardware_rig
+    from server.rig.emulated import build_emulated_rig, config_options
+    from server.rig.measure import EmulatedHands
+    from sim import Params
+
+    if args.rig == "emulated":
+        config = RigConfig.load(args.config) if args.config else None
+        options = config_options(config) if config else {}
+        if args.params:
+            options["params"] = Params.from_toml(args.params)
+        options.setdefault("params", Params.thesis())
+        rig = build_emulated_rig(seed=args.seed, torque_scale=args.torque_scale, **options)
+        fit_params = config.params() if config else options["params"]
+        return rig, EmulatedHands(rig), fit_params, False, "emulated"
+    if args.config or args.params or args.torque_scale != 1.0:
+        raise ValueError("--config, --params, --torque-scale: only with --rig emulated")
+    config = RigConfig.load(args.rig)
+    question = f"The beam will move ({what}); the ball goes on and off by hand. Go on?"
+    if not _confirm(question, args.yes):
+        return None
+    return build_hardware_rig(config), None, config.params(), True, "hardware"
+
+
+def _save_measurement(args: argparse.Namespace, table: str, save: Callable[[], None]) -> None:
+    if not args.save:
+        return
+    if _confirm(f"Store the result as [{table}] in {args.save}?", args.yes):
+        save()
+        print(f"saved [{table}] to {args.save}")
+    else:
+        print(f"not saved (confirm on a terminal or pass --yes): {args.save}")
+
+
+def _cmd_identify_ball(args: argparse.Namespace) -> int:
+    from server.rig.ball_friction import fit_ball_friction
+    from server.rig.measure import DEFAULT_TILTS, BallReleases, run_procedure
+
+    tilts = args.tilts or DEFAULT_TILTS
+    built = _measurement_rig(args, f"held at tilts {', '.join(f'{t:+g}' for t in tilts)} rad")
+    if built is None:
+        print("flyingball identify-ball: not confirmed (pass --yes without a terminal)")
+        return 1
+    rig, hands, params, realtime, _ = built
+    procedure = BallReleases(params.d1, tilts, hands, params.torque_limit)
+    try:
+        run_procedure(rig, procedure, realtime=realtime)
+    except RuntimeError as exc:
+        print(f"flyingball identify-ball: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        truth = getattr(rig, "plant", None)
+        rig.close()
+    result = fit_ball_friction(procedure.runs, params)
+    print(result.summary())
+    if truth is not None:
+        true = truth.params.b2
+        print(f"  the emulated rig's own: b2 = {true:.4e} ({100 * (result.b2 / true - 1):+.2f} %)")
+    _save_measurement(args, "model", lambda: result.save(args.save))
+    return 0
+
+
+def _cmd_identify_torque(args: argparse.Namespace) -> int:
+    from server.rig.measure import DEFAULT_POSITIONS, StaticMoments, run_procedure
+    from server.rig.torque_constant import DEFAULT_TOLERANCE, TorqueCheck, fit_torque_ratio
+
+    tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
+
+    built = _measurement_rig(args, "held level")
+    if built is None:
+        print("flyingball identify-torque: not confirmed (pass --yes without a terminal)")
+        return 1
+    rig, hands, params, realtime, source = built
+    procedure = StaticMoments(args.positions or DEFAULT_POSITIONS, hands, params.torque_limit)
+    try:
+        run_procedure(rig, procedure, realtime=realtime)
+    except RuntimeError as exc:
+        print(f"flyingball identify-torque: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        rig.close()
+    result = fit_torque_ratio(procedure.moments, params.m2, params.g)
+    for m in result.moments:
+        where = "no ball" if m.position is None else f"ball at x = {1e3 * m.x:+6.1f} mm"
+        print(f"  {where:22s} reported torque {1e3 * m.torque:+8.3f} mN m")
+    print(result.summary())
+    if args.rig == "emulated":
+        true = 1.0 / args.torque_scale
+        off = 100 * (result.ratio / true - 1)
+        print(f"  the emulated rig's own: ratio = {true:.4f} ({off:+.2f} %)")
+    refusal = TorqueCheck(result.ratio, tolerance).refusal()
+    print(refusal or f"within the tolerance of {100 * tolerance:g} %")
+    _save_measurement(args, "torque", lambda: result.save(args.save, source, tolerance))
+    return 0
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import dataclasses
     import math
@@ -245,6 +345,30 @@ def _positive(text: str) -> float:
     return value
 
 
+def _numbers(text: str) -> tuple[float, ...]:
+    """argparse type: comma-separated numbers."""
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        message = f"expected numbers separated by commas, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
+def _measurement_parser(sub: Any, name: str, helps: str) -> argparse.ArgumentParser:
+    """The options identify-ball and identify-torque share (like identify's)."""
+    meas = sub.add_parser(name, help=helps)
+    meas.add_argument("--rig", default="emulated", metavar="emulated|CONFIG",
+                      help="emulated, or the rig config TOML of the real rig")  # fmt: skip
+    meas.add_argument("--config", help="with --rig emulated: emulate this rig config")
+    meas.add_argument("--params", help="with --rig emulated: its physical parameters (TOML)")
+    meas.add_argument("--torque-scale", type=_positive, default=1.0,
+                      help="with --rig emulated: shaft torque / reported torque")  # fmt: skip
+    meas.add_argument("--seed", type=int, default=0, help="with --rig emulated: camera noise")
+    meas.add_argument("--save", metavar="CONFIG", help="store the result in this rig config")
+    meas.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+    return meas
+
+
 def _cmd_set_password(args: argparse.Namespace) -> int:
     import getpass
     from pathlib import Path
@@ -317,6 +441,19 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--hold", type=_positive, default=1.0, help="seconds per torque level")
     ident.add_argument("--yes", action="store_true", help="do not ask for confirmation")
     ident.set_defaults(func=_cmd_identify)
+    ball = _measurement_parser(sub, "identify-ball", "measure the ball's rolling friction b2")
+    ball.add_argument("--tilts", type=_numbers, metavar="RAD,RAD,...",
+                      help="beam tilts of the releases, rad (default: +-0.04, +-0.07)")  # fmt: skip
+    ball.set_defaults(func=_cmd_identify_ball)
+    torque = _measurement_parser(
+        sub, "identify-torque", "check the torque constant against the ball's static moment"
+    )
+    torque.add_argument("--positions", type=_numbers, metavar="M,M,...",
+                        help="ball positions on the level beam, m, measured after the beam "
+                        "alone (default: -0.06,0,0.06)")  # fmt: skip
+    torque.add_argument("--tolerance", type=_positive, metavar="FRACTION",
+                        help="the lab's tolerance of the torque constant (0.1)")  # fmt: skip
+    torque.set_defaults(func=_cmd_identify_torque)
     cal = sub.add_parser("calibrate", help="guided camera homography calibration (terminal)")
     cal.add_argument("--config", required=True, help="rig config TOML to store [camera] in")
     cal.add_argument("--camera", metavar="picamera2|opencv:INDEX|video:FILE|sim",
