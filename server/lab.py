@@ -23,6 +23,7 @@ from server.metrics import BALL_FELL_OFF
 from server.presets import Preset, PresetError
 from server.rig.base import Rig
 from server.rig.simrig import SimRig
+from server.rig.torque_constant import TorqueCheck, commands_torque, torque_modes
 from server.rig_io import CommandRefused, MotorCommand
 from server.rigs import initial_state, make_rig
 from server.telemetry import make_sample
@@ -48,12 +49,16 @@ class LabCore:
         rate_hz: float = 200.0,
         params: Params | None = None,
         revolve: TrackerFamily | PlanNotFound | None = None,
+        torque: TorqueCheck | None = None,
     ) -> None:
         if not (50.0 <= rate_hz <= 1000.0):
             raise ValueError(f"rate_hz: must be within [50, 1000] Hz, got {rate_hz!r}")
         self.period = 1.0 / rate_hz
         self.params = params or Params.thesis()
         self.seed = seed
+        #: the rig config's torque-constant check: beyond its tolerance the modes that
+        #: command torque through a model are refused with its reason
+        self.torque_refusal = torque.refusal() if torque is not None else ""
         self._events: list[dict[str, Any]] = []
         self.t = 0.0
         self.t_next = 0.0  # loop time of the next tick, s
@@ -116,9 +121,14 @@ class LabCore:
         self._program_start = self.t
         self.supervisor = supervisor
         self._check_rate(preset)
+        self._guard_torque(preset)
         supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
-            supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
+            try:
+                supervisor.request_mode(preset.initial_mode, self.t, "exercise start")
+            except ValueError as exc:  # refused for the torque constant: start in hold
+                if str(exc) != self.torque_refusal:
+                    raise
 
     def _check_rig_takes(self, supervisor: Supervisor, gains: dict[str, Any] | None = None) -> None:
         """Refuse gains whose position-mode command this rig's motor would refuse (the
@@ -423,6 +433,26 @@ class LabCore:
             sup.factories[Mode.REVOLVE] = factories[Mode.REVOLVE]
         if set(preset.modes) != set(old.modes):
             self._check_rate(preset)
+        if revolve is not None or set(preset.modes) != set(old.modes):
+            self._guard_torque(preset, log=set(preset.modes) != set(old.modes))
+
+    def _guard_torque(self, preset: Preset, log: bool = True) -> None:
+        """Refuse the modes that command torque through a model when the rig's torque
+        constant is off (:attr:`torque_refusal`): requesting one raises its reason, and
+        the event log names them, as :meth:`_check_rate` does for the loop's rate."""
+        refusal = self.torque_refusal
+        refused = torque_modes(preset.pipeline, preset.modes)
+        if not refusal or not refused:
+            return
+        sup = self.supervisor
+        for mode, make in list(sup.factories.items()):
+            if not getattr(make, "torque_guarded", False):
+                sup.factories[mode] = _torque_guard(make, mode.value, preset.pipeline, refusal)
+        if log:
+            names = ", ".join(refused)
+            self._events.append(
+                {"kind": "error", "t": self.t, "message": f"{refusal}: {names} disabled"}
+            )
 
     def _check_rate(self, preset: Preset) -> None:
         refusal = rate_refusal(preset.modes, self.period)
@@ -453,3 +483,16 @@ class LabCore:
                 for e in new
             ]
         return sorted(out, key=lambda e: e["t"])
+
+
+def _torque_guard(make: Any, mode: str, pipeline: str, refusal: str) -> Any:
+    """``make`` (a mode's factory) that raises ``ValueError(refusal)`` when the request
+    would command torque through a model (:func:`commands_torque`)."""
+
+    def guarded(**request: Any) -> Any:
+        if commands_torque(mode, pipeline, request):
+            raise ValueError(refusal)
+        return make(**request)
+
+    guarded.torque_guarded = True  # type: ignore[attr-defined]
+    return guarded

@@ -74,3 +74,15 @@ def rig_params(rig: str, config: str | Path | None = None) -> Params:
 
         return RigConfig.load(path).params()
     return Params.thesis()
+
+
+def rig_torque_check(rig: str, config: str | Path | None = None) -> Any:
+    """The rig config's torque-constant check (``[torque]``, a
+    :class:`~server.rig.torque_constant.TorqueCheck`) for the same rigs as
+    :func:`rig_params`; None where there is no config or it has not been measured."""
+    path = config if rig == "emulated" and config is not None else rig
+    if str(path).endswith(".toml"):
+        from server.rig.config import RigConfig
+
+        return RigConfig.load(path).torque
+    return None

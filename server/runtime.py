@@ -107,16 +107,18 @@ def make_lab_core(
     the rig config the emulated rig tries."""
     from server.lab import LabCore
     from server.presets import Preset
-    from server.rigs import make_rig, rig_params
+    from server.rigs import make_rig, rig_params, rig_torque_check
 
     params = rig_params(rig, rig_config)  # a real rig's controllers use its identified I1, b1
+    torque = rig_torque_check(rig, rig_config)  # its torque constant, when checked
     config = Preset.from_dict(preset)
     # on the wall clock the physics needs 0.1 ms of a 5 ms tick: no numba compiler
     lab_rig = make_rig(rig, config, params, seed, compiled=False, config=rig_config)
     try:
         return LabCore(
-            config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params, revolve=revolve
-        )
+            config, rig=lab_rig, seed=seed, rate_hz=rate_hz, params=params, revolve=revolve,
+            torque=torque,
+        )  # fmt: skip
     except BaseException:
         lab_rig.close()  # a real rig's motor and camera
         raise

@@ -21,7 +21,11 @@ Tables (all optional except where a command needs one; unknown tables are refuse
   otherwise) except I1 and b1 (``[identification]``) and the torque limit (``[limits]``);
   given ``m2`` or ``r2`` without ``I2``, I2 is a solid ball's 2/5 m2 r2^2;
 - ``[identification]``: I1 and b1 with the fit quality, written by
-  ``flyingball identify --save``.
+  ``flyingball identify --save``;
+- ``[torque]``: the torque constant's check (:mod:`server.rig.torque_constant`:
+  ``ratio`` of reported to expected torque and the teacher's ``tolerance``), written by
+  ``flyingball identify-torque --save``; beyond the tolerance the lab refuses the modes
+  that command torque through a model.
 
 Each table is checked by its own class; errors are re-worded to name the file's
 ``table.field`` (``limits.torque: must be > 0 and <= 5 N m, got 7``).
@@ -44,11 +48,12 @@ from server.rig.detect import BallDetector, DetectorConfig
 from server.rig.hardware import HardwareRig
 from server.rig.motor import SyncMoteusMotor, make_transport
 from server.rig.motor_config import MotorConfig
+from server.rig.torque_constant import TorqueCheck
 from sim.params import Params
 
 TABLES = (
     "transport", "motor", "limits", "camera_source", "camera", "detector", "model",
-    "identification",
+    "identification", "torque",
 )  # fmt: skip
 #: [limits] key -> the MotorConfig field it sets.
 LIMIT_FIELDS = {
@@ -178,6 +183,7 @@ class RigConfig:
     detector: DetectorConfig
     model: Mapping[str, float | bool]  # measured Params fields (empty: Table 2.1's)
     identification: Mapping[str, Any] | None  # None: not identified yet
+    torque: TorqueCheck | None = None  # None: the torque constant not checked yet
 
     @classmethod
     def load(cls, path: str | Path) -> RigConfig:
@@ -207,6 +213,7 @@ class RigConfig:
                 detector=_build("detector", DetectorConfig, data.get("detector", {})),
                 model=_model(data.get("model", {})),
                 identification=_identification(data.get("identification")),
+                torque=_torque(data.get("torque"), path),
             )
         except ValueError as exc:
             raise ValueError(f"rig config {str(path)!r}: {exc}") from None
@@ -312,6 +319,11 @@ def _identification(table: Mapping[str, Any] | None) -> Mapping[str, Any] | None
     except ValueError as exc:
         raise ValueError(str(exc).replace("Params.", "identification.", 1)) from None
     return dict(table)
+
+
+def _torque(table: Mapping[str, Any] | None, path: Path) -> TorqueCheck | None:
+    """The stored ratio and tolerance (the rest is a record of the measurement)."""
+    return None if table is None else TorqueCheck.from_table(dict(table), str(path))
 
 
 def _model(table: Mapping[str, Any]) -> Mapping[str, float | bool]:
