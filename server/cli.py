@@ -253,7 +253,7 @@ def _cmd_identify_torque(args: argparse.Namespace) -> int:
     refusal = TorqueCheck(result.ratio, tolerance).refusal()
     print(refusal or f"within the tolerance of {100 * tolerance:g} %")
     _save_measurement(args, "torque", lambda: result.save(args.save, source, tolerance))
-    return 0
+    return 1 if refusal else 0
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:

@@ -199,7 +199,7 @@ def test_identify_torque_saves_the_ratio_and_the_config_refuses(tmp_path, capsys
     path.write_text(CONFIG)
     code = main(["identify-torque", "--torque-scale", "1.15", "--save", str(path), "--yes"])
     out = capsys.readouterr().out
-    assert code == 0, out
+    assert code == 1, out  # beyond the tolerance: saved (the lab refuses), and says so
     assert re.search(r"torque ratio \(reported / m2 g x\) = 0\.8[67]\d\d \+- ", out), out
     assert "torque constant off by +15 % (tolerance 10 %" in out
     table = read_table(path, "torque")
