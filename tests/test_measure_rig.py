@@ -92,6 +92,41 @@ def test_the_fit_refuses_a_record_where_the_ball_did_not_roll():
         fit_ball_friction([run], Params.thesis())
 
 
+class Teacher:
+    """Does what the prompts of the real rig's procedure ask, on the emulated rig."""
+
+    def __init__(self, rig) -> None:
+        self.rig, self.prompts = rig, []
+
+    def __call__(self, prompt: str) -> None:
+        self.prompts.append(prompt)
+        where = re.search(r"d = ([+-]\d+) mm", prompt)
+        if prompt.startswith("Take the ball off"):
+            self.rig.remove_ball()
+        elif where:
+            self.rig.place_ball(1e-3 * float(where.group(1)))
+
+
+def test_on_the_real_rig_the_prompts_guide_the_teacher(closer):
+    """Without hands the procedures wait for the camera to see what they asked for."""
+    params = Params.thesis()
+    rig = build_emulated_rig(params, seed=4)
+    closer.append(rig.close)
+    teacher = Teacher(rig)
+    releases = BallReleases(params.d1, TILTS)
+    run_procedure(rig, releases, realtime=False, say=teacher)
+    assert teacher.prompts[0] == "Take the ball off the beam."
+    assert "Hold the ball still at the high end (d = +70 mm)" in teacher.prompts[1]
+    assert fit_ball_friction(releases.runs, params).b2 == pytest.approx(params.b2, rel=0.10)
+    teacher.prompts.clear()
+    moments = StaticMoments()
+    run_procedure(rig, moments, realtime=False, say=teacher)
+    assert [m.position for m in moments.moments] == [None, -0.06, 0.0, 0.06]
+    assert "Put the ball on the beam at d = -60 mm and let it rest there." in teacher.prompts
+    ratio = fit_torque_ratio(moments.moments, params.m2, params.g).ratio
+    assert ratio == pytest.approx(1.0, rel=0.03)
+
+
 # -- the torque constant -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ratios(closer):

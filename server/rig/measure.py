@@ -46,6 +46,7 @@ RELEASE_MARGIN = 0.015  # m from the face's end where the ball is let go
 RECORD_LIMIT = 30.0  # s a release may take before it is cut off
 NEAR = 0.02  # m: the teacher's ball is "at" a spot within this
 LEVEL_KI = 20.0  # 1/s, the level hold's outer integrator
+LEVEL_TRIM = 0.05  # rad, largest correction of the level hold's target
 #: Default ball positions of the static moments, m (measured after the beam alone).
 DEFAULT_POSITIONS = (-0.06, 0.0, 0.06)
 MOMENT_SETTLE = 1.0  # s after the ball goes on before averaging
@@ -76,6 +77,12 @@ class EmulatedHands:
 def hold_command(angle: float, torque: float = 0.0, limit: float = HOLD_TORQUE) -> MotorCommand:
     """Position mode at ``angle`` (rad) with the measurements' stiff gains."""
     return MotorCommand(torque=torque, position=angle, kp=HOLD_KP, kd=HOLD_KD, max_torque=limit)
+
+
+def ramp(angle: float, goal: float) -> float:
+    """One tick of turning the hold's target from ``angle`` towards ``goal`` (rad)."""
+    step = RAMP_RATE * TICK
+    return goal if abs(goal - angle) <= step else angle + math.copysign(step, goal - angle)
 
 
 def ball_d(cam: CameraMeasurement, theta: float) -> float:
@@ -157,19 +164,17 @@ class BallReleases:
         """Ball off before the beam turns (the teacher takes it: wait until it is gone)."""
         if self.hands is not None:
             self.hands.lift()
-        elif r.camera is not None and r.camera.found:
+        elif r.camera is None or r.camera.found:  # no frame yet, or the ball in sight
             self.prompt = "Take the ball off the beam."
             return
         self._go("turn", r.t)
 
     def _turn(self, r: RigReading, tilt: float) -> None:
         """Ramp the beam to the tilt, then let it settle there."""
-        gap = tilt - self._angle
-        if abs(gap) > RAMP_RATE * TICK:
-            self._angle += math.copysign(RAMP_RATE * TICK, gap)
+        if self._angle != tilt:
+            self._angle = ramp(self._angle, tilt)
             self._since = r.t
             return
-        self._angle = tilt
         if r.t - self._since >= SETTLE:
             self._rec = _Record()
             where = f"{1e3 * self.start:+.0f} mm"
@@ -204,7 +209,7 @@ class BallReleases:
         if self._k == len(self.tilts):
             if self.hands is not None:
                 self.hands.lift()
-            self.done, self.prompt = True, "Done: take the ball off."
+            self.done, self.prompt = True, "Take the ball off the beam: done."
             return
         self._go("lift", r.t)
 
@@ -230,25 +235,33 @@ class StaticMoments:
         self.prompt = ""
         self.done = False
         self._k = 0
-        self._target: float | None = None  # the position target the integrator sets, rad
-        self._since: float | None = None
+        self._level: float | None = None  # the ramp's target on the way to level, rad
+        self._trim = 0.0  # the integrator's correction of the level target, rad
+        self._since = 0.0
         self._placed = False
         self._rec = _Record()
 
     def step(self, r: RigReading) -> MotorCommand:
-        if self._target is None:
-            self._target, self._since = r.theta, r.t
-        # outer integrator: the target moves until the encoder reads level
-        self._target -= LEVEL_KI * r.theta * TICK
+        """One tick: turn the beam level, then hold it there and measure."""
+        if self._level is None:
+            self._level = r.theta
+        if self._level != 0.0:
+            self._level = ramp(self._level, 0.0)
+            return hold_command(self._level, limit=self.limit)
+        # outer integrator: the target is trimmed until the encoder reads level
+        trim = self._trim - LEVEL_KI * r.theta * TICK
+        self._trim = min(max(trim, -LEVEL_TRIM), LEVEL_TRIM)
         if not self.done:
             self._position(r)
-        return hold_command(self._target, limit=self.limit)
+        return hold_command(self._trim, limit=self.limit)
 
     def _position(self, r: RigReading) -> None:
         d = self.positions[self._k]
         if not self._placed:
-            if self.hands is not None:
-                self.hands.lift() if d is None else self.hands.place(d)
+            if self.hands is not None and d is None:
+                self.hands.lift()
+            elif self.hands is not None:
+                self.hands.place(d)
             elif not self._teacher_done(r, d):
                 return
             self._placed, self._since, self._rec = True, r.t, _Record()
