@@ -446,8 +446,8 @@ class LabCore:
             return
         sup = self.supervisor
         for mode, make in list(sup.factories.items()):
-            if not getattr(make, "torque_guarded", False):
-                sup.factories[mode] = _torque_guard(make, mode.value, preset.pipeline, refusal)
+            if not isinstance(make, _TorqueGuard):
+                sup.factories[mode] = _TorqueGuard(make, mode.value, preset.pipeline, refusal)
         if log:
             names = ", ".join(refused)
             self._events.append(
@@ -485,14 +485,14 @@ class LabCore:
         return sorted(out, key=lambda e: e["t"])
 
 
-def _torque_guard(make: Any, mode: str, pipeline: str, refusal: str) -> Any:
-    """``make`` (a mode's factory) that raises ``ValueError(refusal)`` when the request
-    would command torque through a model (:func:`commands_torque`)."""
+class _TorqueGuard:
+    """A mode's factory that raises ``ValueError(refusal)`` when the request would
+    command torque through a model (:func:`commands_torque`)."""
 
-    def guarded(**request: Any) -> Any:
-        if commands_torque(mode, pipeline, request):
-            raise ValueError(refusal)
-        return make(**request)
+    def __init__(self, make: Any, mode: str, pipeline: str, refusal: str) -> None:
+        self.make, self.mode, self.pipeline, self.refusal = make, mode, pipeline, refusal
 
-    guarded.torque_guarded = True  # type: ignore[attr-defined]
-    return guarded
+    def __call__(self, **request: Any) -> Any:
+        if commands_torque(self.mode, self.pipeline, request):
+            raise ValueError(self.refusal)
+        return self.make(**request)

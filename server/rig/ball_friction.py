@@ -82,10 +82,6 @@ class BallFrictionResult:
         model["b2"] = self.b2
         tomlio.update_table(path, "model", model)
 
-    def as_dict(self) -> dict[str, float | int]:
-        return {"b2": self.b2, "b2_ci": self.b2_ci, "level_offset": self.level_offset,
-                "rms_residual": self.rms_residual, "frames": self.frames}  # fmt: skip
-
 
 class BallModel:
     """The ball on the top face with the beam angle prescribed (see the module docstring)."""
