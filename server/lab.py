@@ -34,6 +34,12 @@ from sim.params import Params
 #: Beyond this beam angle from the level of the face that is up (0 for the top face, pi
 #: for the bottom one after a revolve) the rig stops in balance, rad.
 ANGLE_LIMIT = 1.2
+#: The open-loop drop: the ball rests this long on the held beam before the motor goes
+#: off (its frames reach the estimate), and the model runs beside the rig this long, s;
+#: on a real rig the camera must see the ball within DROP_PLACEMENT (m) of its place.
+DROP_SETTLE = 0.3
+DROP_DURATION = 0.8
+DROP_PLACEMENT = 0.005
 
 
 #: commands refused while the teacher calibrates the camera (stop and hold still work;
@@ -74,6 +80,8 @@ class LabCore:
         self._physics_seen = 0
         #: the lab's model run forward beside the rig (prediction, residual, events)
         self.twin = Twin(self.params, self.period)
+        #: an open-loop drop under way: loop time of its release (None: none)
+        self._drop_release: float | None = None
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
         #: the last tick's mode and manoeuvre phase (status and telemetry agree)
         self._phase: tuple[Mode | None, str] = (None, "")
@@ -115,6 +123,7 @@ class LabCore:
             self.rig.set_sensor(**preset.sensor)
             self.rig.set_model(preset.model)
             self.rig.reset(initial_state(preset))
+            self.twin.forget()
             self.safety = {"ok": True, "reason": ""}
         elif isinstance(self.rig, SimRig):
             self.rig.set_model(preset.model)
@@ -165,6 +174,8 @@ class LabCore:
     def tick(self, t: float) -> dict[str, Any]:
         self.t, self.t_next = t, t + self.period
         self._play_program(t)
+        if self._drop_release is not None and t >= self._drop_release - 1e-9:
+            self._release_drop(t)
         r = self.rig.read(t)
         if self.calibration is not None and self.calibration.observe(r, self.supervisor):
             self._end_calibration()
@@ -243,7 +254,11 @@ class LabCore:
                 "mode" if kind == "mode" else "type",
                 "the camera calibration is in progress: finish it on the calibration page first",
             )
-        if kind in ("reference", "mode", "gains") and self.program and not command.get("program"):
+        if (
+            kind in ("reference", "mode", "gains", "drop")
+            and self.program
+            and not command.get("program")
+        ):
             self.program = []  # a person took over: the exercise's program stops here
             self._events.append(
                 {"kind": "program", "t": self.t, "message": f"program stopped by a {kind} command"}
@@ -306,6 +321,55 @@ class LabCore:
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
 
+    def _cmd_drop(self, c: dict[str, Any]) -> dict[str, Any]:
+        """Thesis Fig. 5.6 on this rig: the ball at rest at ``d`` on the beam held level,
+        then the motor off; the twin runs the model from the same measured start for
+        :data:`DROP_DURATION` (the telemetry's ``theta_twin``/``d_twin`` beside the
+        measurement) and reports the residual."""
+        d = c.get("d", 0.03)
+        if (refusal := limits.DROP.refusal(d)) is not None:
+            raise CommandError("d", refusal)
+        if self.supervisor.mode != Mode.HOLD:
+            raise CommandError(
+                "mode", "the drop starts from hold (the beam held level): press hold first "
+                f"(the mode is {self.supervisor.mode.value})",
+            )  # fmt: skip
+        if self._drop_release is not None:
+            raise CommandError("type", "a drop is under way")
+        d = float(d)
+        if isinstance(self.rig, SimRig):
+            self.rig.reset_ball(d)
+            self.twin.forget()
+        elif hasattr(self.rig, "place_ball"):  # the emulated rig puts the ball itself
+            self.rig.place_ball(d)
+            self.twin.forget()
+        else:  # a person put the ball there: the camera must agree
+            seen = self.supervisor.estimate(self.rig.read(self.t)).d_measured
+            if not math.isfinite(seen) or abs(seen - d) > DROP_PLACEMENT:
+                where = "does not see the ball" if not math.isfinite(seen) else (
+                    f"sees it at {1e3 * seen:.0f} mm")  # fmt: skip
+                raise CommandError(
+                    "d", f"put the ball at rest at {1e3 * d:.0f} mm on the level beam (within "
+                    f"{1e3 * DROP_PLACEMENT:.0f} mm): the camera {where}",
+                )  # fmt: skip
+        self._drop_release = self.t + DROP_SETTLE
+        self._events.append({
+            "kind": "drop", "t": self.t,
+            "message": f"drop (Fig. 5.6): the ball at {1e3 * d:.0f} mm; the motor goes off in "
+            f"{DROP_SETTLE:g} s and the model runs beside the rig for {DROP_DURATION:g} s",
+        })  # fmt: skip
+        return {"release": self._drop_release, "duration": DROP_SETTLE + DROP_DURATION}
+
+    def _release_drop(self, t: float) -> None:
+        """The drop's moment: motor off (not a trip: nothing went wrong), the twin follows."""
+        self._drop_release = None
+        if self.supervisor.mode != Mode.HOLD:  # someone pressed something meanwhile
+            self._events.append({"kind": "drop", "t": t,
+                                 "message": "drop: cancelled (the mode changed)"})  # fmt: skip
+            return
+        self.supervisor.request_mode("stop", t, "open-loop drop (Fig. 5.6): the motor off")
+        self.twin.follow(DROP_DURATION)
+
     def _cmd_stop(self, c: dict[str, Any]) -> dict[str, Any]:
         reason = str(c.get("reason") or "stop requested")[:200]
         if self.supervisor.mode != Mode.STOP:
@@ -326,6 +390,7 @@ class LabCore:
             raise CommandError("d", refusal)
         else:
             self._sim().reset_ball(float(d))
+        self.twin.forget()
         self.safety = {"ok": True, "reason": ""}
         if self.supervisor.mode == Mode.STOP:
             self.supervisor.request_mode("hold", self.t, "ball reset")

@@ -65,6 +65,9 @@ BALL = Limit(-HALF_BEAM, HALF_BEAM, "m", "ball position on the beam")
 #: |d| a reference (or a throw's release and target) may ever ask for; a preset narrows it.
 REFERENCE = Limit(-0.08, 0.08, "m", "ball reference position along the beam")
 PUSH = Limit(-0.5, 0.5, "m/s", "velocity added to the ball")
+#: Where the open-loop drop (thesis Fig. 5.6: 30 mm) starts the ball: within a face,
+#: clear of the ends, so the camera sees the whole roll's start.
+DROP = Limit(-0.06, 0.06, "m", "where the ball rests on the level beam before the drop")
 
 #: The simulated camera, as a preset's ``[sensor]`` and the sensor command set it.
 SENSOR = {

@@ -49,6 +49,8 @@ class Twin:
         settings = SensorSettings(torque_limit=params.torque_limit, noise=0.0)
         self._world = SimRig(params, settings, model=model, compiled=False)
         self._running = False
+        self._horizon = HORIZON  # the running prediction's length, s
+        self._following = False  # the running prediction is a drop's: judged, reported
         self._t0 = -math.inf
         self._path: list[tuple[float, float]] = []  # (t, predicted d) since the restart
         self._last_event = -math.inf
@@ -67,13 +69,15 @@ class Twin:
         ``est`` the supervisor's estimate (the newest frame's number and capture time)."""
         t = float(sample["t"])
         self._track(sample, est)
-        if self._running and t - self._t0 >= HORIZON - 1e-9:
+        if self._running and t - self._t0 >= self._horizon - 1e-9:
             self._judge(sample, est.t_capture)
             self._running = False
         if not self._running:
             self._running = self._seed(sample)
             self._t0 = t
             self._path = []
+            if not self._running:
+                self._horizon, self._following = HORIZON, False
         if not self._running:
             return {"theta_twin": NAN, "d_twin": NAN}
         world = self._world
@@ -83,6 +87,17 @@ class Twin:
         world.command(cmd)
         world.advance(world.t + self.period)
         return predicted
+
+    def forget(self) -> None:
+        """The ball was put somewhere by hand (a reset, a placement): start afresh from
+        its next frame, as the filter's estimate of the old place means nothing now."""
+        self._seen = self._running = False
+
+    def follow(self, duration: float) -> None:
+        """Start a prediction at the next tick that runs ``duration`` s (the open-loop
+        drop: the motor off, so a stopped loop is followed too) and is always reported."""
+        self._running = False
+        self._horizon, self._following = duration, True
 
     def drain_events(self) -> list[dict[str, Any]]:
         out, self.events = self.events, []
@@ -119,7 +134,8 @@ class Twin:
         on a face (or the motor is off)."""
         theta, omega = float(s["theta"]), float(s["theta_dot"])
         d, d_dot = self._ball(s)
-        if s.get("mode") == "stop" or not all(map(math.isfinite, (theta, omega, d, d_dot))):
+        stopped = s.get("mode") == "stop" and not self._following
+        if stopped or not all(map(math.isfinite, (theta, omega, d, d_dot))):
             return False
         if abs(d) > 0.5 * self.params.d1:
             return False
@@ -139,12 +155,23 @@ class Twin:
             d_pred = float(np.interp(t_cap, times, [p[1] for p in self._path]))
             d_res = d_cam - d_pred
         self.residual = {"theta": theta_res, "d": d_res}
+        t = float(s["t"])
+        if self._following:
+            self._following, self._horizon = False, HORIZON
+            ball = "off the face" if math.isnan(d_res) else f"{1e3 * d_res:+.1f} mm"
+            self.events.append({
+                "kind": "drop", "t": t,
+                "message": f"drop: after {t - self._t0:.2f} s the beam is at "
+                f"{float(s['theta']):+.3f} rad, the model at {self._world.truth().theta:+.3f} "
+                f"rad (residual {theta_res:+.3f} rad); the ball's residual {ball}",
+                "theta_residual": theta_res, "d_residual": d_res,
+            })  # fmt: skip
+            return
         parted = []
         if abs(theta_res) > THETA_BOUND:
             parted.append(f"the beam {theta_res:+.3f} rad (bound {THETA_BOUND:g})")
         if math.isfinite(d_res) and abs(d_res) > D_BOUND:
             parted.append(f"the ball {1e3 * d_res:+.1f} mm (bound {1e3 * D_BOUND:g} mm)")
-        t = float(s["t"])
         if parted and t - self._last_event >= EVENT_GAP:
             self._last_event = t
             self.events.append({

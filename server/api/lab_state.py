@@ -107,7 +107,9 @@ class Lab:
         self.batches = 0
         self.lateness: deque[float] = deque(maxlen=12000)  # s, the loop's last 60 s at 200 Hz
         self.loop_counts = {"ticks": 0, "missed": 0, "dropped_batches": 0}
-        self.program_run: tuple[str, float] | None = None  # recording id, loop time it ends
+        #: a recording that ends by itself: id, loop time it ends, what it records
+        #: ("program": the exercise's graded program, "drop": the open-loop drop)
+        self.timed_run: tuple[str, float, str] | None = None
         extra = [h.strip() for h in os.environ.get(ALLOWED_HOSTS_ENV, "").split(",") if h.strip()]
         self.allowed_hosts = (
             config.allowed_hosts
@@ -244,18 +246,19 @@ class Lab:
         self.recorder.note_events(batch["events"])
         for event in batch["events"]:
             self.publish_event(event)
-        if self.program_run is not None:
-            if any(e.get("kind") == "program" for e in batch["events"]):
-                self.end_program_run("the program was stopped by a command", keep=False)
-            elif samples and samples[-1]["t"] >= self.program_run[1]:
-                self.end_program_run("the program finished")
+        run = self.timed_run
+        if run is not None:
+            if run[2] == "program" and any(e.get("kind") == "program" for e in batch["events"]):
+                self.end_timed_run("the program was stopped by a command", keep=False)
+            elif samples and samples[-1]["t"] >= run[1]:
+                self.end_timed_run(f"the {run[2]} finished")
 
     def _stop_long_recording(self) -> None:
         """A recording that reached the length limit is stopped (a forgotten one would
         fill the disk)."""
         rec_id, limit = self.recorder.active, self.config.recording_max_s
-        if self.program_run is not None and self.program_run[0] == rec_id:
-            self.program_run = None
+        if self.timed_run is not None and self.timed_run[0] == rec_id:
+            self.timed_run = None
         try:
             self.recorder.stop()
         except OSError as exc:
@@ -279,28 +282,35 @@ class Lab:
 
     def start_program_run(self) -> None:
         """Record the active exercise's reference program; it is graded when it ends."""
-        if not self.preset.program or self.recorder.active:
-            return
-        try:
-            rec_id = self.recorder.start("program", self.recording_meta())
-        except OSError as exc:
-            self.publish_event({"kind": "error", "message": f"cannot record the program: {exc}"})
-            return
-        self.program_run = (rec_id, float(self.latest.get("t", 0.0)) + self.preset.length)
-        message = f"recording {rec_id} started: the exercise's program, {self.preset.length:g} s"
-        self.publish_event({"kind": "recording", "message": message})
+        if self.preset.program:
+            self.start_timed_run("program", self.preset.length, "the exercise's program")
 
-    def end_program_run(self, why: str, keep: bool = True) -> None:
-        """Stop the program's recording (if it still runs): its summary is computed. A run
+    def start_timed_run(self, name: str, seconds: float, what: str) -> str | None:
+        """Record the next ``seconds`` as recording ``name`` (its id; None when another
+        recording runs, which then records it, or the disk refuses)."""
+        if self.recorder.active:
+            return None
+        try:
+            rec_id = self.recorder.start(name, self.recording_meta())
+        except OSError as exc:
+            self.publish_event({"kind": "error", "message": f"cannot record the {name}: {exc}"})
+            return None
+        self.timed_run = (rec_id, float(self.latest.get("t", 0.0)) + seconds, name)
+        message = f"recording {rec_id} started: {what}, {seconds:g} s"
+        self.publish_event({"kind": "recording", "message": message})
+        return rec_id
+
+    def end_timed_run(self, why: str, keep: bool = True) -> None:
+        """Stop the timed recording (if it still runs): its summary is computed. A run
         cut short (``keep=False``: a command took over, the exercise changed) is deleted,
         so activations and take-overs leave no half-run, failing grades in everyone's
         list; the event log says so."""
-        run, self.program_run = self.program_run, None
+        run, self.timed_run = self.timed_run, None
         if run is None or self.recorder.active != run[0]:
             return
         if not keep:
             self.recorder.discard()
-            message = f"the program's recording {run[0]} was not kept: {why}"
+            message = f"the {run[2]}'s recording {run[0]} was not kept: {why}"
             self.publish_event({"kind": "recording", "message": message})
             return
         try:
@@ -432,7 +442,7 @@ class Lab:
         )  # fmt: skip
         fut = self.runtime.submit(cmd)
         if restart:
-            self.end_program_run("the exercise changed", keep=False)
+            self.end_timed_run("the exercise changed", keep=False)
         await asyncio.wait_for(asyncio.wrap_future(fut), 5.0)
         self.preset = preset
         what = "activated" if restart else "updated by the teacher (the run goes on)"

@@ -102,6 +102,14 @@ class ModeCommand(_Strict):
     )
 
 
+class DropCommand(_Strict):
+    """The open-loop drop of thesis Fig. 5.6: from hold, the ball at rest at ``d`` on the
+    level beam, the motor off; the model runs from the same measured start beside it."""
+
+    type: Literal["drop"] = "drop"
+    d: bounded(limits.DROP) = Field(0.03, description=_described(limits.DROP))
+
+
 class StopCommand(_Strict):
     type: Literal["stop"] = "stop"
     reason: str = Field("stop pressed", max_length=200)
@@ -137,7 +145,8 @@ Command = Annotated[
     | StopCommand
     | SimResetCommand
     | SimPushCommand
-    | SensorCommand,
+    | SensorCommand
+    | DropCommand,
     Field(discriminator="type"),
 ]
 

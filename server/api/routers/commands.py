@@ -1,5 +1,6 @@
-"""Commands to the loop over REST: reference, gains, mode, STOP and the simulated rig's
-reset, push and sensor settings (the WebSocket's ``command`` messages do the same)."""
+"""Commands to the loop over REST: reference, gains, mode, STOP, the open-loop drop and
+the simulated rig's reset, push and sensor settings (the WebSocket's ``command``
+messages do the same)."""
 
 from __future__ import annotations
 
@@ -46,3 +47,15 @@ async def sim_push(body: models.SimPushCommand, lab: LabDep, token: Token):
 @router.put("/api/sim/sensor", responses=responses(*COMMAND))
 async def sim_sensor(body: models.SensorCommand, lab: LabDep, token: Token):
     return {"ok": True, "result": await lab.command(body, token)}
+
+
+@router.post("/api/drop", responses=responses(*COMMAND))
+async def post_drop(body: models.DropCommand, lab: LabDep, token: Token):
+    """Thesis Fig. 5.6 on this rig, from hold: the ball at rest at ``d`` on the level beam
+    (the simulated and emulated rigs put it there; on a real rig the camera must see it
+    there), the motor off, and the model run from the same measured start beside it
+    (``theta_twin``, ``d_twin``). Recorded as ``drop`` unless a recording runs already."""
+    result = await lab.command(body, token)
+    what = "the open-loop drop (Fig. 5.6)"
+    recording = lab.start_timed_run("drop", result["duration"] + 0.2, what)
+    return {"ok": True, "result": result, "recording": recording}
