@@ -88,6 +88,12 @@ CRITERION = Limit(0.0, 1e6, "", "a success criterion's threshold")
 LEASE_IDLE = Limit(1.0, 240.0, "min", "idle time before the lease ends")
 #: A recording's name (the server adds the date and time before it).
 RECORDING_NAME = r"^[A-Za-z0-9_-]{1,40}$"
+#: A recording's id: its name with the date and time (server.api.recordings checks it).
+RECORDING_ID = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$"
+#: A lab page's random name for its own 3D view (128 bits; server.viz reads it).
+VIEWER_ID = r"^[0-9a-f]{32}$"
+#: Where a lab page's replay shows its 3D view (clamped to the recording's end after).
+REPLAY_TIME = Limit(0.0, 86400.0, "s", "time from the recording's start")
 
 
 def page_limits() -> dict[str, Any]:

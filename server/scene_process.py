@@ -4,9 +4,10 @@ Anyone on the network may connect to the viser port, and whatever a viewer makes
 do costs the process that serves it the CPU and the GIL: inside the web process a
 viewer's flood delayed STOP's answer (issue 15). The scene runs in a child process at a
 lower CPU priority, so on a busy machine the web side and the loop win; the web side
-only hands it the newest sample, the trail and plan changes through a small bounded
-queue, merging what does not fit into the next message instead of waiting. This module
-imports no viser: the child does.
+only hands it the newest sample, the trail and plan changes, and the lab pages' own
+replay times (:meth:`SceneProcess.show_view`) through a small bounded queue, merging what
+does not fit into the next message instead of waiting. This module imports no viser: the
+child does.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from sim import Params
 
 TRAIL_LENGTH = 60  # points of the ball's trail the view keeps (2 s at 30 Hz)
 VIEW_KEYS = ("theta", "d_ref", "ball_x", "ball_y", "ball_x_measured", "ball_y_measured", "contact")
+MAX_VIEWERS = 64  # simultaneous connections to the viser port (a class); more are closed
 NICENESS = 10  # the child's CPU priority below the web side's and the loop's
 _FEED_LEN = 4  # messages in flight to the child; more are merged into the next one
 _POLL = 0.5  # s between the child's checks that its parent still runs
@@ -31,9 +33,14 @@ _POLL = 0.5  # s between the child's checks that its parent still runs
 
 def merge(older: dict[str, Any], newer: dict[str, Any]) -> dict[str, Any]:
     """One feed message standing for two: the newer sample and plan (where it has one),
-    both trails (their newest ``TRAIL_LENGTH`` points)."""
+    both trails (their newest ``TRAIL_LENGTH`` points), each page's newest replay time
+    (of the ``MAX_VIEWERS`` pages that asked last)."""
     trail = [*older.get("trail", ()), *newer.get("trail", ())][-TRAIL_LENGTH:]
-    return {**older, **newer, "trail": trail}
+    merged = {**older, **newer, "trail": trail}
+    views = {**older.get("views", {}), **newer.get("views", {})}
+    if views:
+        merged["views"] = dict(list(views.items())[-MAX_VIEWERS:])
+    return merged
 
 
 def _scene_main(
@@ -73,6 +80,8 @@ def _scene_main(
                 scene.show_plan(message["plan"])
             if "sample" in message:
                 scene.update(message["sample"], message["trail"])
+            for viewer, (recording, t) in message.get("views", {}).items():
+                scene.show_view(viewer, recording, t)
     finally:
         scene.close()
 
@@ -82,7 +91,7 @@ class SceneProcess:
 
     The constructor returns once viser listens (``port``: the port it bound; 0 asks for a
     free one) and raises ``RuntimeError`` with the child's reason if it failed.
-    :meth:`update` and :meth:`show_plan` never block (any thread).
+    :meth:`update`, :meth:`show_plan` and :meth:`show_view` never block (any thread).
     """
 
     def __init__(
@@ -138,6 +147,10 @@ class SceneProcess:
     def show_plan(self, points: list[list[float]] | None) -> None:
         """Draw the planned throw parabola (world x, y points), or hide it with None."""
         self._send({"plan": points})
+
+    def show_view(self, viewer: str, recording: str | None, t: float) -> None:
+        """Show lab page ``viewer``'s own view at ``t`` s into ``recording`` (None: live)."""
+        self._send({"views": {viewer: (recording, float(t))}})
 
     def _send(self, message: dict[str, Any]) -> None:
         """Into the feed if it has room, else merged into the next message."""

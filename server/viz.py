@@ -5,8 +5,11 @@ shows it with viser's z up, so a physics point (x, y) is drawn at (x, 0, y) and 
 turns about the scene's y axis. The beam is its real stadium: flat faces of length
 ``d1`` joined by half-round ends of radius ``r1``, ``w1`` wide. Only poses and small line
 sets are sent per update; the mesh is sent once. The scene is shared by every viewer and
-read-only: commands stay on the FastAPI side. A "Replay" panel in the viser GUI plays a
-recording back with a time slider. The lab runs it in its own process
+read-only: commands stay on the FastAPI side, and the view has no GUI inputs. A lab page's
+replay moves only its own view: the page names its viewer by a random id in the path of
+the view's WebSocket (``/viewer/<id>``), and the web side passes the page's replay time
+for that id on to :meth:`Scene.show_view`, which draws it in client-scoped nodes that
+shadow the shared ones for that viewer alone. The lab runs it in its own process
 (:class:`server.scene_process.SceneProcess`): its viewers take neither the web side's
 GIL nor its memory.
 """
@@ -16,13 +19,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import csv
+import functools
+import hashlib
 import io
 import logging
 import math
+import re
 import threading
-import time
-from collections import deque
-from collections.abc import Iterator
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from http import HTTPStatus
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +37,11 @@ import numpy as np
 import viser
 import websockets.asyncio.server
 from viser import _messages
+from websockets.datastructures import Headers
+from websockets.http11 import Request, Response
 
-from server.scene_process import TRAIL_LENGTH
+from server.limits import VIEWER_ID
+from server.scene_process import MAX_VIEWERS, TRAIL_LENGTH
 from server.telemetry import ball_position
 from sim import Params
 
@@ -41,10 +51,10 @@ CONTACT_COLOURS = {
     "flight": (220, 40, 40),
     "lost": (130, 130, 130),
 }
-_NO_REPLAY = "(none)"
 log = logging.getLogger(__name__)
 VISER_MAX_MESSAGE = 64 * 1024  # bytes a viewer may send in one message (GUI updates: < 1 kB)
-MAX_VIEWERS = 64  # simultaneous connections to the viser port (a class); more are closed
+_VIEWER_PATH = re.compile(rf"/viewer/({VIEWER_ID[1:-1]})")  # a lab page's view's WebSocket
+_CACHED_RECORDINGS = 4  # recordings the per-page replays keep loaded (a class replays few)
 
 
 def stadium_mesh(d1: float, r1: float, w1: float, n_arc: int = 24) -> tuple[np.ndarray, np.ndarray]:
@@ -93,18 +103,51 @@ def _refuse_uploads_and_sharing(server: viser.ViserServer) -> None:
         ws.unregister_handler(message)
 
 
+@functools.lru_cache(maxsize=16)
+def _etag(body: bytes) -> str:
+    """A strong validator of a response body (viser keeps each file's bytes object, whose
+    hash Python caches, so a repeated body costs one dictionary look-up)."""
+    return '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+
+
+def _revalidated(process_request: Callable[[Any, Request], Response | None]) -> Callable:
+    """viser's page handler with cache validation: each file it serves gets an ``ETag``
+    and ``Cache-Control: no-cache``, and a browser that has it gets ``304 Not Modified``
+    (a reload of the lab page cost the 0.67 MB client again: viser 1.1 sends neither
+    header). No ``max-age``: the file is viser's unhashed ``index.html``, and a client
+    kept past a viser upgrade would be refused as a version mismatch."""
+
+    def handler(connection: Any, request: Request) -> Response | None:
+        response = process_request(connection, request)
+        if response is None or response.status_code != HTTPStatus.OK:
+            return response
+        tag = _etag(response.body)
+        headers = {"Cache-Control": "no-cache", "ETag": tag, "Vary": "Accept-Encoding"}
+        if tag in (t.strip() for t in request.headers.get("If-None-Match", "").split(",")):
+            return Response(HTTPStatus.NOT_MODIFIED, "Not Modified", Headers(headers), b"")
+        for name, value in headers.items():
+            response.headers[name] = value
+        return response
+
+    return handler
+
+
 @contextlib.contextmanager
-def _viewer_messages_capped() -> Iterator[None]:
+def _viser_port_hardened() -> Iterator[None]:
     """While a ViserServer starts: its WebSocket server reads no message over
     ``VISER_MAX_MESSAGE`` bytes, a connection's first one included (viser 1.1 passes
     ``max_size`` 50 MB to ``websockets.asyncio.server.serve`` and has no setting for it;
-    a limit set per connection once it opened came one message late)."""
+    a limit set per connection once it opened came one message late), and its page
+    handler answers with cache validators (:func:`_revalidated`)."""
     original = websockets.asyncio.server.serve
 
-    def capped(*args: Any, **kwargs: Any) -> Any:
+    def hardened(*args: Any, **kwargs: Any) -> Any:
+        pages = kwargs.get("process_request")
+        if pages is not None:
+            kwargs["process_request"] = _revalidated(pages)
         return original(*args, **{**kwargs, "max_size": VISER_MAX_MESSAGE})
 
-    websockets.asyncio.server.serve = capped
+    websockets.asyncio.server.serve = hardened
     try:
         yield
     finally:
@@ -154,9 +197,49 @@ def read_recording(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+@dataclass
+class _Nodes:
+    """The handles of what moves in one scope of the scene (shared, or one viewer's)."""
+
+    beam: Any
+    ref: Any
+    ball: Any
+    trail: Any
+    plan: Any
+
+
+def _add_nodes(scene: Any, p: Params) -> _Nodes:
+    """The beam, its reference mark, the ball, the trail and the planned throw, added to
+    ``scene`` (the server's, or a client's: then they shadow the shared ones there)."""
+    beam = scene.add_frame("/beam", show_axes=False)
+    vertices, faces = stadium_mesh(p.d1, p.r1, p.w1)
+    scene.add_mesh_simple("/beam/body", vertices, faces, color=(170, 170, 180))
+    ref = scene.add_box(
+        "/beam/reference", color=(20, 180, 60), dimensions=(0.003, p.w1 * 1.2, 0.006),
+        position=(0.0, 0.0, p.r1 + 0.003),
+    )  # fmt: skip
+    ball = scene.add_icosphere(
+        "/ball", radius=p.r2, color=CONTACT_COLOURS["flat"], position=(0.0, 0.0, p.R)
+    )
+    trail = scene.add_line_segments("/trail", _segments([]), colors=(90, 90, 220), thickness=0.002)
+    plan = scene.add_line_segments(
+        "/plan", _segments([]), colors=(230, 60, 200), thickness=0.0025, visible=False
+    )
+    return _Nodes(beam, ref, ball, trail, plan)
+
+
+def replay_frame(data: dict[str, np.ndarray], t: float) -> tuple[dict[str, Any], list]:
+    """The sample of a loaded recording at ``t`` s from its start, and its last 1 s trail."""
+    i = int(np.clip(np.searchsorted(data["t"], t), 0, len(data["t"]) - 1))
+    j = int(np.searchsorted(data["t"], data["t"][i] - 1.0))
+    sample = {k: data[k][i] for k in ("theta", "ball_x", "ball_y", "d_ref", "contact")}
+    trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
+    return sample, trail
+
+
 class Scene:
     """The 3D view of one lab; feed it with :meth:`update` (any thread). ``recordings``:
-    the folder the Replay panel lists."""
+    the folder whose recordings the lab pages replay (:meth:`show_view`)."""
 
     def __init__(
         self,
@@ -168,202 +251,153 @@ class Scene:
         self.params = p = params or Params.thesis()
         # viser prints a banner with its own port even when not verbose; the lab's first line
         # must be the address to open (flyingball serve prints it), so the banner is dropped.
-        with contextlib.redirect_stdout(io.StringIO()), _viewer_messages_capped():
+        with contextlib.redirect_stdout(io.StringIO()), _viser_port_hardened():
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
-        # A small panel that starts minimized leaves the beam visible on a phone; no share
-        # button, since sharing goes through viser's internet relay (the room may be offline).
+        # The panel holds only viser's connection status: docked right and minimized it is
+        # a rail beside the canvas, not over it (floating, its bar covered a throw's top);
+        # in a frame under 576 px viser shows a sheet at the bottom right, below what the
+        # page's camera frames. No share button: it goes through viser's internet relay.
         self.server.gui.configure_theme(control_width="small", show_share_button=False)
+        self.server.gui.main_panel.dock_right()
         self.server.gui.main_panel.minimize()
+        # with no element at all viser's panel opens its server settings (a phone's third)
+        self.server.gui.add_markdown("", visible=False)
         _refuse_uploads_and_sharing(self.server)
         _cap_viewers(self.server)
         self._lock = threading.Lock()
         self._folder = recordings
-        self._replay: dict[str, np.ndarray] | None = None
-        self._wanted: dict[str, Any] = {}  # the replay worker's next job (newest wins)
-        self._wake = threading.Event()
-        self._worker: threading.Thread | None = None
-        self._closed = False
         self._trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_LENGTH)
+        self._recordings: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
+        self._viewer_of: dict[int, str] = {}  # client id -> the lab page's viewer id
+        self._own: dict[int, tuple[Any, _Nodes]] = {}  # client id -> (client, its replay)
         scene = self.server.scene
         scene.set_up_direction("+z")
         scene.add_grid("/grid", width=0.4, height=0.4, cell_size=0.02, position=(0, 0, -0.1))
-        self.beam = scene.add_frame("/beam", show_axes=False)
-        vertices, faces = stadium_mesh(p.d1, p.r1, p.w1)
-        scene.add_mesh_simple("/beam/body", vertices, faces, color=(170, 170, 180))
-        self.ref = scene.add_box(
-            "/beam/reference", color=(20, 180, 60), dimensions=(0.003, p.w1 * 1.2, 0.006),
-            position=(0.0, 0.0, p.r1 + 0.003),
-        )  # fmt: skip
-        self.ball = scene.add_icosphere(
-            "/ball", radius=p.r2, color=CONTACT_COLOURS["flat"], position=(0.0, 0.0, p.R)
-        )
-        self.trail = scene.add_line_segments(
-            "/trail", _segments([]), colors=(90, 90, 220), thickness=0.002
-        )
-        self.plan = scene.add_line_segments(
-            "/plan", _segments([]), colors=(230, 60, 200), thickness=0.0025, visible=False
-        )
-        self._add_replay_gui()
+        self.nodes = _add_nodes(scene, p)
+        self.server.on_client_connect(self._name_viewer)
+        self.server.on_client_disconnect(self._forget_viewer)
 
     # -- live -----------------------------------------------------------------------------
     def update(self, sample: dict[str, Any], trail: list[tuple[float, float]]) -> None:
         """Show one loop sample; ``trail`` are the ball positions since the last update."""
         self._trail.extend(trail)
-        if self._replay is None:
-            self._show(sample, list(self._trail))
+        self._show(sample, list(self._trail))
 
     def show_plan(self, points: list[list[float]] | None) -> None:
         """Draw the planned throw parabola (world x, y points), or hide it with None."""
+        plan = self.nodes.plan
         with self._lock:
             if points:
-                self.plan.points = _segments([(float(x), float(y)) for x, y in points])
-                self.plan.visible = True
+                plan.points = _segments([(float(x), float(y)) for x, y in points])
+                plan.visible = True
             else:
-                self.plan.visible = False
+                plan.visible = False
 
-    def _show(self, s: dict[str, Any], trail: list[tuple[float, float]]) -> None:
+    def _show(
+        self, s: dict[str, Any], trail: list[tuple[float, float]], nodes: _Nodes | None = None
+    ) -> None:
+        """Draw sample ``s`` and ``trail`` on ``nodes`` (default: the shared scene)."""
+        n = nodes or self.nodes
         with self._lock, self.server.atomic():
             theta = float(s.get("theta", 0.0))
-            self.beam.wxyz = beam_wxyz(theta if math.isfinite(theta) else 0.0)
+            n.beam.wxyz = beam_wxyz(theta if math.isfinite(theta) else 0.0)
             d_ref = float(s.get("d_ref", math.nan))
-            self.ref.visible = math.isfinite(d_ref)
+            n.ref.visible = math.isfinite(d_ref)
             if math.isfinite(d_ref):
-                self.ref.position = (d_ref, 0.0, self.params.r1 + 0.003)
+                n.ref.position = (d_ref, 0.0, self.params.r1 + 0.003)
             x, y = ball_position(s)
-            self.ball.visible = math.isfinite(x) and math.isfinite(y)
-            if self.ball.visible:
-                self.ball.position = (x, 0.0, y)
+            n.ball.visible = math.isfinite(x) and math.isfinite(y)
+            if n.ball.visible:
+                n.ball.position = (x, 0.0, y)
             colour = CONTACT_COLOURS.get(str(s.get("contact")), CONTACT_COLOURS["lost"])
-            if tuple(self.ball.color) != colour:
-                self.ball.color = colour
+            if tuple(n.ball.color) != colour:
+                n.ball.color = colour
             pts = [(a, b) for a, b in trail if math.isfinite(a) and math.isfinite(b)]
-            self.trail.points = _segments(pts)
+            n.trail.points = _segments(pts)
 
-    # -- replay ---------------------------------------------------------------------------
-    def _add_replay_gui(self) -> None:
-        """The Replay panel. Anyone on the network can send it any value (viser checks
-        none), so every value is checked here and all the work (loading a recording,
-        drawing a frame, playing) is done by one worker thread that takes the newest
-        request: a flood of presses or slider moves costs no more than one."""
-        gui = self.server.gui
-        with gui.add_folder("Replay", expand_by_default=False):
-            self._pick = gui.add_dropdown("Recording", options=(_NO_REPLAY,))
-            refresh = gui.add_button("Refresh list")
-            self._slider = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.01, initial_value=0)
-            play = gui.add_button("Play")
-            live = gui.add_button("Back to live")
-
-        @refresh.on_click
-        def _(_: Any) -> None:
-            self._pick.options = (_NO_REPLAY, *sorted(list_recordings(self._folder), reverse=True))
-
-        @self._pick.on_update
-        def _(event: Any) -> None:
-            if event.client_id is None:
-                return  # our own assignment
-            value = self._pick.value
-            if value != _NO_REPLAY and value not in list_recordings(self._folder):
-                self._pick.value = _NO_REPLAY  # not a recording: refused, back to none
-                value = _NO_REPLAY
-            self._request(load=None if value == _NO_REPLAY else value)
-
-        @self._slider.on_update
-        def _(event: Any) -> None:
-            if event.client_id is None:
-                return  # the player's own moves
-            t = self._clamp_time(self._slider.value)
-            if t != self._slider.value:
-                self._slider.value = t  # what the client sent was out of range: corrected
-            self._request(seek=t)
-
-        @play.on_click
-        def _(_: Any) -> None:
-            self._request(play=True)
-
-        @live.on_click
-        def _(_: Any) -> None:
-            self._request(load=None)
-
-    def _clamp_time(self, value: Any) -> float:
-        """A replay time within the loaded recording (0 for NaN, infinities, non-numbers)."""
-        data = self._replay
-        end = float(data["t"][-1]) if data is not None else 0.0
-        try:
-            t = float(value)
-        except (TypeError, ValueError):
-            return 0.0
-        return min(max(t, 0.0), end) if math.isfinite(t) else 0.0
-
-    def _request(self, **what: Any) -> None:
-        """Hand a replay request to the worker (newest wins); start it on first use."""
-        with self._lock:
-            self._wanted.update(what)
-            if self._worker is None:
-                self._worker = threading.Thread(target=self._work, name="viz-replay", daemon=True)
-                self._worker.start()
-        self._wake.set()
-
-    def _work(self) -> None:
-        """The replay worker: load, seek and play, one request at a time."""
-        playing_from: float | None = None  # monotonic time of t = 0 while playing
-        while not self._closed:
-            self._wake.wait(1.0 / 30.0 if playing_from is not None else None)
-            self._wake.clear()
+    # -- one lab page's own replay --------------------------------------------------------
+    def _name_viewer(self, client: viser.ClientHandle) -> None:
+        """Note which lab page a new viewer belongs to, from its WebSocket's path (the page
+        puts its random viewer id there); a viewer without one is only ever shown live."""
+        connection = self.server._websock_server._live_connections.get(client.client_id)
+        path = getattr(getattr(connection, "request", None), "path", "")
+        match = _VIEWER_PATH.fullmatch(path.partition("?")[0])
+        if match:
             with self._lock:
-                wanted, self._wanted = self._wanted, {}
-            if "load" in wanted:
-                playing_from = None
-                try:
-                    self.load_replay(wanted["load"])
-                except (KeyError, OSError, ValueError) as exc:  # deleted or unreadable
-                    log.warning("replay of %s failed: %s", wanted["load"], exc)
-                    self._replay = None
-            if "seek" in wanted:
-                self.replay_at(wanted["seek"])
-                if playing_from is not None:
-                    playing_from = time.monotonic() - wanted["seek"]
-            if wanted.get("play") and self._replay is not None and playing_from is None:
-                playing_from = time.monotonic() - self._clamp_time(self._slider.value)
-            if playing_from is not None and self._replay is not None:
-                t = time.monotonic() - playing_from
-                if t > self._replay["t"][-1]:
-                    playing_from = None
-                else:
-                    self._slider.value = round(t, 2)
-                    self.replay_at(t)
-            elif self._replay is None:
-                playing_from = None
+                self._viewer_of[client.client_id] = match.group(1)
 
-    def load_replay(self, rec_id: str | None) -> float:
-        """Switch the view to a recording (None: back to live); returns its duration, s."""
-        if rec_id is None:
-            self._replay = None
-            return 0.0
-        data = read_recording(list_recordings(self._folder)[rec_id])
-        if len(data["t"]) == 0:
-            return 0.0
-        t0 = data["t"][0]
-        data["t"] = data["t"] - t0
-        self._replay = data
-        duration = float(data["t"][-1])
-        self._slider.max = max(duration, 0.01)
-        self._slider.value = 0.0
-        self.replay_at(0.0)
-        return duration
+    def _forget_viewer(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self._viewer_of.pop(client.client_id, None)
+            self._own.pop(client.client_id, None)
 
-    def replay_at(self, t: float) -> None:
-        """Show the replayed recording at time ``t`` from its start, with a 1 s trail."""
-        data = self._replay
-        if data is None:
+    def show_view(self, viewer: str, recording: str | None, t: float) -> None:
+        """Show lab page ``viewer``'s own view at ``t`` s into ``recording`` (None: live
+        again); other viewers are untouched. An unknown viewer or recording changes
+        nothing; ``t`` is clamped to the recording."""
+        with self._lock:
+            clients = [c for c, v in self._viewer_of.items() if v == viewer]
+        if not clients:
             return
-        i = int(np.clip(np.searchsorted(data["t"], t), 0, len(data["t"]) - 1))
-        j = int(np.searchsorted(data["t"], data["t"][i] - 1.0))
-        sample = {k: data[k][i] for k in ("theta", "ball_x", "ball_y", "d_ref", "contact")}
-        trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
-        self._show(sample, trail)
+        data = None
+        if recording is not None:
+            try:
+                data = self._recording(recording)
+            except (KeyError, OSError, ValueError) as exc:  # deleted or unreadable
+                log.warning("replay of %s for a page failed: %s", recording, exc)
+                return
+        for client_id in clients:
+            self._show_own(client_id, data, t)
+
+    def _show_own(self, client_id: int, data: dict[str, np.ndarray] | None, t: float) -> None:
+        """One viewer's own replay frame (its own nodes made on first use), or live again
+        (its own nodes removed: the shared ones show through)."""
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return
+        with self._lock:
+            own = self._own.get(client_id)
+        if data is None:
+            if own is not None:
+                with self._lock:
+                    self._own.pop(client_id, None)
+                for node in (own[1].beam, own[1].ball, own[1].trail, own[1].plan):
+                    node.remove()  # the beam takes its body and reference mark along
+            return
+        if own is None:
+            own = (client, _add_nodes(client.scene, self.params))
+            with self._lock:
+                self._own[client_id] = own
+        end = float(data["t"][-1])
+        t = min(max(t, 0.0), end) if math.isfinite(t) else 0.0
+        self._show(*replay_frame(data, t), nodes=own[1])
+
+    def viewer_theta(self, client_id: int) -> float | None:
+        """The beam angle one viewer is shown, rad (what a test of the page's replay reads)."""
+        with self._lock:
+            own = self._own.get(client_id)
+        wxyz = (own[1] if own else self.nodes).beam.wxyz
+        return float(-2.0 * math.atan2(wxyz[2], wxyz[0]))
+
+    def _recording(self, rec_id: str) -> dict[str, np.ndarray]:
+        """A recording from the list, its time from 0; the last few stay loaded (one that
+        is still being written is read again when its file grew)."""
+        path = list_recordings(self._folder)[rec_id]
+        stat = path.stat()
+        key = (rec_id, stat.st_mtime_ns, stat.st_size)
+        with self._lock:
+            data = self._recordings.get(key)
+        if data is None:
+            data = read_recording(path)
+            if len(data["t"]) == 0:
+                raise ValueError("it has no samples")
+            data["t"] = data["t"] - data["t"][0]
+            with self._lock:
+                self._recordings[key] = data
+                while len(self._recordings) > _CACHED_RECORDINGS:
+                    self._recordings.popitem(last=False)
+        return data
 
     def close(self) -> None:
-        self._closed = True
-        self._wake.set()
         self.server.stop()

@@ -17,7 +17,7 @@ import pytest
 import viser
 import websockets
 
-from server.scene_process import NICENESS, TRAIL_LENGTH, SceneProcess, merge
+from server.scene_process import MAX_VIEWERS, NICENESS, TRAIL_LENGTH, SceneProcess, merge
 from tests.conftest import LabServer
 from tests.test_faults_process import _free_port, _serve
 
@@ -115,3 +115,13 @@ def test_a_feed_message_that_did_not_fit_is_merged_into_the_next() -> None:
         "plan": [[0.0, 0.1]], "sample": {"theta": 0.2}, "trail": [*trail[1:], (1.0, 1.0)]
     }  # fmt: skip
     assert merge(older, {"plan": None})["plan"] is None  # a hidden plan stays hidden
+
+
+def test_merged_page_replays_keep_each_pages_newest_of_the_last_max_viewers() -> None:
+    """A page's replay time is not lost behind another page's: each page keeps its newest,
+    and a flood of page ids keeps only the ``MAX_VIEWERS`` that asked last."""
+    older = {"views": {"a" * 32: ("run", 1.0), "b" * 32: ("run", 2.0)}}
+    merged = merge(older, {"views": {"a" * 32: ("run", 1.5)}, "sample": {"theta": 0.0}})
+    assert merged["views"] == {"a" * 32: ("run", 1.5), "b" * 32: ("run", 2.0)}
+    flood = {"views": {f"{i:032x}": (None, 0.0) for i in range(3 * MAX_VIEWERS)}}
+    assert list(merge(older, flood)["views"]) == list(flood["views"])[-MAX_VIEWERS:]

@@ -27,7 +27,7 @@ from server.api.errors import GUARD, BodyLimit, responses, unprocessable, with_r
 from server.api.guard import STATE_CHANGING, Buckets, RequestGuard
 from server.api.lab_state import Lab, ServerConfig
 from server.api.recordings import version
-from server.api.routers import commands, pages, presets, recordings, roles, status, ws
+from server.api.routers import commands, pages, presets, recordings, roles, status, view, ws
 from server.jsonsafe import json_safe
 from server.presets import PresetError
 from server.runtime import CommandRejected, LoopUnavailable
@@ -160,9 +160,9 @@ def create_app(config: ServerConfig) -> FastAPI:
         calibration = importlib.import_module(_CALIBRATION).router
         _declare_guard(calibration)
         app.include_router(calibration)
-    for concern in (status, roles, commands, presets, recordings, ws, pages):
+    for concern in (status, roles, commands, presets, recordings, view, ws, pages):
         _declare_guard(concern.router)
-    for concern in (status, roles, commands, presets, recordings, ws):
+    for concern in (status, roles, commands, presets, recordings, view, ws):
         app.include_router(concern.router)
     if pages.WEBUI.is_dir():
         app.mount("/static", pages.VersionedStatic(directory=pages.WEBUI), name="static")

@@ -73,7 +73,10 @@ _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
     415: (ErrorBody, "the body's content type is not JSON (or TOML for an import)"),
     422: (FieldErrorBody, "a value is invalid: the field and its allowed range"),
     429: (ErrorBody, "too many failed logins or requests from this address; wait"),
-    503: (ErrorBody, "the control loop is not running or did not answer; no teacher password"),
+    503: (
+        ErrorBody,
+        "the control loop or the 3D view is not running or did not answer; no teacher password",
+    ),
     507: (ErrorBody, "the data directory's disk is full"),
 }
 

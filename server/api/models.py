@@ -164,6 +164,19 @@ class CommandMessage(_Strict):
 WsMessage = Annotated[AuthMessage | CommandMessage, Field(discriminator="type")]
 
 
+class ViewReplay(_Strict):
+    """What a lab page's own 3D view shows: a recording at a time, or live again."""
+
+    viewer: str = Field(
+        pattern=limits.VIEWER_ID,
+        description="the page's random name for its view (32 hex digits, in the view's URL)",
+    )
+    recording: str | None = Field(
+        pattern=limits.RECORDING_ID, description="the recording to show; null: live again"
+    )
+    t: bounded(limits.REPLAY_TIME) = Field(0.0, description=_described(limits.REPLAY_TIME))
+
+
 class DriverRequest(_Strict):
     """Who asks for the lease: the name the class sees while they drive (optional; without
     one the page says "a student at" their address)."""

@@ -25,11 +25,12 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from server import limits
 from server.jsonsafe import json_safe
 from server.metrics import SOURCES, check_criteria, summarize
 from server.telemetry import COLUMNS, csv_cell  # the columns of run.csv, written the same way
 
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,79}$")
+_ID = re.compile(limits.RECORDING_ID)
 FLUSH_PERIOD = 1.0  # s
 
 
