@@ -176,10 +176,7 @@ function onState(st) {
   const frame = $("viser");
   $("viser-note").textContent = st.viser_note || ""; // "the 3D view is starting", or why not
   $("viser-note").hidden = !st.viser_note;
-  if (st.viser_port && !frame.src) {
-    const camera = "initialCameraPosition=0.0,-0.32,0.06&initialCameraLookAt=0,0,0";
-    frame.src = `${location.protocol}//${location.hostname}:${st.viser_port}/?hideViserLogo&${camera}`;
-  }
+  if (st.viser_port && !frame.src) frame.src = viewUrl(st.viser_port);
   const slider = $("ref-slider");
   slider.min = Math.round(st.limits.d_min * 1000);
   slider.max = Math.round(st.limits.d_max * 1000);
@@ -806,7 +803,8 @@ async function startReplay(id) {
   slider.max = data.t[data.t.length - 1] || 0;
   slider.value = 0;
   $("replay-bar").hidden = false;
-  $("plot-mode").textContent = `replay of ${id} (the 3D view replays in its "Replay" panel)`;
+  $("plot-mode").textContent = `replay of ${id} (the 3D view follows)`;
+  showView(id, 0);
 }
 
 $("replay-slider").oninput = () => {
@@ -814,13 +812,63 @@ $("replay-slider").oninput = () => {
   app.replay.cursor = Number($("replay-slider").value);
   $("replay-time").textContent = `${app.replay.cursor.toFixed(2)} s`;
   app.plotDirty = true;
+  showView(app.replay.id, app.replay.cursor);
 };
 $("replay-live").onclick = () => {
   app.replay = null;
   $("replay-bar").hidden = true;
   $("plot-mode").textContent = "live, last 15 s";
   app.plotDirty = true;
+  showView(null);
 };
+
+// -- this page's own 3D view ----------------------------------------------------------
+// The frame is square (style.css). The camera's vertical field of view (0.70 rad) takes
+// the beam upside down or on end (+-0.11 m) and a throw's ball 0.1 m above it in the top
+// 82 % of the frame (below is viser's status sheet in a frame under 576 px); the beam's
+// 0.205 m then spans over 60 % of the frame's width.
+const VIEW_CAMERA = "initialCameraPosition=0,-0.44,0.03&initialCameraLookAt=0,0,-0.014"
+  + "&initialCameraFov=0.70";
+
+// This tab's random name for its 3D view (kept over a reload, so the viser client's URL
+// and its cached copy stay the same). It is the path of the view's WebSocket: the
+// server knows which viewer is this page's, and the page's replay moves only that one.
+function viewerId() {
+  let id = sessionStorage.getItem("fbb-viewer");
+  if (!/^[0-9a-f]{32}$/.test(id || "")) {
+    const bytes = crypto.getRandomValues(new Uint8Array(16));
+    id = Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+    sessionStorage.setItem("fbb-viewer", id);
+  }
+  return id;
+}
+
+function viewUrl(port) {
+  const host = `${location.hostname}:${port}`;
+  const ws = `${location.protocol === "https:" ? "wss" : "ws"}://${host}/viewer/${viewerId()}`;
+  return `${location.protocol}//${host}/?hideViserLogo&${VIEW_CAMERA}&websocket=${ws}`;
+}
+
+// The replay's recording and time for this page's view (null: live); a slider drag sends
+// one request at a time, the newest.
+const view = { sending: false, next: null };
+async function showView(recording, t = 0) {
+  if (!$("viser").src) return; // no 3D view on this page
+  view.next = { viewer: viewerId(), recording, t };
+  if (view.sending) return;
+  view.sending = true;
+  try {
+    while (view.next) {
+      const body = view.next;
+      view.next = null;
+      await api("PUT", "/api/view/replay", body).catch((err) => {
+        if (err.status !== 503) say(err.message); // 503: the 3D view is not running
+      });
+    }
+  } finally {
+    view.sending = false;
+  }
+}
 
 // -- handout --------------------------------------------------------------------------
 async function loadHandout() {
