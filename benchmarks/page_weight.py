@@ -3,10 +3,10 @@
 Starts ``flyingball serve`` on the sim, opens the page in Debian's Chromium twice in one
 browser profile (the second time is a reload, with the first load's cache) and sums the
 bytes on the wire (compressed bodies and headers, Chrome's ``encodedDataLength``) per
-server: the lab's own port and the 3D view's (viser) port. Targets, on the lab's port: the
-first load under 2 MB, the reload under 50 kB. The 3D view's client comes from viser's
-own server (uncompressed, without cache headers); its bytes are printed beside, outside
-the targets. Prints each figure with its target and one summary line; exits 1 on a miss.
+server: the lab's own port and the 3D view's (viser) port. Targets, for the whole page
+(both ports): the first load under 2 MB, the reload under 50 kB. The 3D view's client
+comes gzipped from viser's own server, which the lab gives an ETag (a reload asks and gets
+304). Prints each figure with its target and one summary line; exits 1 on a miss.
 """
 
 from __future__ import annotations
@@ -65,11 +65,11 @@ def main() -> int:
     ):
         own = sizes.get(lab, 0)
         view = sum(n for h, n in sizes.items() if h != lab)
-        ok &= own < target
-        verdict = "ok" if own < target else "MISS"
-        print(f"{name}: lab port {own} bytes, target < {target}: {verdict}; "
-              f"3D view (viser's port, not in the target) {view} bytes")  # fmt: skip
-        summary.append(f"{name} {own} B (+{view} B 3D view)")
+        ok &= own + view < target
+        verdict = "ok" if own + view < target else "MISS"
+        print(f"{name}: {own + view} bytes, target < {target}: {verdict} "
+              f"(lab port {own}, 3D view's port {view})")  # fmt: skip
+        summary.append(f"{name} {own + view} B (lab {own} B + 3D view {view} B)")
     print(f"page weight: {', '.join(summary)}: {'all targets met' if ok else 'target missed'}")
     return 0 if ok else 1
 
