@@ -12,7 +12,9 @@ from server.api.errors import BODY, responses
 router = APIRouter()
 
 
-@router.put("/api/view/replay", responses=responses(*BODY, 404, 503))
+@router.put(
+    "/api/view/replay", response_model=models.ViewReplay, responses=responses(*BODY, 404, 503)
+)
 async def replay_view(lab: LabDep, body: models.ViewReplay):
     """Show the page's own 3D view (``viewer``, the id in its view's URL) at ``t`` s into
     ``recording``, or live again (``recording: null``). Anyone may ask: it changes only
@@ -25,4 +27,4 @@ async def replay_view(lab: LabDep, body: models.ViewReplay):
     if lab.scene is None:
         return JSONResponse({"detail": lab.scene_note or "the 3D view is not running"}, 503)
     lab.scene.show_view(body.viewer, body.recording, body.t)
-    return body.model_dump()
+    return body
