@@ -846,7 +846,8 @@ function viewerId() {
 function viewUrl(port) {
   const host = `${location.hostname}:${port}`;
   const ws = `${location.protocol === "https:" ? "wss" : "ws"}://${host}/viewer/${viewerId()}`;
-  return `${location.protocol}//${host}/?hideViserLogo&${VIEW_CAMERA}&websocket=${ws}`;
+  const query = `hideViserLogo&${VIEW_CAMERA}&websocket=${encodeURIComponent(ws)}`;
+  return `${location.protocol}//${host}/?${query}`;
 }
 
 // The replay's recording and time for this page's view (null: live); a slider drag sends
