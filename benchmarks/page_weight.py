@@ -32,8 +32,9 @@ def load(page, cdp, url: str) -> dict[str, int]:
     )
 
     def done(e):
-        host = urlparse(urls.get(e["requestId"], "")).netloc or "?"
-        sizes[host] += int(e["encodedDataLength"])
+        url = urlparse(urls.get(e["requestId"], ""))
+        if url.scheme in ("http", "https"):  # not the data: URLs viser's client decodes
+            sizes[url.netloc] += int(e["encodedDataLength"])
 
     cdp.on("Network.loadingFinished", done)
     page.goto(url, wait_until="networkidle")
