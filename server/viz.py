@@ -45,6 +45,8 @@ from server.scene_process import MAX_VIEWERS, TRAIL_LENGTH
 from server.telemetry import ball_position
 from sim import Params
 
+#: The twin's beam and ball: the model's prediction for now (server.twin).
+GHOST_COLOUR = (255, 160, 40)
 CONTACT_COLOURS = {
     "flat": (40, 120, 230),
     "rounded": (240, 150, 20),
@@ -206,6 +208,8 @@ class _Nodes:
     ball: Any
     trail: Any
     plan: Any
+    ghost: Any  # the twin's beam (the model's prediction for now), translucent
+    ghost_ball: Any
 
 
 def _add_nodes(scene: Any, p: Params) -> _Nodes:
@@ -225,14 +229,27 @@ def _add_nodes(scene: Any, p: Params) -> _Nodes:
     plan = scene.add_line_segments(
         "/plan", _segments([]), colors=(230, 60, 200), thickness=0.0025, visible=False
     )
-    return _Nodes(beam, ref, ball, trail, plan)
+    ghost = scene.add_frame("/ghost", show_axes=False, visible=False)
+    scene.add_mesh_simple("/ghost/body", vertices, faces, color=GHOST_COLOUR, opacity=0.35)
+    ghost_ball = scene.add_icosphere(
+        "/ghost_ball", radius=p.r2, color=GHOST_COLOUR, opacity=0.45, visible=False
+    )
+    return _Nodes(beam, ref, ball, trail, plan, ghost, ghost_ball)
+
+
+def ghost_ball_position(theta: float, d: float, p: Params) -> tuple[float, float]:
+    """Where the twin's ball is, m: ``d`` along the face that is up (beam frame), its
+    centre ``R`` above that face."""
+    up = p.R if math.cos(theta) >= 0 else -p.R
+    return d * math.cos(theta) - up * math.sin(theta), d * math.sin(theta) + up * math.cos(theta)
 
 
 def replay_frame(data: dict[str, np.ndarray], t: float) -> tuple[dict[str, Any], list]:
     """The sample of a loaded recording at ``t`` s from its start, and its last 1 s trail."""
     i = int(np.clip(np.searchsorted(data["t"], t), 0, len(data["t"]) - 1))
     j = int(np.searchsorted(data["t"], data["t"][i] - 1.0))
-    sample = {k: data[k][i] for k in ("theta", "ball_x", "ball_y", "d_ref", "contact")}
+    keys = ("theta", "ball_x", "ball_y", "d_ref", "contact", "theta_twin", "d_twin")
+    sample = {k: data[k][i] for k in keys if k in data}
     trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
     return sample, trail
 
@@ -304,8 +321,9 @@ class Scene:
             n.beam.wxyz = beam_wxyz(theta if math.isfinite(theta) else 0.0)
             d_ref = float(s.get("d_ref", math.nan))
             n.ref.visible = math.isfinite(d_ref)
-            if math.isfinite(d_ref):
-                n.ref.position = (d_ref, 0.0, self.params.r1 + 0.003)
+            if math.isfinite(d_ref):  # on the face that is up (a revolve turned the beam)
+                up = 1.0 if math.cos(theta) >= 0 or not math.isfinite(theta) else -1.0
+                n.ref.position = (d_ref, 0.0, up * (self.params.r1 + 0.003))
             x, y = ball_position(s)
             n.ball.visible = math.isfinite(x) and math.isfinite(y)
             if n.ball.visible:
@@ -315,6 +333,15 @@ class Scene:
                 n.ball.color = colour
             pts = [(a, b) for a, b in trail if math.isfinite(a) and math.isfinite(b)]
             n.trail.points = _segments(pts)
+            ghost = float(s.get("theta_twin", math.nan))
+            n.ghost.visible = math.isfinite(ghost)
+            if n.ghost.visible:
+                n.ghost.wxyz = beam_wxyz(ghost)
+            d_twin = float(s.get("d_twin", math.nan))
+            n.ghost_ball.visible = math.isfinite(ghost) and math.isfinite(d_twin)
+            if n.ghost_ball.visible:
+                gx, gy = ghost_ball_position(ghost, d_twin, self.params)
+                n.ghost_ball.position = (gx, 0.0, gy)
 
     # -- one lab page's own replay --------------------------------------------------------
     def _name_viewer(self, client: viser.ClientHandle) -> None:
@@ -362,8 +389,9 @@ class Scene:
             if own is not None:
                 with self._lock:
                     self._own.pop(client_id, None)
-                for node in (own[1].beam, own[1].ball, own[1].trail, own[1].plan):
-                    node.remove()  # the beam takes its body and reference mark along
+                n = own[1]  # the frames take their bodies and the reference mark along
+                for node in (n.beam, n.ball, n.trail, n.plan, n.ghost, n.ghost_ball):
+                    node.remove()
             return
         if own is None:
             own = (client, _add_nodes(client.scene, self.params))

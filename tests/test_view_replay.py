@@ -143,3 +143,27 @@ def test_the_route_takes_a_good_request_and_refuses_an_unknown_recording(lab_ser
     back = {"viewer": VIEWER_A, "recording": None, "t": 0.0}
     r = httpx.put(url, json=back, timeout=10)
     assert r.status_code == 200 and r.json() == back
+
+
+def test_the_twin_is_a_ghost_beside_the_beam_and_the_reference_sits_on_the_face_up(scene):
+    """Issue 16: the model's prediction (theta_twin, d_twin) is drawn as a translucent
+    beam and ball beside the measured ones; none without a prediction. After a revolve
+    the reference mark is on the face that is up."""
+    from server.viz import ghost_ball_position
+
+    p = scene.params
+    live = {"theta": 0.1, "d_ref": 0.02, "ball_x": 0.0, "ball_y": p.R, "contact": "flat"}
+    scene.update({**live, "theta_twin": 0.13, "d_twin": 0.03}, [])
+    n = scene.nodes
+    assert n.ghost.visible and n.ghost_ball.visible
+    assert -2.0 * math.atan2(n.ghost.wxyz[2], n.ghost.wxyz[0]) == pytest.approx(0.13)
+    x, y = ghost_ball_position(0.13, 0.03, p)
+    assert tuple(n.ghost_ball.position) == pytest.approx((x, 0.0, y))
+    assert math.hypot(x, y) == pytest.approx(math.hypot(0.03, p.R))  # on the face, R above
+    scene.update({**live, "theta_twin": math.nan, "d_twin": math.nan}, [])
+    assert not n.ghost.visible and not n.ghost_ball.visible
+    assert n.ref.position[2] > 0
+    scene.update({**live, "theta": math.pi}, [])  # the bottom face up after a revolve
+    assert n.ref.position[2] < 0
+    bx, by = ghost_ball_position(math.pi, 0.03, p)
+    assert by == pytest.approx(p.R) and bx == pytest.approx(-0.03)  # up, mirrored as seen
