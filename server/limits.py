@@ -105,6 +105,7 @@ def page_limits() -> dict[str, Any]:
         "ball": BALL.table(),
         "reference": REFERENCE.table(),
         "push": PUSH.table(),
+        "drop": DROP.table(),
         "sensor": {k: SENSOR[k].table() for k in SENSOR_COMMAND},
         "lease_idle": LEASE_IDLE.table(),
     }

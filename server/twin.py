@@ -10,9 +10,10 @@ its prediction for now (``theta_twin``, ``d_twin``); at the end of each horizon 
 compares the prediction with the measurement (the encoder, the camera's newest d at its
 capture time). Where the two part by more than :data:`THETA_BOUND` or :data:`D_BOUND`
 it raises an event: a teaching tool (where the model is wrong) and a fault detector (a
-slipping coupling, a ball that sticks). Without a ball on a face to start from (no ball
-seen, the ball on an end or in flight) there is no prediction: the ball's weight acts on
-the beam, and a beam-only model would part from the rig at once.
+slipping coupling, a ball that sticks). It predicts in hold and balance (and the open-loop
+drop); without a ball on a face to start from (no ball seen, the ball on an end or in
+flight: a throw, a revolve, the rounded end) there is no prediction: the ball's weight
+acts on the beam, and a beam-only model would part from the rig at once.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from server.control.behaviour import Estimate
+from server.control.face_frame import FaceFrame
 from server.control.kalman import BallKalman
 from server.rig.simrig import SimRig
 from server.rig_io import MotorCommand
@@ -33,12 +35,21 @@ NAN = math.nan
 #: Seconds each prediction runs before the twin starts again from the estimate.
 HORIZON = 0.3
 #: Residuals at a horizon's end beyond which the rig has left its model: beam angle, rad;
-#: ball position, m. The camera's noise and the filters' errors stay well within them on
-#: the simulated and the emulated rig (tests/test_twin.py).
-THETA_BOUND = 0.05
-D_BOUND = 0.01
+#: ball position, m. On its own model, steps of the reference gave at most 0.023 rad and
+#: 2 mm (thesis-pid, the revolve's LQR) and 0.088 rad and 4.3 mm (ex04's printed gains,
+#: which swing the beam hard); a beam 25 % heavier than modelled gave 0.09-0.61 rad, 50 %
+#: heavier 0.19-1.2 rad.
+THETA_BOUND = 0.15
+D_BOUND = 0.015
 #: At most one event per this many seconds (a rig that left its model stays left).
 EVENT_GAP = 5.0
+#: The modes the twin predicts in: the ball on a face, where its filter's flat-face model
+#: holds (in a throw, a revolve or on the rounded end the ball leaves the face, and a
+#: prediction started from the face's filter would part from a rig that is right).
+PREDICTED_MODES = ("hold", "balance")
+#: Frames the filter takes after a (re)start before its speed is good enough to start
+#: from (it starts at rest: a rolling ball's first prediction would part at once).
+SETTLE_FRAMES = 6
 
 
 class Twin:
@@ -56,9 +67,10 @@ class Twin:
         self._last_event = -math.inf
         A, B = linearize("balancing", params)
         self._kalman = BallKalman(A, B)
-        self._seen = False  # the filter has had a frame with the ball since it last lost it
+        self._seen = 0  # frames with the ball since the filter (re)started (0: stopped)
         self._prev: tuple[float, float, float] | None = None  # last tick's theta, rate, tau
         self._seq = -1
+        self._frame = FaceFrame()  # the face the filter runs on (a revolve turns it over)
         self.events: list[dict[str, Any]] = []
         #: the newest horizon's residuals (measured - predicted): beam rad, ball m
         self.residual = {"theta": NAN, "d": NAN}
@@ -70,7 +82,8 @@ class Twin:
         t = float(sample["t"])
         self._track(sample, est)
         if self._running and t - self._t0 >= self._horizon - 1e-9:
-            self._judge(sample, est.t_capture)
+            if self._following or sample.get("mode") in PREDICTED_MODES:
+                self._judge(sample, est.t_capture)
             self._running = False
         if not self._running:
             self._running = self._seed(sample)
@@ -91,7 +104,7 @@ class Twin:
     def forget(self) -> None:
         """The ball was put somewhere by hand (a reset, a placement): start afresh from
         its next frame, as the filter's estimate of the old place means nothing now."""
-        self._seen = self._running = False
+        self._seen, self._running = 0, False
 
     def follow(self, duration: float) -> None:
         """Start a prediction at the next tick that runs ``duration`` s (the open-loop
@@ -105,9 +118,14 @@ class Twin:
 
     def _track(self, s: dict[str, Any], est: Estimate) -> None:
         """The ball's (d, d_dot) now from the camera's delayed frames and the encoder,
-        on the tick's clock; a ball no frame sees any more is forgotten."""
+        on the tick's clock, in the frame of the face that is up (the filter's linear
+        model is the top face's); a ball no frame sees any more is forgotten."""
         k = self._kalman
-        theta, omega, tau = float(s["theta"]), float(s["theta_dot"]), float(s["tau"])
+        frame = FaceFrame.at(float(s["theta"]))
+        if frame != self._frame:
+            self._frame, self._seen = frame, 0
+        theta, omega = frame.theta(float(s["theta"])), float(s["theta_dot"])
+        tau = float(s["tau"])
         if self._seen and self._prev is not None:
             th0, om0, tau0 = self._prev
             k.predict(0.5 * (th0 + theta), 0.5 * (om0 + omega), tau0, self.period)
@@ -116,26 +134,28 @@ class Twin:
             return
         self._seq = est.frame_seq
         if not est.ball_found or not math.isfinite(est.d_measured):
-            self._seen = False
+            self._seen = 0
         elif not self._seen:
-            k.reset(est.d_measured, 0.0, est.t)
-            self._seen = True
+            k.reset(frame.d_sign * est.d_measured, 0.0, est.t)
+            self._seen = 1
         else:
-            k.correct(est.d_measured, est.t_capture, est.frame_seq)
+            k.correct(frame.d_sign * est.d_measured, est.t_capture, est.frame_seq)
+            self._seen += 1
 
     def _ball(self, s: dict[str, Any]) -> tuple[float, float]:
         """The ball's d and d_dot now from the twin's filter (NaN before a frame)."""
-        if not self._seen:
+        if self._seen < SETTLE_FRAMES:
             return NAN, NAN
-        return self._kalman.d, self._kalman.d_dot
+        k = self._frame.d_sign
+        return k * self._kalman.d, k * self._kalman.d_dot
 
     def _seed(self, s: dict[str, Any]) -> bool:
         """Put the twin's world at the estimate; False when the ball is not known to be
         on a face (or the motor is off)."""
         theta, omega = float(s["theta"]), float(s["theta_dot"])
         d, d_dot = self._ball(s)
-        stopped = s.get("mode") == "stop" and not self._following
-        if stopped or not all(map(math.isfinite, (theta, omega, d, d_dot))):
+        other = s.get("mode") not in PREDICTED_MODES and not self._following
+        if other or not all(map(math.isfinite, (theta, omega, d, d_dot))):
             return False
         if abs(d) > 0.5 * self.params.d1:
             return False

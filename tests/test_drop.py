@@ -86,3 +86,16 @@ def test_the_drop_through_the_api_is_recorded_with_the_model_beside_the_measurem
     assert len(stopped) > 100
     assert min(float(r["theta"]) for r in stopped) < -1.0
     assert max(abs(float(r["theta"]) - float(r["theta_twin"])) for r in stopped) < 0.03
+
+
+def test_the_drop_on_the_face_a_revolve_turned_up():
+    """After a revolve the beam is held at pi: the ball goes on the face that is up."""
+    lab = LabCore(find_preset("thesis-pid"))
+    lab.rig.reset({"contact": "flat", "theta": math.pi, "theta_dot": 0.0, "d": 0.0,
+                   "d_dot": 0.0, "face": "bottom"})  # fmt: skip
+    rows, events = _drop(lab)
+    start = next(r for r in rows if r["mode"] == "stop")
+    assert abs(start["theta"] - math.pi) < 0.01
+    assert start["d_measured"] == pytest.approx(0.03, abs=0.003)
+    report = [e for e in events if e["kind"] == "drop" and e["message"].startswith("drop: after")]
+    assert report and abs(report[0]["theta_residual"]) < 0.03, report

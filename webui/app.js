@@ -14,6 +14,7 @@ const app = {
   token: localStorage.getItem("fbb-token"), // the driver's lease, shared by this browser's tabs
   teacher: sessionStorage.getItem("fbb-teacher"),
   role: "observer",
+  stripSeen: 1, // -1 while the beam is turned over (the strip shows it as seen)
   state: null,
   ws: null,
   buf: noColumns(),
@@ -48,7 +49,7 @@ async function command(method, path, body) {
 // SI on the wire; the page shows mm, degrees and mm/s.
 const PAGE_UNITS = { m: [1000, "mm"], rad: [DEG, "deg"], "m/s": [1000, "mm/s"] };
 const FIELD_LABELS = { d: "reference", release: "release point", target: "target point",
-  mode: "mode", velocity: "push" };
+  mode: "mode", velocity: "push", end: "end", drop_d: "drop position" };
 
 function pageUnit(unit) { return PAGE_UNITS[unit] || [1, unit || ""]; }
 function fmt(v) { return String(Number(v.toPrecision(6))); }
@@ -490,6 +491,7 @@ function buildModes(st) {
     box.append(b);
   }
   $("throw-args").hidden = !st.limits.modes.includes("throw");
+  $("revolve-args").hidden = !st.limits.modes.includes("revolve");
 }
 
 function setMode(mode) {
@@ -501,6 +503,7 @@ function setMode(mode) {
     body.target = readNumber($("throw-target"), "target", lo, hi, "m");
     if (body.release === null || body.target === null) return null; // said next to the field
   }
+  if (mode === "revolve") body.end = $("revolve-end").value;
   return command("POST", "/api/mode", body);
 }
 
@@ -611,7 +614,7 @@ function halfBeamMm() { return app.state.limits.ball.max * 1000; }
 $("beam-strip").onclick = (ev) => {
   if (!canCommand() || !app.state) return;
   const r = $("beam-strip").getBoundingClientRect();
-  let mm = ((ev.clientX - r.left) / r.width * 2 - 1) * halfBeamMm();
+  let mm = app.stripSeen * ((ev.clientX - r.left) / r.width * 2 - 1) * halfBeamMm();
   mm = Math.max(app.state.limits.d_min * 1000, Math.min(app.state.limits.d_max * 1000, mm));
   $("ref-slider").value = Math.round(mm);
   setReference(Math.round(mm));
@@ -619,13 +622,34 @@ $("beam-strip").onclick = (ev) => {
 
 function drawStrip(s) {
   if (!app.state) return;
-  const pct = (m) => `${50 + (m * 1000 / halfBeamMm()) * 50}%`;
+  // the strip is the beam as seen: after a revolve the face up is the other one, and its
+  // d (along the beam) grows to the viewer's left
+  const seen = app.stripSeen = Math.cos(s.theta) < 0 ? -1 : 1;
+  const pct = (m) => `${50 + (seen * m * 1000 / halfBeamMm()) * 50}%`;
   if (s.d_ref != null) $("strip-ref").style.left = pct(s.d_ref);
   const ball = $("strip-ball");
   const d = s.d != null ? s.d : s.d_measured; // the truth on a simulation, else the camera
   ball.hidden = d == null;
   if (d != null) ball.style.left = pct(Math.max(-0.09, Math.min(0.09, d)));
 }
+
+// The open-loop drop (thesis Fig. 5.6): its position's errors show next to its own field.
+$("drop-start").onclick = async () => {
+  clearControlErrors();
+  const { min, max } = app.state.limits.drop;
+  const d = readNumber($("drop-d"), "drop_d", min, max, "m");
+  if (d === null) return;
+  try {
+    const reply = await api("POST", "/api/drop", { d });
+    say(`drop: the motor goes off in 0.3 s${reply.recording ? `, recorded as ${reply.recording}` : ""}`,
+      "info");
+    loadRecordings();
+  } catch (err) {
+    const field = err.body && err.body.field === "d" ? "drop_d" : err.body && err.body.field;
+    if (err.status === 422 && field) showError(field, pageMessage(err.body, err.message));
+    else say(err.message);
+  }
+};
 
 $("sim-reset").onclick = () => command("POST", "/api/sim/reset", { d: 0.0 });
 $("sim-push-left").onclick = () => command("POST", "/api/sim/push", { velocity: -0.1 });
