@@ -1,4 +1,4 @@
-// The lab page: WebSocket telemetry into plotly plots, REST commands, roles, recordings.
+// The lab page: WebSocket telemetry into live plots (plot.js), REST commands, roles, recordings.
 // SI units on the wire; the page shows mm and degrees.
 "use strict";
 
@@ -18,6 +18,7 @@ const app = {
   ws: null,
   buf: noColumns(),
   replay: null,
+  plots: [], // a LinePlot (plot.js) per PLOTS entry
   plotDirty: false,
   received: 0, // telemetry samples received since the page opened
   gainsBuilt: "",
@@ -149,7 +150,7 @@ function onTelemetry(samples) {
   if (extra > 0) for (const k in b) b[k].splice(0, extra);
   const last = samples[samples.length - 1];
   if (last) drawStrip(last);
-  app.plotDirty = true;
+  if (!app.replay) app.plotDirty = true; // a replay shows the recording: nothing new to draw
 }
 
 function onEvent(msg) {
@@ -635,29 +636,21 @@ $("sim-push-left").onclick = () => command("POST", "/api/sim/push", { velocity: 
 $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity: 0.1 });
 
 // -- plots ----------------------------------------------------------------------------
-const PLOTS = [
-  ["plot-d", "ball position", "d, mm",
+const PLOTS = [ // id, title, the y axis's symbol and unit, the traces' columns and names
+  ["plot-d", "ball position", "d", "mm",
     [["d_measured", "d camera"], ["d", "d true (sim)"], ["d_ref", "d_ref"]]],
-  ["plot-theta", "beam angle", "θ, deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
-  ["plot-tau", "motor torque (reported)", "τ, N m", [["tau", "τ"]]],
-  ["plot-alpha", "ball on the rounded end", "α, deg",
+  ["plot-theta", "beam angle", "θ", "deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
+  ["plot-tau", "motor torque (reported)", "τ", "N m", [["tau", "τ"]]],
+  ["plot-alpha", "ball on the rounded end", "α", "deg",
     [["alpha_measured", "α camera"], ["alpha", "α true (sim)"]]],
 ];
 //: points drawn per trace: the 15 s window at 40 Hz, about 2 px apart at 1366 px
 const MAX_DRAWN = 600;
+const X_LABEL = "time since the run's start, s";
 
 function initPlots() {
-  for (const [id, title, unit, traces] of PLOTS) {
-    Plotly.newPlot(id, traces.map(([, name]) => ({ x: [], y: [], name, mode: "lines", line: { width: 1.5 } })), {
-      title: { text: title, font: { size: 12 }, x: 0.01, xanchor: "left" },
-      margin: { l: 52, r: 64, t: 22, b: 34 },
-      showlegend: traces.length > 1,
-      legend: { x: 1.01, xanchor: "left", y: 1, yanchor: "top", font: { size: 11 } }, // beside the data
-      hovermode: "x unified", // the cursor readout: every trace's value at the cursor's time
-      xaxis: { title: { text: "time since the start, s", font: { size: 11 }, standoff: 2 } },
-      yaxis: { title: { text: unit, font: { size: 11 } } },
-    }, { displayModeBar: false, responsive: true });
-  }
+  app.plots = PLOTS.map(([id, title, axis, unit, traces]) => new LinePlot($(id),
+    { title, axis, unit, names: traces.map(([, name]) => name), xLabel: X_LABEL }));
 }
 
 // Every `step`-th sample (counted from the first ever received, so the drawn points stay
@@ -684,15 +677,11 @@ function drawPlots() {
   const t0 = live ? (app.state && app.state.run_start) || 0 : 0;
   const data = decimate(src, live ? app.received : src.t.length, t0);
   const tEnd = data.t.length ? data.t[data.t.length - 1] : 0;
-  const range = live ? [Math.max(0, tEnd - WINDOW_S), Math.max(tEnd, WINDOW_S)] : [0, tEnd];
-  const cursor = live ? [] : [{ type: "line", x0: app.replay.cursor, x1: app.replay.cursor,
-    yref: "paper", y0: 0, y1: 1, line: { color: "#dc2626" } }];
-  for (const [id, , , traces] of PLOTS) {
-    const el = $(id);
-    // new arrays each time: Plotly.react skips data arrays it has already seen
-    Plotly.react(el, traces.map(([key, name], i) => ({ ...el.data[i], x: data.t, y: data[key], name })),
-      { ...el.layout, xaxis: { ...el.layout.xaxis, range, autorange: false }, shapes: cursor });
-  }
+  const [x0, x1] = live ? [Math.max(0, tEnd - WINDOW_S), Math.max(tEnd, WINDOW_S)] : [0, tEnd];
+  const cursor = live ? null : app.replay.cursor;
+  PLOTS.forEach(([, , , , traces], i) => {
+    app.plots[i].setData(data.t, traces.map(([key]) => data[key]), x0, x1, cursor);
+  });
   $("plot-d").dataset.points = String(src.t.length);
 }
 // At most 10 redraws a second, and less when they are slow (software rendering, a busy
