@@ -29,8 +29,8 @@ def browser():
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         context = b.new_context(viewport={"width": 1280, "height": 1100})
-        yield context  # one context: plotly's bundle is fetched once; its tabs share the
-        b.close()  # driver's lease (localStorage), as a student's tabs do
+        yield context  # one context: its tabs share the driver's lease (localStorage), as
+        b.close()  # a student's tabs do
 
 
 def _points(page) -> int:

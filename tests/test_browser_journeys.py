@@ -31,8 +31,6 @@ pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
 )
 ARGS = ["--no-sandbox", "--disable-background-networking"]
-#: the observer's and the teacher's plots are not under test: no software drawing there
-PLOTLY_STUB = "window.Plotly = {newPlot() {}, react() {}, relayout() {}};"
 SHIPPED, _ = load_presets(shipped_presets_dir())
 IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
 SOLUTIONS = tomllib.loads((shipped_presets_dir() / "solutions.toml").read_text())
@@ -74,7 +72,6 @@ def pages(lab):
         for who in ("teacher", "student", "observer"):
             context = browser.new_context(viewport={"width": 1366, "height": 768})
             page = context.new_page()
-            page.route("**/vendor/plotly*.js", lambda r: r.fulfill(body=PLOTLY_STUB))
             page.route("**/?hideViserLogo*", lambda r: r.abort())  # no 3D view
             page.goto(lab)
             page.wait_for_selector("#conn.on")

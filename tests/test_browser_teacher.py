@@ -23,8 +23,6 @@ pytestmark = pytest.mark.skipif(
 )
 IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
 ARGS = ["--no-sandbox", "--disable-background-networking"]
-#: The live plots are not under test here; drawing them in software would slow every step.
-PLOTLY_STUB = "window.Plotly = {newPlot() {}, react() {}, relayout() {}};"
 
 
 def _field(name: str) -> str:
@@ -42,7 +40,6 @@ def test_teacher_edits_a_preset_and_sees_the_run_graded(lab_server):
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         page = browser.new_page(viewport={"width": 1100, "height": 900})
         page.route(f"**:{lab_server.viser_port}/**", lambda route: route.abort())  # no 3D
-        page.route("**/vendor/plotly.min.js", lambda route: route.fulfill(body=PLOTLY_STUB))
         page.goto(lab_server.url)
         page.wait_for_selector("#conn.on")
         page.fill("#password", TEACHER_PASSWORD)

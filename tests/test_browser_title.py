@@ -19,7 +19,6 @@ pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
 )
 ARGS = ["--no-sandbox", "--disable-background-networking"]
-PLOTLY_STUB = "window.Plotly = {newPlot() {}, react() {}, relayout() {}};"
 HOSTILE = """<img src=x onerror="window.__pwned = sessionStorage.length + 1">"""
 
 
@@ -45,7 +44,6 @@ def test_a_hostile_preset_title_is_shown_as_text(own_server: LabServer) -> None:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         page = browser.new_page()
-        page.route("**/vendor/plotly.min.js", lambda route: route.fulfill(body=PLOTLY_STUB))
         page.goto(own_server.url)
         page.wait_for_selector("#conn.on")
         page.wait_for_function("document.querySelector('#handout-body').textContent.length > 0")

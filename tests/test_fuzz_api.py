@@ -33,14 +33,12 @@ CHECKS = [
     content_type_conformance,
 ]
 EXAMPLES = 15  # per operation, role and mode
-SKIPPED = ("/vendor/plotly.min.js",)  # a 4.6 MB static file, no input
 
 
 def schema_operations(url: str) -> list:
-    """Every operation of the running server's own schema (but the static bundle)."""
+    """Every operation of the running server's own schema."""
     schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
-    ops = [result.ok() for result in schema.get_all_operations()]
-    return [op for op in ops if op.path not in SKIPPED]
+    return [result.ok() for result in schema.get_all_operations()]
 
 
 @pytest.fixture(scope="module")

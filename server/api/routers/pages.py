@@ -1,4 +1,4 @@
-"""The page: ``/`` with its assets' URLs versioned, the webui/ files and plotly's bundle.
+"""The page: ``/`` with its assets' URLs versioned, and the webui/ files.
 
 A versioned URL (``?v=``, what the pages link) is cached for a year; the page itself is
 revalidated on every load (ETag, 304), so a new version reaches every browser at once.
@@ -7,7 +7,6 @@ revalidated on every load (ETag, 304), so a new version reaches every browser at
 from __future__ import annotations
 
 import functools
-import gzip
 import hashlib
 import re
 from pathlib import Path
@@ -19,7 +18,7 @@ from fastapi.staticfiles import StaticFiles
 
 WEBUI = Path(__file__).resolve().parents[3] / "webui"
 _IMMUTABLE = "public, max-age=31536000, immutable"
-_ASSET = re.compile(r'(src|href)="(/static/[\w.-]+|/vendor/plotly\.min\.js)"')
+_ASSET = re.compile(r'(src|href)="(/static/[\w.-]+)"')
 
 router = APIRouter()
 
@@ -39,24 +38,10 @@ async def index(request: Request):
     return _page(request, "index.html")
 
 
-@router.get("/vendor/plotly.min.js")
-async def plotly_js(request: Request):
-    """plotly's bundle (4.6 MB), gzipped once (1.4 MB); versioned URLs cache a year."""
-    body, gzipped = _plotly_bundle()
-    headers = {"Cache-Control": _IMMUTABLE if request.query_params.get("v") else
-               "public, max-age=86400", "Vary": "Accept-Encoding"}  # fmt: skip
-    if "gzip" in request.headers.get("accept-encoding", ""):
-        return Response(gzipped, media_type="text/javascript",
-                        headers={**headers, "Content-Encoding": "gzip"})  # fmt: skip
-    return Response(body, media_type="text/javascript", headers=headers)
-
-
 @functools.cache
 def asset_version() -> str:
-    """A hash of the page's files and the plotly version: changes when any of them does."""
-    import plotly
-
-    digest = hashlib.sha256(plotly.__version__.encode())
+    """A hash of the page's files: changes when any of them does."""
+    digest = hashlib.sha256()
     for path in sorted(WEBUI.glob("*")):
         digest.update(path.name.encode() + path.read_bytes())
     return digest.hexdigest()[:12]
@@ -72,11 +57,3 @@ def _page(request: Request, name: str) -> Response:
     text = (WEBUI / name).read_text()
     text = _ASSET.sub(lambda m: f'{m.group(1)}="{m.group(2)}?v={version}"', text)
     return HTMLResponse(text, headers=headers)
-
-
-@functools.cache
-def _plotly_bundle() -> tuple[bytes, bytes]:
-    import plotly
-
-    body = (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_bytes()
-    return body, gzip.compress(body, compresslevel=9, mtime=0)
