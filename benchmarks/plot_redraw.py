@@ -44,12 +44,9 @@ COUNT_IDLE = """async () => {
   app.replay = { id: "idle", data: structuredClone(app.buf), cursor: 1 };
   app.plotDirty = true;
   drawPlots();  // the replay's first frame; then nothing changes
-  let n = 0;
-  const orig = Plotly.react;
-  Plotly.react = (...a) => { n++; return orig(...a); };
+  const before = LinePlot.draws;  // plot.js counts every canvas redraw
   await new Promise((r) => setTimeout(r, 2000));
-  Plotly.react = orig;
-  return n;
+  return LinePlot.draws - before;
 }"""
 
 
