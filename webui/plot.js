@@ -64,8 +64,9 @@ class LinePlot {
     this.hoverLine.hidden = true;
     area.append(this.canvas, this.hoverLine);
     el.replaceChildren(head, area, plotElement("div", "plot-xlabel", xLabel));
-    this.el = el;
-    this.ctx = this.canvas.getContext("2d");
+    // drawn in memory, not on the GPU: a few thousand line segments cost the CPU little,
+    // and a GPU canvas queued behind the 3D view's WebGL (software WebGL: the page stalled)
+    this.ctx = this.canvas.getContext("2d", { willReadFrequently: true });
     this.width = 0; // the canvas's CSS size, px
     this.height = 0;
     this.t = [];
@@ -91,6 +92,7 @@ class LinePlot {
     this.draw();
   }
 
+  // The canvas's pixels follow its CSS size and the screen's pixels per CSS px.
   resize() {
     const dpr = window.devicePixelRatio || 1;
     this.width = this.canvas.clientWidth;
