@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import sys
 from collections import defaultdict
+from pathlib import Path
 from urllib.parse import urlparse
 
 from playwright.sync_api import sync_playwright
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, too
 from benchmarks.serve_process import chromium, served
 
 FIRST_TARGET = 2_000_000  # bytes

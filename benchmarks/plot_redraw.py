@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import statistics
 import sys
+from pathlib import Path
 
 from playwright.sync_api import sync_playwright
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, too
 from benchmarks.serve_process import chromium, served
 
 TARGET_MS = 3.0

@@ -90,8 +90,12 @@ def test_every_plot_draws_its_traces_under_a_legend_with_a_time_axis(page):
         area = canvas.bounding_box()
         assert legend["height"] > 0 and legend["y"] + legend["height"] <= area["y"], plot
     assert page.inner_text("#plot-d .plot-legend").split("\n") == [
-        "d camera", "d true (sim)", "d_ref"
+        "d camera", "d true (sim)", "d_ref", "d model"
     ]  # fmt: skip
+    # the model beside the rig (server.twin) in the 3D view's ghost colour
+    model = page.locator("#plot-theta .plot-legend .plot-key", has_text="θ model")
+    colour = model.locator(".plot-swatch").evaluate("e => getComputedStyle(e).backgroundColor")
+    assert colour == "rgb(245, 158, 11)"
 
 
 def test_hovering_shows_the_time_and_every_value_in_mm(page):

@@ -7,7 +7,7 @@ const MAX_POINTS = 200 * WINDOW_S;
 const DEG = 180 / Math.PI;
 //: the plotted telemetry columns and their display scale (SI -> mm, degrees)
 const PLOTTED = { t: 1, d: 1000, d_measured: 1000, d_ref: 1000, theta: DEG, theta_ref: DEG,
-  tau: 1, alpha: DEG, alpha_measured: DEG };
+  tau: 1, alpha: DEG, alpha_measured: DEG, d_twin: 1000, theta_twin: DEG };
 const noColumns = () => Object.fromEntries(Object.keys(PLOTTED).map((k) => [k, []]));
 
 const app = {
@@ -659,8 +659,10 @@ $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity:
 // -- plots ----------------------------------------------------------------------------
 const PLOTS = [ // id, title, the y axis's symbol and unit, the traces' columns and names
   ["plot-d", "ball position", "d", "mm",
-    [["d_measured", "d camera"], ["d", "d true (sim)"], ["d_ref", "d_ref"]]],
-  ["plot-theta", "beam angle", "θ", "deg", [["theta", "θ"], ["theta_ref", "θ_ref"]]],
+    [["d_measured", "d camera"], ["d", "d true (sim)"], ["d_ref", "d_ref"],
+      ["d_twin", "d model"]]],
+  ["plot-theta", "beam angle", "θ", "deg",
+    [["theta", "θ"], ["theta_ref", "θ_ref"], ["theta_twin", "θ model"]]],
   ["plot-tau", "motor torque (reported)", "τ", "N m", [["tau", "τ"]]],
   ["plot-alpha", "ball on the rounded end", "α", "deg",
     [["alpha_measured", "α camera"], ["alpha", "α true (sim)"]]],

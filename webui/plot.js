@@ -6,6 +6,8 @@
 "use strict";
 
 const PLOT_COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"];
+//: a trace named "... model" is the lab's model beside the rig: the 3D view's ghost colour
+const MODEL_COLOR = "#f59e0b";
 const PLOT_FONT = "11px system-ui, sans-serif";
 //: the data area's margins inside the canvas, CSS px: the y axis's label and ticks left
 const PLOT_MARGIN = { left: 48, right: 10, top: 6, bottom: 16 };
@@ -36,6 +38,7 @@ class LinePlot {
    * the traces' legend entries, in the order setData gets their values. */
   constructor(el, { title, axis, unit, names, xLabel }) {
     this.unit = unit;
+    this.colors = names.map((name, i) => (name.endsWith(" model") ? MODEL_COLOR : PLOT_COLORS[i]));
     this.yLabel = `${axis}, ${unit}`;
     this.legend = plotElement("span", "plot-legend");
     this.readout = plotElement("output", "plot-readout");
@@ -45,7 +48,7 @@ class LinePlot {
     names.forEach((name, i) => {
       for (const box of [this.legend, this.readout]) {
         const swatch = plotElement("i", "plot-swatch");
-        swatch.style.background = PLOT_COLORS[i];
+        swatch.style.background = this.colors[i];
         const key = plotElement("span", "plot-key", box === this.readout ? `${name} ` : name);
         key.prepend(swatch);
         box.append(key);
@@ -196,7 +199,7 @@ class LinePlot {
     ctx.lineWidth = 1.5;
     ctx.lineJoin = "round";
     this.ys.forEach((y, k) => {
-      ctx.strokeStyle = PLOT_COLORS[k];
+      ctx.strokeStyle = this.colors[k];
       ctx.beginPath();
       let pen = false;
       for (let i = 0; i < t.length; i++) {
