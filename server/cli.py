@@ -201,6 +201,31 @@ def _measurement_rig(args: argparse.Namespace, what: str) -> tuple | None:
     return build_hardware_rig(config), None, config.params(), True, "hardware"
 
 
+def _run_measurement(
+    args: argparse.Namespace, command: str, what: str, make: Callable[[Any, Any], Any]
+) -> tuple | None:
+    """Build the rig, run the procedure ``make(hands, params)`` on it and close it:
+    ``(procedure, params, source, the emulated plant or None)``; None (the reason
+    printed) when the teacher did not confirm or the procedure stopped."""
+    from server.rig.measure import run_procedure
+
+    built = _measurement_rig(args, what)
+    if built is None:
+        print(f"flyingball {command}: not confirmed (pass --yes without a terminal)")
+        return None
+    rig, hands, params, realtime, source = built
+    procedure = make(hands, params)
+    try:
+        run_procedure(rig, procedure, realtime=realtime)
+    except RuntimeError as exc:
+        print(f"flyingball {command}: {exc}", file=sys.stderr)
+        return None
+    finally:
+        truth = getattr(rig, "plant", None)
+        rig.close()
+    return procedure, params, source, truth
+
+
 def _save_measurement(args: argparse.Namespace, table: str, save: Callable[[], None]) -> None:
     if not args.save:
         return
@@ -213,23 +238,16 @@ def _save_measurement(args: argparse.Namespace, table: str, save: Callable[[], N
 
 def _cmd_identify_ball(args: argparse.Namespace) -> int:
     from server.rig.ball_friction import fit_ball_friction
-    from server.rig.measure import DEFAULT_TILTS, BallReleases, run_procedure
+    from server.rig.measure import DEFAULT_TILTS, BallReleases
 
     tilts = args.tilts or DEFAULT_TILTS
-    built = _measurement_rig(args, f"held at tilts {', '.join(f'{t:+g}' for t in tilts)} rad")
-    if built is None:
-        print("flyingball identify-ball: not confirmed (pass --yes without a terminal)")
+    what = f"held at tilts {', '.join(f'{t:+g}' for t in tilts)} rad"
+    ran = _run_measurement(
+        args, "identify-ball", what, lambda h, p: BallReleases(p.d1, tilts, h, p.torque_limit)
+    )
+    if ran is None:
         return 1
-    rig, hands, params, realtime, _ = built
-    procedure = BallReleases(params.d1, tilts, hands, params.torque_limit)
-    try:
-        run_procedure(rig, procedure, realtime=realtime)
-    except RuntimeError as exc:
-        print(f"flyingball identify-ball: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        truth = getattr(rig, "plant", None)
-        rig.close()
+    procedure, params, _, truth = ran
     result = fit_ball_friction(procedure.runs, params)
     print(result.summary())
     if truth is not None:
@@ -240,24 +258,18 @@ def _cmd_identify_ball(args: argparse.Namespace) -> int:
 
 
 def _cmd_identify_torque(args: argparse.Namespace) -> int:
-    from server.rig.measure import DEFAULT_POSITIONS, StaticMoments, run_procedure
+    from server.rig.measure import DEFAULT_POSITIONS, StaticMoments
     from server.rig.torque_constant import DEFAULT_TOLERANCE, TorqueCheck, fit_torque_ratio
 
     tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
-
-    built = _measurement_rig(args, "held level")
-    if built is None:
-        print("flyingball identify-torque: not confirmed (pass --yes without a terminal)")
+    positions = args.positions or DEFAULT_POSITIONS
+    ran = _run_measurement(
+        args, "identify-torque", "held level",
+        lambda h, p: StaticMoments(positions, h, p.torque_limit),
+    )  # fmt: skip
+    if ran is None:
         return 1
-    rig, hands, params, realtime, source = built
-    procedure = StaticMoments(args.positions or DEFAULT_POSITIONS, hands, params.torque_limit)
-    try:
-        run_procedure(rig, procedure, realtime=realtime)
-    except RuntimeError as exc:
-        print(f"flyingball identify-torque: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        rig.close()
+    procedure, params, source, _ = ran
     result = fit_torque_ratio(procedure.moments, params.m2, params.g)
     for m in result.moments:
         where = "no ball" if m.position is None else f"ball at x = {1e3 * m.x:+6.1f} mm"

@@ -148,3 +148,16 @@ def serving(app) -> Iterator[int]:
     finally:
         server.should_exit = True
         thread.join(15)
+
+
+@pytest.fixture(scope="module")
+def closer() -> Iterator[list]:
+    """Close callables run at the end of the module, in parallel: closing a moteus
+    python-can transport waits up to 1 s for its ``can.Notifier`` thread."""
+    todo: list = []
+    yield todo
+    threads = [threading.Thread(target=close) for close in todo]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(10.0)

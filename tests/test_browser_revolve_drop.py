@@ -14,6 +14,7 @@ import httpx
 import pytest
 
 from tests.conftest import TEACHER_PASSWORD, serving
+from tests.test_browser_journeys import _wait
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = pytest.mark.skipif(
@@ -51,19 +52,6 @@ def student(lab):
         browser.close()
 
 
-def _state(lab: str) -> dict:
-    return httpx.get(f"{lab}/api/state", timeout=10).json()
-
-
-def _wait(lab: str, predicate, timeout: float = 60.0) -> dict:
-    end = time.monotonic() + timeout
-    state = _state(lab)
-    while not predicate(state) and time.monotonic() < end:
-        time.sleep(0.1)
-        state = _state(lab)
-    return state
-
-
 def _balanced_at(level: float):
     """The ball balanced on the face whose level angle is ``level`` (after the turn)."""
 
@@ -97,7 +85,7 @@ def test_the_revolve_there_and_back_from_the_page(lab, student):
     _wait(lab, lambda s: abs(s["sample"]["theta"] - level) < 0.1, 20)
     for end, then in (("right", level + math.pi), ("left", level)):
         _press_revolve(student, lab, end)  # right: anticlockwise; left: clockwise
-        turned = _wait(lab, _balanced_at(then))
+        turned = _wait(lab, _balanced_at(then), 60.0)
         why = (end, turned["mode"], turned["phase"], turned["sample"]["theta"], turned["safety"])
         assert _balanced_at(then)(turned), why
         seen = -1 if math.cos(then) < 0 else 1
@@ -118,6 +106,7 @@ def test_the_drop_from_its_button_is_recorded_with_the_model_beside_it(lab, stud
     held = _wait(lab, lambda s: s["mode"] == "hold" and s["phase"] == "level", 20)
     level = math.pi * round(held["sample"]["theta"] / math.pi)  # the face up, held level
     _wait(lab, lambda s: abs(s["sample"]["theta"] - level) < 0.05, 20)
+    student.click("#model-check summary")  # a commissioning tool: folded away by default
     student.fill("#drop-d", "100")  # beyond the face: said next to the field, nothing sent
     student.click("#drop-start")
     assert "drop position" in student.inner_text('[data-error-for="drop_d"]')

@@ -37,19 +37,6 @@ AT_REST = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot":
 BALANCE = Preset.from_dict({"name": "x", "modes": ["hold", "balance"]})
 
 
-@pytest.fixture(scope="module")
-def closer():
-    """Close callables run at the end of the module, in parallel: closing a moteus
-    python-can transport waits up to 1 s for its ``can.Notifier`` thread."""
-    todo: list = []
-    yield todo
-    threads = [threading.Thread(target=close) for close in todo]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join(10.0)
-
-
 @pytest.fixture
 def rigs(closer):
     """Builds emulated rigs (closed by ``closer``)."""

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import re
-import threading
 
 import numpy as np
 import pytest
@@ -29,18 +28,6 @@ from server.tomlio import read_table
 from sim.params import IDENTIFIED_B2, Params
 
 TILTS = (0.08, -0.08)  # rad: two releases, both signs (fast on the virtual clock)
-
-
-@pytest.fixture(scope="module")
-def closer():
-    """Rigs closed at the module's end, in parallel (a moteus transport's close waits)."""
-    todo: list = []
-    yield todo
-    threads = [threading.Thread(target=close) for close in todo]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join(10.0)
 
 
 def _releases(closer, params: Params, seed: int = 3):
