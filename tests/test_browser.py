@@ -146,6 +146,8 @@ def test_a_click_on_the_beam_strip_sets_the_reference_there(lab_server, browser)
     page.click("#driver-btn")
     page.wait_for_selector("#role.on")
     page.click("#mode-buttons button[data-mode=hold]")  # re-arms after any earlier trip
+    lab_server.wait_for(lambda s: s["mode"] == "hold")
+    page.wait_for_selector("#mode-buttons button[data-mode=balance]:not([disabled])")
     page.click("#mode-buttons button[data-mode=balance]")
     half = lab_server.state()["limits"]["ball"]["max"]  # m
     box = page.locator("#beam-strip").bounding_box()

@@ -69,10 +69,20 @@ def _balanced_at(level: float):
 
 
 def _press_revolve(page, lab: str, end: str) -> None:
+    """Press revolve over ``end``; a refusal (the ball not yet still after the last
+    move, say) must name its field, and a second press a moment later goes."""
     page.select_option("#revolve-end", end)
-    with page.expect_response("**/api/mode") as response:
-        page.click("#mode-buttons button[data-mode=revolve]")
-    assert response.value.json()["result"]["mode"] == "revolve", response.value.json()
+    refusals = []
+    for _ in range(3):
+        with page.expect_response("**/api/mode") as response:
+            page.click("#mode-buttons button[data-mode=revolve]")
+        answer = response.value.json()
+        if answer.get("result", {}).get("mode") == "revolve":
+            return
+        assert answer.get("field"), answer  # refused, naming why
+        refusals.append(answer)
+        page.wait_for_timeout(1000)
+    raise AssertionError(f"revolve refused three times: {refusals}")
 
 
 def test_the_revolve_there_and_back_from_the_page(lab, student):
