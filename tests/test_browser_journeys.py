@@ -241,6 +241,11 @@ def test_journey_through_the_preset(lab, pages, name):
         if "result" not in answer:  # the ball moved on meanwhile (it left the tip in hold)
             assert answer["field"] == "mode", answer  # refused, naming why
             assert _follow_the_page(student, lab) == mode  # the page's advice gets there
+        elif mode == "hold" and answer["result"]["mode"] == "balance_round":
+            # the ball fell off the tip meanwhile and the loop stopped; hold from stop
+            # re-arms a rounded-end exercise with the ball back on the tip (lab.py: in hold
+            # the level beam would drop it), as the page's hint then says
+            assert preset.initial_mode == "balance_round", answer
         else:
             assert answer["result"]["mode"] == mode  # the loop entered it
         _observer_shows_mode(observer, lab)
