@@ -8,8 +8,9 @@ STOP (``POST /api/stop`` on a new connection each time, from 127.0.0.1) every 10
 - 200 connections that send one byte every 5 s;
 - 600 ``throw`` commands with the driver's token, 300 at a time (again and again);
 - a WebSocket that sends messages as fast as the server takes them (reconnecting);
-- on the 3D view's port: the time slider at -1e308, Play pressed 1500 times, a 3 MB
-  upload aimed at the slider, a share-link request.
+- on the 3D view's port: a GUI value of -1e308 and 1500 presses aimed at its GUI (since
+  the shared Replay panel went, the view's one placeholder element, or none), a 3 MB
+  upload aimed there, a share-link request.
 
 Target: STOP answered within 50 ms at the 99th percentile, none failed. Prints the
 figures and one summary line; exit 1 on a miss.
@@ -248,9 +249,10 @@ def main() -> int:
 
 
 def _viser_ids(url: str) -> tuple[str, str]:
-    """The uuids of the replay slider and the Play button, read from the scene the viser
-    port sends a new viewer (as a browser would; its wire format, viser/infra/_infra.py:
-    sizes, then zstd-compressed msgpack)."""
+    """The uuid of a GUI element of the 3D view (twice: the flood's slider and button),
+    read from the scene the viser port sends a new viewer (as a browser would; its wire
+    format, viser/infra/_infra.py: sizes, then zstd-compressed msgpack); a made-up one
+    when the view shows no GUI (it takes no input)."""
     port = httpx.get(f"{url}/api/state").json()["viser_port"]
 
     def elements(obj: object) -> list[dict]:
@@ -266,17 +268,20 @@ def _viser_ids(url: str) -> tuple[str, str]:
         async with websockets.connect(
             f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
         ) as ws:
-            end = time.monotonic() + 10
-            while not {"Time (s)", "Play"} <= set(found) and time.monotonic() < end:
-                raw = await asyncio.wait_for(ws.recv(), 10)
+            end = time.monotonic() + 2
+            while not found and time.monotonic() < end:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), max(end - time.monotonic(), 0.01))
+                except TimeoutError:
+                    break
                 size, packed = (int.from_bytes(raw[i : i + 8], "little") for i in (0, 8))
                 inner = zstandard.ZstdDecompressor().decompress(raw[16 : 16 + packed], size)
                 for e in elements(msgspec.msgpack.decode(inner)):
                     found.setdefault(str(e["props"].get("label")), e["uuid"])
         return found
 
-    found = asyncio.run(read())
-    return found["Time (s)"], found["Play"]
+    uuid = next(iter(asyncio.run(read()).values()), "no-such-element")
+    return uuid, uuid
 
 
 if __name__ == "__main__":
