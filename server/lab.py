@@ -82,6 +82,8 @@ class LabCore:
         self.twin = Twin(self.params, self.period)
         #: an open-loop drop under way: loop time of its release (None: none)
         self._drop_release: float | None = None
+        #: the ball's position the camera gave at the last tick, m (NaN: not seen)
+        self._d_seen = math.nan
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
         #: the last tick's mode and manoeuvre phase (status and telemetry agree)
         self._phase: tuple[Mode | None, str] = (None, "")
@@ -181,6 +183,7 @@ class LabCore:
             self._end_calibration()
         sup = self.supervisor
         tk = sup.step(r)
+        self._d_seen = tk.estimate.d_measured
         cmd = tk.command
         if not r.motor_ok and self.safety["ok"]:
             self._trip(f"motor: {r.fault or 'not responding'}")
@@ -347,7 +350,7 @@ class LabCore:
             self.rig.place_ball(d)
             self.twin.forget()
         else:  # a person put the ball there: the camera must agree
-            seen = self.supervisor.estimate(self.rig.read(self.t)).d_measured
+            seen = self._d_seen  # the last tick's frame: no rig query between ticks
             if not math.isfinite(seen) or abs(seen - d) > DROP_PLACEMENT:
                 where = "does not see the ball" if not math.isfinite(seen) else (
                     f"sees it at {1e3 * seen:.0f} mm")  # fmt: skip
