@@ -14,9 +14,11 @@ from typing import Any
 
 from server import limits
 from server.commands import CommandError, throw_plans, warm_revolve
+from server.control.behaviour import Estimate
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
+from server.control.tip_entry import TIP_WINDOW, tip_angle
 from server.control.transforms import ENDS
 from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
@@ -82,8 +84,11 @@ class LabCore:
         self.twin = Twin(self.params, self.period)
         #: an open-loop drop under way: loop time of its release (None: none)
         self._drop_release: float | None = None
-        #: the ball's position the camera gave at the last tick, m (NaN: not seen)
-        self._d_seen = math.nan
+        #: what the supervisor measured at the last tick (None: no tick yet)
+        self._seen: Estimate | None = None
+        #: the lab's own hands took the ball off (to present the rounded end's tip): a
+        #: ball off the simulated beam is then not one that fell
+        self._ball_off = False
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
         #: the last tick's mode and manoeuvre phase (status and telemetry agree)
         self._phase: tuple[Mode | None, str] = (None, "")
@@ -183,7 +188,7 @@ class LabCore:
             self._end_calibration()
         sup = self.supervisor
         tk = sup.step(r)
-        self._d_seen = tk.estimate.d_measured
+        self._seen = tk.estimate
         cmd = tk.command
         if not r.motor_ok and self.safety["ok"]:
             self._trip(f"motor: {r.fault or 'not responding'}")
@@ -204,7 +209,9 @@ class LabCore:
             world = self._truth.truth()
             truth = {"contact": world.contact, "ball_x": world.x, "ball_y": world.y, "d": world.d,
                      "alpha": world.alpha, "normal_force": self.rig.normal_force()}  # fmt: skip
-            if world.contact == "lost" and self.safety["ok"] and self.calibration is None:
+            self._ball_off = self._ball_off and world.contact == "lost"  # until it is back
+            fell = world.contact == "lost" and not self._ball_off
+            if fell and self.safety["ok"] and self.calibration is None:
                 self._trip(BALL_FELL_OFF)
         d_ref = tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref
         sample = make_sample(t, tk.mode.value, r, tk.estimate, tk.action, tk.theta_ref, d_ref,
@@ -308,21 +315,73 @@ class LabCore:
             kwargs["plan"] = c["plan"]  # planned on the web side by prepare()
         if self.supervisor.mode == Mode.STOP and mode != "hold":
             raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
+        if mode == "balance_round" and self.supervisor.mode == Mode.HOLD:
+            self._clear_for_tip()
+        if mode == "hold" and self._ball_off and isinstance(self.rig, SimRig):
+            self._put_back("the ball was off the beam for the rounded end")
         if mode == "hold" and self.supervisor.mode == Mode.STOP:
             self.safety = {"ok": True, "reason": ""}
             if hasattr(self.rig, "clear_fault"):  # a latched motor fault is re-armed here
                 self.rig.clear_fault()
             if isinstance(self.rig, SimRig) and self.rig.truth().contact == "lost":
                 # the motor was off and the ball rolled away: hold would stop again at once
-                self.rig.reset(initial_state(self.preset))
-                self._events.append(
-                    {"kind": "sim", "t": self.t, "message": "the ball was off the beam: the "
-                     "simulator put it back where the exercise starts"}
-                )  # fmt: skip
+                self._put_back("the ball was off the beam")
                 if self.preset.initial_mode == "balance_round":  # on the tip, beam upright:
                     mode = "balance_round"  # levelling it in hold would drop the ball
         self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
         return {"mode": mode}
+
+    def _put_back(self, why: str) -> None:
+        """The simulator puts the ball (and the beam) back where the exercise starts."""
+        self._sim().reset(initial_state(self.preset))
+        self.twin.forget()
+        self._events.append({"kind": "sim", "t": self.t, "message": f"{why}: the simulator "
+                             "put it back where the exercise starts"})  # fmt: skip
+
+    def _clear_for_tip(self) -> None:
+        """Before ``balance_round`` turns the level beam upright to present the tip: the
+        ball must be off the beam (it would roll off the end). The simulated and emulated
+        rigs take it off themselves; on a real rig a person must (refused until then)."""
+        seen = self._seen
+        if (
+            seen is None
+            or not seen.ball_found
+            or abs(seen.theta - tip_angle(seen.theta)) < TIP_WINDOW
+        ):
+            return  # no ball on the level beam (or the beam presents the tip already)
+        if not hasattr(self.rig, "remove_ball"):
+            raise CommandError(
+                "mode", "take the ball off the beam first: balance_round turns the beam upright "
+                f"to present the right end's tip (the camera sees the ball at "
+                f"{1e3 * seen.d_measured:.0f} mm)",
+            )  # fmt: skip
+        self.rig.remove_ball()
+        self._ball_off = True
+        self.twin.forget()
+        self._events.append({"kind": "sim", "t": self.t, "message": f"the {self.rig.kind} rig "
+                             "took the ball off the beam: the beam turns upright to present the "
+                             "right end's tip (then place the ball on the tip)"})  # fmt: skip
+
+    def _cmd_place_tip(self, c: dict[str, Any]) -> dict[str, Any]:
+        """The simulated or emulated rig's hand puts the ball on the presented tip at
+        ``alpha`` (rad); balance_round starts when the camera sees it there."""
+        alpha = c.get("alpha", 0.0)
+        if (refusal := limits.TIP_PLACE.refusal(alpha)) is not None:
+            raise CommandError("alpha", refusal)
+        if not hasattr(self.rig, "place_on_tip"):
+            raise CommandError(
+                "type", f"on the {self.rig.kind} rig a person puts the ball on the tip by hand: "
+                "balancing starts when the camera sees it there",
+            )  # fmt: skip
+        if self._phase != (Mode.BALANCE_ROUND, "wait_ball"):
+            mode, phase = self._phase
+            now = f"{mode.value if mode else 'none'}{f' ({phase})' if phase else ''}"
+            raise CommandError(
+                "mode", "the ball goes on the tip when the beam presents it: press "
+                f"balance_round from hold and wait for the beam to stand upright (now: {now})",
+            )  # fmt: skip
+        self.rig.place_on_tip(float(alpha))
+        return {"alpha": float(alpha)}
 
     def _cmd_drop(self, c: dict[str, Any]) -> dict[str, Any]:
         """Thesis Fig. 5.6 on this rig: the ball at rest at ``d`` on the beam held level,
@@ -350,7 +409,7 @@ class LabCore:
             self.rig.place_ball(d)
             self.twin.forget()
         else:  # a person put the ball there: the camera must agree
-            seen = self._d_seen  # the last tick's frame: no rig query between ticks
+            seen = self._seen.d_measured if self._seen else math.nan  # the last tick's frame
             if not math.isfinite(seen) or abs(seen - d) > DROP_PLACEMENT:
                 where = "does not see the ball" if not math.isfinite(seen) else (
                     f"sees it at {1e3 * seen:.0f} mm")  # fmt: skip

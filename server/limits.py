@@ -68,6 +68,9 @@ PUSH = Limit(-0.5, 0.5, "m/s", "velocity added to the ball")
 #: Where the open-loop drop (thesis Fig. 5.6: 30 mm) starts the ball: within a face,
 #: clear of the ends, so the camera sees the whole roll's start.
 DROP = Limit(-0.06, 0.06, "m", "where the ball rests on the level beam before the drop")
+#: Where the simulated or emulated rig's hand puts the ball on the presented tip (the
+#: round entry's placement; within the entry's PLACE_WINDOW of 0.1 rad).
+TIP_PLACE = Limit(-0.05, 0.05, "rad", "the ball's angle on the right end where it is placed")
 
 #: The simulated camera, as a preset's ``[sensor]`` and the sensor command set it.
 SENSOR = {
@@ -106,6 +109,7 @@ def page_limits() -> dict[str, Any]:
         "reference": REFERENCE.table(),
         "push": PUSH.table(),
         "drop": DROP.table(),
+        "place_tip": TIP_PLACE.table(),
         "sensor": {k: SENSOR[k].table() for k in SENSOR_COMMAND},
         "lease_idle": LEASE_IDLE.table(),
     }

@@ -99,3 +99,30 @@ def test_the_drop_on_the_face_a_revolve_turned_up():
     assert start["d_measured"] == pytest.approx(0.03, abs=0.003)
     report = [e for e in events if e["kind"] == "drop" and e["message"].startswith("drop: after")]
     assert report and abs(report[0]["theta_residual"]) < 0.03, report
+
+
+def test_on_a_real_rig_the_drop_starts_where_the_camera_sees_the_ball():
+    """A rig with no hands (hardware): the person puts the ball there, the last tick's
+    frame must show it within DROP_PLACEMENT, else the refusal says where it is."""
+    from server.rig.emulated import build_emulated_rig
+    from server.rigs import initial_state
+    from tests.test_tip_entry import PersonsRig
+
+    preset = find_preset("thesis-pid")
+    world = build_emulated_rig(x0=initial_state(preset))
+    lab = LabCore(preset, rig=PersonsRig(world))
+    try:
+        lab.apply({"type": "mode", "mode": "hold"})
+        world.place_ball(-0.02)
+        run_virtual(lab, 0.5)
+        with pytest.raises(CommandError) as err:
+            lab.apply({"type": "drop", "d": 0.03})
+        assert err.value.field == "d" and "the camera sees it at -20 mm" in str(err.value)
+        world.place_ball(0.03)
+        run_virtual(lab, 0.3)
+        lab.apply({"type": "drop", "d": 0.03})
+        rows: list[dict] = []
+        run_virtual(lab, DROP_SETTLE + 0.2, on_sample=rows.append)
+        assert rows[-1]["mode"] == "stop" and world.truth().theta < -0.01  # it tips over
+    finally:
+        lab.close()

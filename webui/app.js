@@ -190,6 +190,8 @@ function onState(st) {
   buildGains(st);
   syncGains(st);
   $("mode-hint").textContent = modeHint(st);
+  // the round entry's wait: the simulated and emulated rigs' hand places the ball
+  $("tip-entry").hidden = !(st.mode === "balance_round" && st.phase === "wait_ball" && hasHands(st));
   enableControls();
   $("rec-start").disabled = !!st.recording || !canCommand();
   $("rec-stop").disabled = !st.recording || !canCommand();
@@ -221,6 +223,9 @@ function enableControls() {
   }
 }
 
+// The simulated and emulated rigs place the ball themselves; on hardware a person does.
+function hasHands(st) { return st.rig === "sim" || st.rig === "emulated"; }
+
 // What to do next, under the mode buttons: after a stop the way back to a running exercise.
 function modeHint(st) {
   if (!st.loop_running) return "The control loop is not running: ask your teacher.";
@@ -231,6 +236,14 @@ function modeHint(st) {
   }
   if (st.mode === "calibrate") {
     return "The teacher is calibrating the camera (the ball is off the beam): the controls return when it finishes.";
+  }
+  if (st.mode === "balance_round" && st.phase === "present") {
+    return "The beam turns upright to present the right end's tip (the ball is off the beam).";
+  }
+  if (st.mode === "balance_round" && st.phase === "wait_ball") {
+    const how = !hasHands(st) ? "Put the ball on the tip by hand"
+      : "Press Place the ball on the tip";
+    return `${how}: balancing starts when the camera sees it there.`;
   }
   const next = st.limits.modes.find((m) => m !== "hold" && m !== "stop");
   if (st.mode === "hold" && next === "balance_round" && st.rig === "sim") {
@@ -652,6 +665,7 @@ $("drop-start").onclick = async () => {
   }
 };
 
+$("place-tip").onclick = () => command("POST", "/api/place_tip", { alpha: 0.0 });
 $("sim-reset").onclick = () => command("POST", "/api/sim/reset", { d: 0.0 });
 $("sim-push-left").onclick = () => command("POST", "/api/sim/push", { velocity: -0.1 });
 $("sim-push-right").onclick = () => command("POST", "/api/sim/push", { velocity: 0.1 });

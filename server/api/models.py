@@ -110,6 +110,14 @@ class DropCommand(_Strict):
     d: bounded(limits.DROP) = Field(0.03, description=_described(limits.DROP))
 
 
+class PlaceTipCommand(_Strict):
+    """The simulated or emulated rig's hand puts the ball on the tip the beam presents
+    (balance_round entered from hold, phase ``wait_ball``); on a real rig a person does."""
+
+    type: Literal["place_tip"] = "place_tip"
+    alpha: bounded(limits.TIP_PLACE) = Field(0.0, description=_described(limits.TIP_PLACE))
+
+
 class StopCommand(_Strict):
     type: Literal["stop"] = "stop"
     reason: str = Field("stop pressed", max_length=200)
@@ -146,7 +154,8 @@ Command = Annotated[
     | SimResetCommand
     | SimPushCommand
     | SensorCommand
-    | DropCommand,
+    | DropCommand
+    | PlaceTipCommand,
     Field(discriminator="type"),
 ]
 

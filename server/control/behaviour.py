@@ -59,6 +59,9 @@ class Action:
     done: bool = False  # the manoeuvre finished; the supervisor moves on
     failed: str = ""  # non-empty: the manoeuvre failed, with the reason
     note: str = ""  # non-empty: a finding for the event log (e.g. a fitted friction)
+    #: the mode expects no ball this tick (the beam held still for a person to place it):
+    #: the ball-not-seen rule counts from the first tick that expects one
+    ball_off: bool = False
 
 
 class Behaviour(Protocol):

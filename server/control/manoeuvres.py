@@ -26,6 +26,7 @@ from server.control.revolve import RevolveBehaviour
 from server.control.round_balance import RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
 from server.control.timing import LOOP_PERIOD
+from server.control.tip_entry import TipEntry
 from server.control.turn_tracker import TrackerFamily
 from sim.params import Params
 from sim.sensors import Frame
@@ -110,8 +111,10 @@ def manoeuvre_factories(
     ``revolve``: the revolve's trackers, or why there are none (requesting the revolve
     then raises ``ValueError`` with that reason).
 
-    ``balance_round`` expects the ball on the tip of the right end (a preset whose
-    initial mode is ``balance_round`` starts the simulated ball there); ``revolve`` ends
+    ``balance_round`` balances at once with the beam upright and the ball on the tip of
+    the right end (a preset whose initial mode is ``balance_round`` starts the simulated
+    ball there); from a beam away from upright it presents the tip first and waits for
+    the ball (:class:`~server.control.tip_entry.TipEntry`); ``revolve`` ends
     balancing on the other face, where it stays until another mode is requested
     (``balance`` then balances that face: the supervisor's face frame).
     """
@@ -132,6 +135,6 @@ def manoeuvre_factories(
         return RevolveBehaviour(params, final_d=target, family=revolve)
 
     def round_balance(controller: str = "lqr", **_: float) -> Behaviour:
-        return RoundBalanceBehaviour(params, controller, period=period)
+        return TipEntry(RoundBalanceBehaviour(params, controller, period=period))
 
     return {Mode.THROW: throw, Mode.REVOLVE: revolve_, Mode.BALANCE_ROUND: round_balance}

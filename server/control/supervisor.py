@@ -317,6 +317,8 @@ class Supervisor:
             self._pending_start = False
         view = self.frame.estimate(est, self._theta_capture)  # the behaviour's frame
         action = self.frame.action(self.behaviour.update(view, self.period))
+        if action.ball_off:  # waiting for a person to place the ball: none to see yet
+            self._mode_since = r.t
         if action.note:
             self.events.append({"kind": "control", "t": r.t, "message": action.note})
         if action.failed:

@@ -202,6 +202,12 @@ class EmulatedRig:
         self._collect_events()
         self.plant.reset(x0, t=self.plant.t)
 
+    def place_on_tip(self, alpha: float = 0.0) -> None:
+        """Put the ball at rest at ``alpha`` (rad) on the right end's tip."""
+        plant = self.plant
+        self._collect_events()
+        plant.reset(State("rounded", plant.th, plant.thd, alpha=alpha, alpha_dot=0.0), t=plant.t)
+
     # -- the camera -------------------------------------------------------------------------
     def _expose(self) -> None:
         """One sample of the exposure under way (starting one if none is); after the

@@ -122,6 +122,15 @@ class SimRig:
         self.plant.reset(x0, t=self.t)
         self.camera.discard()
 
+    def remove_ball(self) -> None:
+        """Take the ball off the beam, as a hand would (the beam turns on as it was)."""
+        self.reset(State("lost", self.plant.th, self.plant.thd))
+
+    def place_on_tip(self, alpha: float = 0.0) -> None:
+        """Put the ball at rest at ``alpha`` (rad) on the right end, as a hand would."""
+        plant = self.plant
+        self.reset(State("rounded", plant.th, plant.thd, alpha=alpha, alpha_dot=0.0))
+
     @property
     def model(self) -> str:
         """The equations the simulated world runs: ``exact`` or the thesis's."""

@@ -1,6 +1,6 @@
-"""Commands to the loop over REST: reference, gains, mode, STOP, the open-loop drop and
-the simulated rig's reset, push and sensor settings (the WebSocket's ``command``
-messages do the same)."""
+"""Commands to the loop over REST: reference, gains, mode, STOP, the open-loop drop, the
+ball placed on the presented tip and the simulated rig's reset, push and sensor settings
+(the WebSocket's ``command`` messages do the same)."""
 
 from __future__ import annotations
 
@@ -59,3 +59,11 @@ async def post_drop(body: models.DropCommand, lab: LabDep, token: Token):
     what = "the open-loop drop (Fig. 5.6)"
     recording = lab.start_timed_run("drop", result["duration"] + 0.2, what)
     return {"ok": True, "result": result, "recording": recording}
+
+
+@router.post("/api/place_tip", responses=responses(*COMMAND))
+async def post_place_tip(body: models.PlaceTipCommand, lab: LabDep, token: Token):
+    """The simulated or emulated rig's hand puts the ball at ``alpha`` on the tip of the
+    right end while balance_round waits for it (phase ``wait_ball``); balancing starts
+    when the camera sees it there. A real rig refuses it: a person places the ball."""
+    return {"ok": True, "result": await lab.command(body, token)}
