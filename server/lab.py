@@ -90,6 +90,10 @@ class LabCore:
         #: ball off the simulated beam is then not one that fell
         self._ball_off = False
         self.calibration: Any = None  # a CalibrationSession while the teacher calibrates
+        #: the page's ball-friction measurement (a BallFrictionSession), running or the
+        #: last one finished (its runs wait for the web side's fit)
+        self.ball_friction: Any = None
+        self._measurements = 0  # ball-friction measurements started
         #: the last tick's mode and manoeuvre phase (status and telemetry agree)
         self._phase: tuple[Mode | None, str] = (None, "")
         self.configure(preset, revolve=revolve)
@@ -190,6 +194,13 @@ class LabCore:
         tk = sup.step(r)
         self._seen = tk.estimate
         cmd = tk.command
+        if self._measuring():
+            if sup.mode == Mode.CALIBRATE:  # the procedure commands, not the supervisor
+                cmd = self.ball_friction.step(r)
+                if not self.ball_friction.running:
+                    self._end_ball_friction("ball-friction measurement: all releases recorded")
+            else:
+                self._end_ball_friction(f"ball-friction measurement cancelled ({sup.mode.value})")
         if not r.motor_ok and self.safety["ok"]:
             self._trip(f"motor: {r.fault or 'not responding'}")
             cmd = MotorCommand(stop=True)
@@ -211,7 +222,8 @@ class LabCore:
                      "alpha": world.alpha, "normal_force": self.rig.normal_force()}  # fmt: skip
             self._ball_off = self._ball_off and world.contact == "lost"  # until it is back
             fell = world.contact == "lost" and not self._ball_off
-            if fell and self.safety["ok"] and self.calibration is None:
+            taken = self.calibration is not None or self._measuring()  # the ball taken off
+            if fell and self.safety["ok"] and not taken:
                 self._trip(BALL_FELL_OFF)
         d_ref = tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref
         sample = make_sample(t, tk.mode.value, r, tk.estimate, tk.action, tk.theta_ref, d_ref,
@@ -255,14 +267,20 @@ class LabCore:
     def apply(self, command: dict[str, Any]) -> dict[str, Any]:
         """Apply one command between ticks; raises :class:`CommandError` if refused."""
         kind = command.get("type")
+        busy = (
+            "the camera calibration is in progress: finish it"
+            if self.calibration is not None
+            else "the ball-friction measurement is in progress: cancel it (or wait)"
+            if self._measuring()
+            else ""
+        )
         if (
-            self.calibration is not None
+            busy
             and kind in _BLOCKED_WHILE_CALIBRATING
             and not (kind == "mode" and command.get("mode") in ("hold", "stop"))
         ):
             raise CommandError(
-                "mode" if kind == "mode" else "type",
-                "the camera calibration is in progress: finish it on the calibration page first",
+                "mode" if kind == "mode" else "type", f"{busy} on the calibration page first"
             )
         if (
             kind in ("reference", "mode", "gains", "drop")
@@ -499,6 +517,10 @@ class LabCore:
         action = c.get("action")
         try:
             if action == "start":
+                if self._measuring():
+                    raise CommandError(
+                        "action", "the ball-friction measurement is in progress: cancel it first"
+                    )
                 if self.calibration is None:
                     CalibrationSession.check(self.rig)
                     mode = self.supervisor.mode
@@ -536,6 +558,82 @@ class LabCore:
             return self.calibration.apply(c, self.supervisor, self.t)
         except CalibrationError as exc:
             raise CommandError(exc.field, exc.message) from None
+
+    def _measuring(self) -> bool:
+        return self.ball_friction is not None and self.ball_friction.running
+
+    def _cmd_ball_friction(self, c: dict[str, Any]) -> dict[str, Any]:
+        """The calibration page's b2 measurement (see :mod:`server.rig.ball_friction_session`):
+        ``action`` start (``tilts``, rad), status, runs (the finished one's), cancel (a
+        running one; a finished one is forgotten)."""
+        from server.rig.ball_friction_session import BallFrictionSession
+        from server.rig.measure import DEFAULT_TILTS
+
+        action = c.get("action")
+        session = self.ball_friction
+        if action == "start":
+            if self._measuring():
+                raise CommandError("action", "a ball-friction measurement is in progress")
+            if self.calibration is not None:
+                raise CommandError(
+                    "action", "the camera calibration is in progress: finish it first"
+                )
+            mode = self.supervisor.mode
+            if mode != Mode.HOLD:
+                raise CommandError(
+                    "mode", f"the measurement starts in hold (the lab is in {mode.value}): put "
+                    "the lab in hold first",
+                )  # fmt: skip
+            tilts = c.get("tilts") or DEFAULT_TILTS
+            if not isinstance(tilts, list | tuple) or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in tilts
+            ):
+                raise CommandError("tilts", f"must be a list of numbers, rad, got {tilts!r}")
+            try:
+                session = BallFrictionSession(self.rig, self.params, tilts, self._measurements + 1)
+            except ValueError as exc:
+                raise CommandError("tilts", str(exc).removeprefix("tilts: ")) from None
+            self._measurements += 1
+            self.ball_friction = session
+            self.program = []  # the exercise's program must not move the beam
+            self.supervisor.calibrate(self.t, "ball-friction measurement started")
+            tilts = ", ".join(f"{t:+g}" for t in session.procedure.tilts)
+            self._events.append({"kind": "calibration", "t": self.t,
+                                 "message": f"ball-friction measurement started: tilts {tilts} "
+                                 "rad"})  # fmt: skip
+            return session.status()
+        if action == "status":
+            return session.status() if session is not None else {"active": False}
+        if session is None:
+            raise CommandError("action", "no ball-friction measurement: start one first")
+        if action == "runs":
+            if not session.procedure.done:
+                raise CommandError("action", "the measurement has not recorded all its releases")
+            return {"number": session.number, "tilts": list(session.procedure.tilts),
+                    "runs": session.runs()}  # fmt: skip
+        if action == "cancel":
+            if session.running:
+                self._end_ball_friction("ball-friction measurement cancelled on the page")
+            else:
+                self.ball_friction = None
+                return {"active": False}
+            return session.status()
+        raise CommandError(
+            "action", f"unknown action {action!r}; valid: start, status, runs, cancel"
+        )
+
+    def _end_ball_friction(self, why: str) -> None:
+        """The measurement's end, done or not. From calibrate, hold levels the beam and the
+        simulated or emulated rig's ball goes back where the exercise starts it; after a
+        stop nothing moves (hold re-arms as after any stop)."""
+        self.ball_friction.cancel(why)
+        if self.supervisor.mode == Mode.CALIBRATE:
+            self.supervisor.request_mode("hold", self.t, why)
+            if isinstance(self.rig, SimRig):
+                self.rig.reset(initial_state(self.preset))
+            elif hasattr(self.rig, "place_ball"):
+                self.rig.place_ball(self.preset.ball_initial)
+        self._events.append({"kind": "calibration", "t": self.t, "message": why})
 
     def _end_calibration(self) -> None:
         session, self.calibration = self.calibration, None
@@ -622,6 +720,7 @@ class LabCore:
             "rig": self.rig.kind, "allowed_modes": sup.machine.allowed(),
             "model": self.rig.model if isinstance(self.rig, SimRig) else "",
             "calibrating": self.calibration is not None,
+            "measuring": self._measuring(),  # the page's ball-friction measurement
             "run_start": self._program_start,  # loop time the exercise (re)started, s
         }  # fmt: skip
 

@@ -68,12 +68,17 @@ class BallFrictionResult:
     rms_residual: float  # RMS of measured - modelled d over the fitted frames, m
     frames: int  # frames fitted
     releases: tuple[tuple[float, float], ...]  # per run: fitted release time (s), d (m)
+    #: share of the tracks' variation (about each release's mean d) the model explains
+    r_squared: float = math.nan
+    #: per fitted run: its index in the runs given, frames fitted, RMS residual (m)
+    release_fits: tuple[tuple[int, int, float], ...] = ()
 
     def summary(self) -> str:
         return (
             f"b2 = {self.b2:.4e} +- {self.b2_ci:.1e} N m s/rad (95 %), RMS residual "
             f"{1e3 * self.rms_residual:.2f} mm over {self.frames} frames of "
-            f"{len(self.releases)} releases; level offset {1e3 * self.level_offset:+.2f} mrad"
+            f"{len(self.releases)} releases; level offset {1e3 * self.level_offset:+.2f} mrad; "
+            f"R2 {self.r_squared:.5f}"
         )
 
     def save(self, path: str | Path) -> None:
@@ -153,21 +158,22 @@ def fit_ball_friction(runs: Sequence[BallRun], params: Params) -> BallFrictionRe
     """Fit b2 (and the level offset, each run's release) to the releases."""
     model = BallModel(params)
     data = [run.usable(params.d1) for run in runs]
-    kept = [(run, t, d) for run, (t, d) in zip(runs, data, strict=True) if len(t) >= 10]
+    kept = [(i, run, t, d) for i, (run, (t, d)) in enumerate(zip(runs, data, strict=True))
+            if len(t) >= 10]  # fmt: skip
     if not kept:
         raise ValueError("runs: no release has 10 frames with the ball on the flat face")
-    for _, _, d in kept:
+    for _, _, _, d in kept:
         if np.ptp(d) < 0.02:
             raise ValueError("runs: the ball moved < 20 mm in a release; tilt the beam more")
     x0 = [math.log(max(params.b2, 1e-7)), 0.0]
-    for run, t, d in kept:
+    for _, run, t, d in kept:
         x0 += list(_release_guess(run, t, d, params))
-    sizes = [len(t) for _, t, _ in kept]
+    sizes = [len(t) for _, _, t, _ in kept]
 
     def residual(x: np.ndarray) -> np.ndarray:
         b2, offset = math.exp(x[0]), x[1]
         out = []
-        for i, (run, t, d) in enumerate(kept):
+        for i, (_, run, t, d) in enumerate(kept):
             t0, d0 = x[2 + 2 * i], x[3 + 2 * i]
             out.append(model.simulate(run, t, b2, t0, d0, offset) - d)
         return np.concatenate(out)
@@ -188,6 +194,8 @@ def fit_ball_friction(runs: Sequence[BallRun], params: Params) -> BallFrictionRe
     dof = max(len(r) - len(sol.x), 1)
     cov = np.linalg.pinv(J.T @ J) * float(r @ r) / dof
     b2 = math.exp(sol.x[0])
+    parts = np.split(r, np.cumsum(sizes)[:-1])
+    spread = sum(float(np.sum((d - np.mean(d)) ** 2)) for _, _, _, d in kept)
     return BallFrictionResult(
         b2=b2,
         b2_ci=Z95 * b2 * math.sqrt(max(cov[0, 0], 0.0)),  # d b2 = b2 d log(b2)
@@ -196,6 +204,11 @@ def fit_ball_friction(runs: Sequence[BallRun], params: Params) -> BallFrictionRe
         frames=len(r),
         releases=tuple(
             (float(sol.x[2 + 2 * i]), float(sol.x[3 + 2 * i])) for i in range(len(kept))
+        ),
+        r_squared=1.0 - float(r @ r) / spread,
+        release_fits=tuple(
+            (k, len(p), float(np.sqrt(np.mean(p**2))))
+            for (k, *_), p in zip(kept, parts, strict=True)
         ),
     )
 

@@ -3,8 +3,9 @@
 A procedure is driven through the ``Rig`` interface one tick at a time (``step(reading)
 -> command``), so the same object runs from the CLI (:func:`run_procedure`, on the
 virtual clock for the emulated rig, on the wall clock for the hardware) and from a loop
-that ticks anyway. The ball is put on and taken off by ``hands``: on the emulated rig
-:class:`EmulatedHands` (``place_ball`` / ``remove_ball``); on the real rig ``None``, and
+that ticks anyway (:class:`server.lab.LabCore`, for the teacher's page). The ball is put
+on and taken off by ``hands``: on the simulated and emulated rigs :class:`EmulatedHands`
+(``place_ball`` / ``remove_ball``); on the real rig ``None``, and
 the procedure's :attr:`prompt` tells the teacher what to do and waits until the camera
 sees it done.
 
@@ -42,6 +43,8 @@ RAMP_RATE = 0.5  # rad/s, how fast the beam turns to a tilt
 SETTLE = 0.5  # s the beam holds a new angle before the ball goes on
 #: Default tilts of the releases, rad: both signs (a level offset cancels), two sizes.
 DEFAULT_TILTS = (0.04, -0.04, 0.07, -0.07)
+TILT_MIN, TILT_MAX = 0.01, 0.15  # rad, the size of a release's tilt (either sign)
+MAX_TILTS = 8  # releases in one measurement
 RELEASE_MARGIN = 0.015  # m from the face's end where the ball is let go
 RECORD_LIMIT = 30.0  # s a release may take before it is cut off
 NEAR = 0.02  # m: the teacher's ball is "at" a spot within this
@@ -62,7 +65,7 @@ class Hands(Protocol):
 
 
 class EmulatedHands:
-    """The emulated rig's own: :meth:`place_ball` and :meth:`remove_ball`."""
+    """The emulated (or simulated) rig's own: :meth:`place_ball` and :meth:`remove_ball`."""
 
     def __init__(self, rig: Any) -> None:
         self.rig = rig
@@ -127,10 +130,13 @@ class BallReleases:
         torque_limit: float = HOLD_TORQUE,
     ) -> None:
         for tilt in tilts:
-            if not (math.isfinite(tilt) and 0.01 <= abs(tilt) <= 0.15):
-                raise ValueError(f"tilts: each must be within 0.01..0.15 rad in size, got {tilt!r}")
-        if not tilts:
-            raise ValueError("tilts: need at least one")
+            if not (math.isfinite(tilt) and TILT_MIN <= abs(tilt) <= TILT_MAX):
+                raise ValueError(
+                    f"tilts: each must be within {TILT_MIN:g}..{TILT_MAX:g} rad in size, "
+                    f"got {tilt!r}"
+                )
+        if not 1 <= len(tilts) <= MAX_TILTS:
+            raise ValueError(f"tilts: need 1 to {MAX_TILTS}, got {len(tilts)}")
         self.tilts = tuple(tilts)
         self.hands = hands
         self.limit = min(HOLD_TORQUE, torque_limit)
@@ -143,6 +149,11 @@ class BallReleases:
         self._angle: float | None = None  # the hold's present target, rad
         self._since = 0.0
         self._rec = _Record()
+
+    @property
+    def phase(self) -> str:
+        """The step under way: ``lift``, ``turn``, ``place`` or ``record``."""
+        return self._phase
 
     @property
     def start(self) -> float:

@@ -126,6 +126,14 @@ class SimRig:
         """Take the ball off the beam, as a hand would (the beam turns on as it was)."""
         self.reset(State("lost", self.plant.th, self.plant.thd))
 
+    def place_ball(self, d: float) -> None:
+        """Put the ball at rest at ``d`` (m) on the face that is up now (as a hand
+        would, as the emulated rig's :meth:`~server.rig.emulated.EmulatedRig.place_ball`)."""
+        th = self.plant.th
+        face = "top" if math.cos(th) >= 0 else "bottom"
+        self.reset({"contact": "flat", "theta": th, "theta_dot": self.plant.thd, "d": d,
+                    "d_dot": 0.0, "face": face})  # fmt: skip
+
     def place_on_tip(self, alpha: float = 0.0) -> None:
         """Put the ball at rest at ``alpha`` (rad) on the right end, as a hand would."""
         plant = self.plant
