@@ -7,7 +7,10 @@ through the real server on a real port: on the simulated rig with a b2 the test 
 
 from __future__ import annotations
 
+import functools
 import itertools
+import time
+import tomllib
 
 import pytest
 
@@ -17,10 +20,14 @@ from server.presets import Preset
 from server.rig.ball_friction import fit_ball_friction
 from server.rig.ball_friction_session import runs_from_lists
 from server.rigs import make_rig
-from sim.params import Params
+from sim.params import IDENTIFIED_B2, Params
+from tests.conftest import _lab
+from tests.test_calibration_page import _auth, _teacher
 
-TRUE_B2 = 1.3 * Params.thesis().b2  # the simulated rig's; the lab's model has the thesis's
-TILTS = [0.08, -0.08]  # rad: two releases, both signs (the fastest the fit takes)
+#: the simulated rig's b2 (chapter 4's, 30 times below the thesis's tuned one, which the
+#: lab's model keeps and the fit starts from)
+TRUE_B2 = IDENTIFIED_B2
+TILTS = [0.15, -0.15]  # rad: two releases, both signs, steep (the fastest the fit takes)
 PRESET = {"name": "b2", "modes": ["hold", "balance"], "initial_mode": "hold"}
 
 
@@ -108,3 +115,146 @@ def test_the_loop_refuses_bad_tilts_naming_the_field():
             core.apply({"type": "ball_friction", "action": "start", "tilts": tilts})
         assert exc.value.field == "tilts"
     assert not core.status()["measuring"] and core.supervisor.mode.value == "hold"
+
+
+# -- the server on a real port -------------------------------------------------------------
+ENDPOINTS = [
+    ("GET", "/api/calibration/ball-friction", None),
+    ("POST", "/api/calibration/ball-friction/start", {"tilts": TILTS}),
+    ("POST", "/api/calibration/ball-friction/cancel", None),
+    ("POST", "/api/calibration/ball-friction/save", None),
+]
+
+
+@pytest.fixture(scope="module")
+def b2_server(tmp_path_factory):
+    """The lab server on a simulated rig whose ball has friction :data:`TRUE_B2`."""
+    factory = functools.partial(functools.partial, sim_core)
+    with _lab(tmp_path_factory.mktemp("b2"), viser_port=None, core_factory=factory) as lab:
+        yield lab
+
+
+def _measure(http, teacher: dict, limit: float = 60.0) -> dict:
+    """Hold, start with :data:`TILTS`, poll until the fit is there: the last status."""
+    assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
+    r = http.post("/api/calibration/ball-friction/start", json={"tilts": TILTS}, headers=teacher)
+    assert r.status_code == 200, r.text
+    end = time.monotonic() + limit
+    while (status := http.get("/api/calibration/ball-friction", headers=teacher).json())[
+        "result"
+    ] is None:
+        assert time.monotonic() < end, status
+        time.sleep(0.2)
+    return status
+
+
+def test_students_and_observers_are_refused(b2_server):
+    with b2_server.client() as http:
+        driver = _auth(http.post("/api/driver").json()["token"])
+        try:
+            for method, path, body in ENDPOINTS:
+                anon = http.request(method, path, json=body)
+                assert anon.status_code == 401 and "teacher login" in anon.json()["detail"]
+                as_driver = http.request(method, path, json=body, headers=driver)
+                assert as_driver.status_code == 403, (path, as_driver.text)
+        finally:
+            http.delete("/api/driver", headers=driver)
+    assert not b2_server.state()["measuring"]
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "words"),
+    [
+        ({"tilts": [0.2]}, "tilts.0", "within [-0.15, 0.15] rad"),
+        ({"tilts": [0.05, 0.005]}, "tilts.1", "at least 0.01 rad in size"),
+        ({"tilts": ["0.05"]}, "tilts.0", "number"),
+        ({"tilts": [True]}, "tilts.0", "number"),
+        ({"tilts": []}, "tilts", "at least 1"),
+        ({"tilts": [0.05] * 9}, "tilts", "at most 8"),
+        ({"tilt": [0.05]}, "tilt", "unknown field"),
+    ],
+)
+def test_bad_tilts_are_a_422_naming_the_field(b2_server, body, field, words):
+    with b2_server.client() as http:
+        r = http.post("/api/calibration/ball-friction/start", json=body, headers=_teacher(http))
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == field and words in r.json()["message"], r.json()
+    state = b2_server.state()
+    assert not state["measuring"] and state["mode"] != "calibrate"  # nothing moved
+
+
+def test_the_page_measures_the_b2_the_test_set(b2_server):
+    with b2_server.client() as http:
+        teacher = _teacher(http)
+        assert http.post("/api/mode", json={"mode": "balance"}, headers=teacher).status_code == 200
+        r = http.post("/api/calibration/ball-friction/start", headers=teacher)
+        assert r.status_code == 409 and r.json()["detail"].startswith("mode: "), r.text
+        driver = _auth(http.post("/api/driver").json()["token"])
+        assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
+        r = http.post("/api/calibration/ball-friction/start", json={"tilts": TILTS},
+                      headers=teacher)  # fmt: skip
+        status = r.json()
+        assert status["active"] and status["hands"] == "lab" and status["release"] == 1
+        state = b2_server.state()
+        assert state["measuring"] and state["mode"] == "calibrate"
+        for method, path, body in (("POST", "/api/mode", {"mode": "balance"}),
+                                   ("PUT", "/api/reference", {"d": 0.01}),
+                                   ("PUT", "/api/gains", {"kp": 0.005})):  # fmt: skip
+            r = http.request(method, path, json=body, headers=driver)
+            assert r.status_code == 422, r.text
+            assert "ball-friction measurement is in progress" in r.json()["message"]
+        http.delete("/api/driver", headers=driver)
+        end = time.monotonic() + 60
+        while (status := http.get("/api/calibration/ball-friction", headers=teacher).json())[
+            "result"
+        ] is None:
+            assert time.monotonic() < end, status
+            time.sleep(0.2)
+        saved = http.post("/api/calibration/ball-friction/save", headers=teacher)
+        forgotten = http.post("/api/calibration/ball-friction/cancel", headers=teacher).json()
+        events = [e["message"] for e in http.get("/api/events").json()]
+    fit = status["result"]
+    print(f"true b2 {TRUE_B2:.4e}: {fit['summary']}")
+    assert fit["b2"] == pytest.approx(TRUE_B2, rel=0.10)
+    assert fit["r_squared"] > 0.999 and fit["rms_residual"] < 1e-3
+    assert [(r["release"], r["tilt"]) for r in fit["releases"]] == [(1, 0.15), (2, -0.15)]
+    assert all(r["frames"] >= 10 and r["rms_residual"] < 1e-3 for r in fit["releases"])
+    assert status["done"] and not status["active"] and status["recorded"] == 2
+    assert any(m.startswith("ball friction: b2 = ") for m in events), events
+    # the simulated rig has no rig config: the result is shown, save says why
+    assert saved.status_code == 409 and "no rig config" in saved.json()["detail"]
+    assert not forgotten["active"]
+    state = b2_server.state()
+    assert state["mode"] == "hold" and not state["measuring"] and state["safety"]["ok"]
+
+
+def test_stop_during_the_measurement_stops_the_beam(b2_server):
+    with b2_server.client() as http:
+        teacher = _teacher(http)
+        assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
+        r = http.post("/api/calibration/ball-friction/start", json={"tilts": TILTS},
+                      headers=teacher)  # fmt: skip
+        assert r.status_code == 200, r.text
+        b2_server.wait_for(lambda s: abs(s["sample"]["theta"]) > 0.05)  # the beam tilts
+        assert http.post("/api/stop", json={"reason": "STOP pressed"}).status_code == 200
+        state = b2_server.wait_for(lambda s: s["sample"]["mode"] == "stop")
+        status = http.get("/api/calibration/ball-friction", headers=teacher).json()
+    assert state["mode"] == "stop" and not state["measuring"]
+    assert not status["active"] and "cancelled (stop)" in status["ended"]
+    assert status["result"] is None
+
+
+def test_the_emulated_rig_writes_b2_to_its_rig_config(emulated_server):
+    """The real moteus library over the virtual CAN bus, the rendered camera: the
+    emulated rig's b2 (the thesis's) recovered and written to the rig config."""
+    with emulated_server.client() as http:
+        teacher = _teacher(http)
+        status = _measure(http, teacher)
+        saved = http.post("/api/calibration/ball-friction/save", headers=teacher)
+    fit = status["result"]
+    print(f"emulated, true b2 {Params.thesis().b2:.4e}: {fit['summary']}")
+    assert fit["b2"] == pytest.approx(Params.thesis().b2, rel=0.10)
+    assert saved.status_code == 200, saved.text
+    path = emulated_server.data_dir / "emulated-rig.toml"
+    assert saved.json()["saved"] == {"path": str(path), "b2": fit["b2"]}
+    assert tomllib.loads(path.read_text())["model"]["b2"] == fit["b2"]

@@ -275,6 +275,10 @@ def field_error(errors: Sequence[dict[str, Any]], whole: str = "body") -> tuple[
         words = f"give the {ctx.get('discriminator')} field"
     elif kind == "string_too_long":
         words = f"must be at most {ctx.get('max_length')} characters"
+    elif kind == "too_short":
+        words = f"must have at least {ctx.get('min_length')} items, got {ctx.get('actual_length')}"
+    elif kind == "too_long":
+        words = f"must have at most {ctx.get('max_length')} items, got {ctx.get('actual_length')}"
     elif kind == "string_pattern_mismatch":
         words = f"must match {ctx.get('pattern')}"
     else:

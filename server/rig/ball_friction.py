@@ -83,9 +83,15 @@ class BallFrictionResult:
 
     def save(self, path: str | Path) -> None:
         """Store b2 in the rig config's [model] (its other values and comments kept)."""
-        model = tomlio.read_table(path, "model")
-        model["b2"] = self.b2
-        tomlio.update_table(path, "model", model)
+        save_b2(path, self.b2)
+
+
+def save_b2(path: str | Path, b2: float) -> None:
+    """Store ``b2`` (N m s/rad) in the rig config's [model], its other values and comments
+    kept (a new file if there is none)."""
+    model = tomlio.read_table(path, "model")
+    model["b2"] = b2
+    tomlio.update_table(path, "model", model)
 
 
 class BallModel:

@@ -11,6 +11,7 @@ calibration started, the lab not in hold, steps missing) is a 409 saying why.
 from __future__ import annotations
 
 import asyncio
+import importlib
 import time
 from pathlib import Path
 from typing import Any
@@ -72,11 +73,14 @@ class StepBody(_Body):
     step: int = Field(ge=1, le=STEPS, strict=True, description=f"marker step, 1..{STEPS}")
 
 
-async def _call(lab: Lab, action: str, timeout: float = 2.0, **args: Any) -> Any:
-    """One calibration command to the loop; a refusal about the state becomes a 409."""
+async def call(
+    lab: Lab, action: str, timeout: float = 2.0, command: str = "calibration", **args: Any
+) -> Any:
+    """One calibration-page command (``command``: its type) to the loop; a refusal about
+    the state becomes a 409."""
     if lab.runtime is None:
         raise LoopUnavailable("the control loop is not running")
-    fut = lab.runtime.submit({"type": "calibration", "action": action, **args})
+    fut = lab.runtime.submit({"type": command, "action": action, **args})
     try:
         result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
     except CommandRejected as exc:
@@ -101,19 +105,19 @@ async def calibration_page() -> FileResponse:
 @router.get("/api/calibration", responses=STATE)
 async def calibration_status(lab: Teacher) -> dict[str, Any]:
     """The calibration's state (``active`` false before it starts)."""
-    return await _call(lab, "status")
+    return await call(lab, "status")
 
 
 @router.post("/api/calibration/start", responses=STATE)
 async def calibration_start(lab: Teacher) -> dict[str, Any]:
     """Start calibrating (the lab must be in hold or stop; the program stops)."""
-    return await _call(lab, "start")
+    return await call(lab, "start")
 
 
 @router.get("/api/calibration/frame.jpg", response_class=Response, responses={**JPEG, **STATE})
 async def calibration_frame(lab: Teacher) -> Response:
     """The newest camera frame, 240 px, upright, the detection mask tinted green."""
-    view = await _call(lab, "view")
+    view = await call(lab, "view")
     if view.get("jpeg") is None:
         raise AuthError(409, "camera: no frame has arrived yet")
     return Response(view["jpeg"], media_type="image/jpeg", headers={"Cache-Control": "no-store"})
@@ -122,23 +126,23 @@ async def calibration_frame(lab: Teacher) -> Response:
 @router.put("/api/calibration/settings", responses=WITH_BODY)
 async def calibration_settings(body: SettingsBody, lab: Teacher) -> dict[str, Any]:
     """Detector threshold and white balance (the running detector uses them at once)."""
-    return await _call(lab, "settings", **body.model_dump(exclude_none=True))
+    return await call(lab, "settings", **body.model_dump(exclude_none=True))
 
 
 @router.post("/api/calibration/move", responses=WITH_BODY)
 async def calibration_move(body: StepBody, lab: Teacher) -> dict[str, Any]:
     """Turn the beam to the step's angle (hold mode only) and hold it there."""
-    return await _call(lab, "move", step=body.step)
+    return await call(lab, "move", step=body.step)
 
 
 @router.post("/api/calibration/capture", responses=WITH_BODY)
 async def calibration_capture(body: StepBody, lab: Teacher) -> dict[str, Any]:
     """Measure the step's marker: waits for the beam to settle and the detections."""
-    await _call(lab, "capture", step=body.step)
+    await call(lab, "capture", step=body.step)
     frame_period = lab.preset.sensor["frame_period"]
     end = time.monotonic() + SETTLE_TIMEOUT + 2 * MAX_FRAMES * frame_period + 2.0
     while True:
-        status = await _call(lab, "status")
+        status = await call(lab, "status")
         if not status.get("active"):
             raise AuthError(409, "action: the calibration ended during the capture")
         if status["capture"] is None:
@@ -154,14 +158,14 @@ async def calibration_capture(body: StepBody, lab: Teacher) -> dict[str, Any]:
 @router.post("/api/calibration/fit", responses=STATE)
 async def calibration_fit(lab: Teacher) -> dict[str, Any]:
     """Fit the homography to the 12 steps; the reprojection error in mm per step."""
-    return await _call(lab, "fit")
+    return await call(lab, "fit")
 
 
 @router.post("/api/calibration/save", responses={**STATE, **responses(507)})
 async def calibration_save(lab: Teacher) -> dict[str, Any]:
     """Use the fitted calibration in the running rig and write it, with the detector
     settings, to the rig config."""
-    status = await _call(lab, "apply")
+    status = await call(lab, "apply")
     tables = status.pop("calibration")
     path = config_path(lab)
 
@@ -183,4 +187,8 @@ async def calibration_save(lab: Teacher) -> dict[str, Any]:
 @router.post("/api/calibration/finish", responses=STATE)
 async def calibration_finish(lab: Teacher) -> dict[str, Any]:
     """End calibrating: the beam goes back to level (the emulated rig's ball comes back)."""
-    return await _call(lab, "finish")
+    return await call(lab, "finish")
+
+
+# the ball-friction measurement's endpoints live beside the camera's, on the same page
+router.include_router(importlib.import_module("server.api.routers.ball_friction").router)

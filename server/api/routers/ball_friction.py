@@ -1,0 +1,126 @@
+"""The ball-friction (b2) measurement on the teacher's calibration page
+(``/api/calibration/ball-friction*``).
+
+The releases run in the loop process (:mod:`server.rig.ball_friction_session`), one
+``ball_friction`` command per request, teacher only, as the camera calibration's. Once
+the last release is recorded the status call fits them here, in a worker thread (the
+fit is not for a tick), once per measurement, and keeps the figures for the page. Save
+writes ``[model] b2`` to the rig config the lab runs on (the emulated rig's: the data
+folder's ``emulated-rig.toml``, as the camera calibration); the simulated rig has no
+rig config, so there the result is shown and save says so (409).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter
+from pydantic import AfterValidator, Field
+from pydantic_core import PydanticCustomError
+from starlette.concurrency import run_in_threadpool
+
+from server.api.auth import AuthError
+from server.api.deps import Teacher
+from server.api.errors import responses
+from server.api.lab_state import Lab
+from server.api.models import Number
+from server.api.routers.calibration import STATE, WITH_BODY, _Body, call, config_path
+from server.rig.measure import MAX_TILTS, TILT_MAX, TILT_MIN
+
+router = APIRouter()
+_COMMAND = "ball_friction"
+
+
+def _tilt(value: float) -> float:
+    if not TILT_MIN <= abs(value) <= TILT_MAX:
+        words = (f"must be within [{-TILT_MAX:g}, {TILT_MAX:g}] rad and at least {TILT_MIN:g} "
+                 f"rad in size, got {value!r}")  # fmt: skip
+        raise PydanticCustomError("out_of_range", words, {"lo": -TILT_MAX, "hi": TILT_MAX,
+                                                          "unit": "rad"})  # fmt: skip
+    return value
+
+
+Tilt = Annotated[Number, AfterValidator(_tilt)]
+
+
+class StartBody(_Body):
+    tilts: list[Tilt] | None = Field(
+        None, min_length=1, max_length=MAX_TILTS,
+        description=f"the beam's tilt for each release, rad ({TILT_MIN:g} to {TILT_MAX:g} in "
+        "size, either sign; default +-0.04, +-0.07)",
+    )  # fmt: skip
+
+
+async def _status(lab: Lab) -> dict[str, Any]:
+    """The loop's status of the measurement, with the fit once all releases are in."""
+    status = await call(lab, "status", command=_COMMAND)
+    number = status.get("number")
+    if status.get("done"):
+        async with lab.ball_friction_fit:
+            fit = lab.ball_friction
+            if fit is None or fit["number"] != number:
+                runs = await call(lab, "runs", timeout=10.0, command=_COMMAND)
+                fit = {"number": runs["number"], **await run_in_threadpool(_fit, lab, runs)}
+                lab.ball_friction = fit
+                lab.publish_event({"kind": "calibration", "message": f"ball friction: "
+                                   f"{fit.get('summary') or fit['error']}"})  # fmt: skip
+    fit = lab.ball_friction
+    status["result"] = fit if fit is not None and fit["number"] == number else None
+    return status
+
+
+def _fit(lab: Lab, runs: dict[str, Any]) -> dict[str, Any]:
+    """Worker thread: the figures of the fit, or why there are none (``error``)."""
+    from server.rig.ball_friction import fit_ball_friction
+    from server.rig.ball_friction_session import result_figures, runs_from_lists
+
+    try:
+        result = fit_ball_friction(runs_from_lists(runs["runs"]), lab.params)
+    except ValueError as exc:  # the ball did not roll, or was not seen
+        return {"error": str(exc)}
+    return result_figures(result, runs["tilts"])
+
+
+@router.get("/api/calibration/ball-friction", responses=STATE)
+async def ball_friction_status(lab: Teacher) -> dict[str, Any]:
+    """The measurement's progress and prompt; its fit (``result``) once it is done."""
+    return await _status(lab)
+
+
+@router.post("/api/calibration/ball-friction/start", responses=WITH_BODY)
+async def ball_friction_start(lab: Teacher, body: StartBody | None = None) -> dict[str, Any]:
+    """Start measuring b2 (the lab must be in hold; the program stops): the beam is held
+    at each tilt and the ball let go at its high end."""
+    tilts = body.tilts if body is not None else None
+    return await call(lab, "start", command=_COMMAND, tilts=tilts)
+
+
+@router.post("/api/calibration/ball-friction/cancel", responses=STATE)
+async def ball_friction_cancel(lab: Teacher) -> dict[str, Any]:
+    """Cancel a running measurement (the beam goes level), or forget a finished one."""
+    return await call(lab, "cancel", command=_COMMAND)
+
+
+@router.post("/api/calibration/ball-friction/save", responses={**STATE, **responses(507)})
+async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
+    """Write the fitted b2 to the rig config's ``[model]`` (its other values and
+    comments kept); the running lab's model keeps its b2 until the lab restarts."""
+    status = await _status(lab)
+    fit = status["result"]
+    if fit is None or "b2" not in fit:
+        why = fit["error"] if fit else "no measured b2 yet: run the measurement first"
+        raise AuthError(409, f"result: {why}")
+    if lab.config.rig == "sim":
+        raise AuthError(409, f"rig: the simulated rig has no rig config to write (b2 = "
+                        f"{fit['b2']:.4e} N m s/rad is shown only); on a real rig it goes to "
+                        "the rig config the lab was started with")  # fmt: skip
+    from server.rig.ball_friction import save_b2
+
+    path = config_path(lab)
+    try:
+        await run_in_threadpool(save_b2, path, fit["b2"])
+    except OSError as exc:  # disk full or gone: the old file stays (tomlio writes atomically)
+        raise AuthError(507, f"cannot save b2 to {path}: {exc}") from None
+    message = f"ball friction b2 = {fit['b2']:.4e} N m s/rad saved to {path} ([model] b2)"
+    lab.publish_event({"kind": "calibration", "message": message})
+    return {**status, "saved": {"path": str(path), "b2": fit["b2"]}}
