@@ -234,6 +234,9 @@ function modeHint(st) {
     const sim = st.rig === "sim" ? "; on the simulator it also puts a fallen ball back" : "";
     return `Stopped${why}. Press hold to re-arm the rig${sim}. Then choose a mode.`;
   }
+  if (st.mode === "calibrate" && st.measuring) {
+    return "The teacher is measuring the ball's friction (the beam tilts, the ball rolls): the controls return when it finishes.";
+  }
   if (st.mode === "calibrate") {
     return "The teacher is calibrating the camera (the ball is off the beam): the controls return when it finishes.";
   }

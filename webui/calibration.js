@@ -6,6 +6,7 @@
 const cal = {
   teacher: sessionStorage.getItem("fbb-teacher"),
   status: null, // GET /api/calibration
+  b2: null, // GET /api/calibration/ball-friction
   lab: null, // GET /api/state
   busy: false, // a move/capture is running
   frameUrl: null,
@@ -63,6 +64,13 @@ async function refresh() {
     return;
   }
   render();
+  try {
+    cal.b2 = await tapi("GET", "/api/calibration/ball-friction");
+  } catch (err) {
+    $("b2-prompt").textContent = err.message;
+    return;
+  }
+  renderB2();
 }
 
 function render() {
@@ -244,6 +252,92 @@ for (const input of document.querySelectorAll("input[data-setting]")) {
     }, 150);
   };
 }
+
+// -- the ball's friction b2 -------------------------------------------------------------
+const PHASES = { lift: "taking the ball off", turn: "tilting the beam", place: "placing the ball", record: "recording the ball's roll" };
+
+function renderB2() {
+  const s = cal.b2;
+  const active = Boolean(s && s.active);
+  const finished = Boolean(s && s.number != null && !s.active);
+  $("b2-start-btn").disabled = active;
+  $("b2-cancel-btn").disabled = !active && !finished;
+  $("b2-cancel-btn").textContent = active ? "Cancel" : "Done";
+  const fit = s && s.result;
+  $("b2-save-btn").disabled = !(fit && fit.b2 != null);
+  if (!s || s.number == null) { // none started, or the last one done with
+    $("b2-prompt").textContent = "";
+    $("b2-hands").textContent = "";
+    $("b2-result").textContent = "not measured yet";
+    $("b2-releases").hidden = true;
+    return;
+  }
+  const n = s.tilts.length;
+  $("b2-prompt").textContent = active
+    ? `Release ${s.release} of ${n} (tilt ${fmt(s.tilts[s.release - 1], 3)} rad): ${s.prompt || PHASES[s.phase] || s.phase}`
+    : s.ended ? `Stopped: ${s.ended}.`
+      : fit ? `All ${n} releases recorded.` : `All ${n} releases recorded: fitting b2...`;
+  $("b2-hands").textContent = s.hands === "lab"
+    ? `On the ${cal.lab && cal.lab.rig === "sim" ? "simulated" : "emulated"} rig the lab's own hands place and lift the ball: nothing to do but watch.`
+    : "Do what the prompt says; the measurement goes on when the camera sees it done.";
+  if (!fit) {
+    $("b2-result").textContent = "measuring...";
+    $("b2-releases").hidden = true;
+    return;
+  }
+  if (fit.error) {
+    $("b2-result").textContent = `No b2: ${fit.error}`;
+    return;
+  }
+  const bold = (text) => Object.assign(document.createElement("b"), { textContent: text });
+  $("b2-result").replaceChildren(
+    "b2 = ", bold(`${fit.b2.toExponential(3)} N m s/rad`), ` ± ${fit.b2_ci.toExponential(1)} (95 %); `,
+    `fit RMS residual ${fmt(1e3 * fit.rms_residual, 2)} mm, R² ${fmt(fit.r_squared, 5)}, `,
+    `${fit.frames} frames; level offset ${fmt(1e3 * fit.level_offset, 2)} mrad`,
+  );
+  const body = $("b2-releases").tBodies[0];
+  body.replaceChildren(...fit.releases.map((r) => {
+    const tr = document.createElement("tr");
+    for (const text of [`${r.release}/${n}`, `${fmt(r.tilt, 3)} rad`, r.frames,
+      `${fmt(1e3 * r.rms_residual, 2)} mm`, `${fmt(1e3 * r.d_release, 0)} mm`]) {
+      tr.append(Object.assign(document.createElement("td"), { textContent: String(text) }));
+    }
+    return tr;
+  }));
+  $("b2-releases").hidden = false;
+}
+
+$("b2-start-btn").onclick = async () => {
+  $("b2-error").textContent = "";
+  $("b2-saved").textContent = "";
+  const text = $("b2-tilts").value.trim();
+  const tilts = text ? text.split(/[\s,]+/).filter(Boolean).map(Number) : null;
+  try {
+    if (cal.lab && cal.lab.mode !== "hold") await tapi("POST", "/api/mode", { mode: "hold" });
+    cal.b2 = await tapi("POST", "/api/calibration/ball-friction/start", tilts ? { tilts } : {});
+    renderB2();
+  } catch (err) {
+    $("b2-error").textContent = err.message;
+  }
+};
+
+$("b2-cancel-btn").onclick = async () => {
+  try {
+    await tapi("POST", "/api/calibration/ball-friction/cancel");
+    refresh();
+  } catch (err) {
+    say(err.message);
+  }
+};
+
+$("b2-save-btn").onclick = async () => {
+  try {
+    const res = await tapi("POST", "/api/calibration/ball-friction/save");
+    $("b2-saved").textContent = `Written to ${res.saved.path} ([model] b2); the lab uses it from its next start.`;
+  } catch (err) {
+    $("b2-saved").textContent = err.message;
+  }
+};
 
 refresh();
 setInterval(refresh, 500);

@@ -1,0 +1,70 @@
+"""The b2 measurement on the calibration page in Debian's Chromium, on a simulated rig
+whose ball has the friction the test set: log in, Start, watch the prompt, see b2 and
+the releases, try to write it (the simulated rig has no rig config), Done."""
+
+from __future__ import annotations
+
+import functools
+import re
+
+import pytest
+
+from tests.conftest import TEACHER_PASSWORD, _lab
+from tests.test_ball_friction_page import TILTS, TRUE_B2, sim_core
+from tests.test_browser_teacher import ARGS, CHROMIUM
+
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
+)
+
+
+def test_teacher_measures_b2_on_the_page(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    factory = functools.partial(functools.partial, sim_core)
+    with (
+        _lab(tmp_path, viser_port=None, core_factory=factory) as lab,
+        sync_playwright() as p,
+    ):
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        page = browser.new_page(viewport={"width": 1100, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+
+        page.goto(f"{lab.url}/calibration")
+        page.wait_for_selector("#login-card:not([hidden])")
+        page.fill("#password", TEACHER_PASSWORD)
+        page.click("#login-form button")
+        page.wait_for_selector("#login-card[hidden]", state="attached")
+        page.fill("#b2-tilts", "0.5")  # refused, naming the field and the range
+        page.click("#b2-start-btn")
+        page.wait_for_function("document.getElementById('b2-error').textContent !== ''")
+        refused = page.inner_text("#b2-error")
+        page.fill("#b2-tilts", ", ".join(str(t) for t in TILTS))
+        page.click("#b2-start-btn")  # the lab is balancing: the page puts it in hold first
+        page.wait_for_function(
+            "document.getElementById('b2-prompt').textContent.startsWith('Release 1 of 2')"
+        )
+        hands = page.inner_text("#b2-hands")
+        page.wait_for_function(
+            "document.getElementById('b2-result').textContent.startsWith('b2 =')", timeout=60_000
+        )
+        result = page.inner_text("#b2-result")
+        rows = page.locator("#b2-releases tbody tr").count()
+        page.click("#b2-save-btn")
+        page.wait_for_function("document.getElementById('b2-saved').textContent !== ''")
+        saved = page.inner_text("#b2-saved")
+        page.click("#b2-cancel-btn")  # Done: the measurement is forgotten
+        page.wait_for_function(
+            "document.getElementById('b2-result').textContent === 'not measured yet'"
+        )
+        state = lab.state()
+        browser.close()
+    assert errors == []
+    assert refused.startswith("tilts.0: must be within [-0.15, 0.15] rad"), refused
+    assert "simulated rig the lab's own hands place and lift the ball" in hands
+    b2 = float(re.match(r"b2 = (\S+) N m s/rad", result).group(1))
+    assert b2 == pytest.approx(TRUE_B2, rel=0.10)
+    assert "R² 0.99" in result and rows == 2
+    assert "no rig config" in saved
+    assert state["mode"] == "hold" and not state["measuring"]
