@@ -117,10 +117,9 @@ class Lab:
             else default_allowed_hosts(extra)
         )
         self._planning = asyncio.Semaphore(_PLANNERS)  # a throw flood cannot take every worker
-        #: the calibration page's last b2 fit (the figures, with the measurement's number),
-        #: made once per measurement under the lock
+        #: the calibration page's last b2 fit: the measurement's ``number`` with the
+        #: figures, or ``fitting`` while a worker thread fits it (once per measurement)
         self.ball_friction: dict[str, Any] | None = None
-        self.ball_friction_fit = asyncio.Lock()
 
     @functools.cached_property
     def params(self) -> Params:

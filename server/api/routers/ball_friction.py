@@ -3,8 +3,9 @@
 
 The releases run in the loop process (:mod:`server.rig.ball_friction_session`), one
 ``ball_friction`` command per request, teacher only, as the camera calibration's. Once
-the last release is recorded the status call fits them here, in a worker thread (the
-fit is not for a tick), once per measurement, and keeps the figures for the page. Save
+the last release is recorded the status call starts their fit here, in a worker thread
+(the fit is not for a tick, nor for a request to wait on), once per measurement, and
+keeps the figures for the page. Save
 writes ``[model] b2`` to the rig config the lab runs on (the emulated rig's: the data
 folder's ``emulated-rig.toml``, as the camera calibration); the simulated rig has no
 rig config, so there the result is shown and save says so (409).
@@ -12,6 +13,7 @@ rig config, so there the result is shown and save says so (409).
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter
@@ -26,9 +28,11 @@ from server.api.lab_state import Lab
 from server.api.models import Number
 from server.api.routers.calibration import STATE, WITH_BODY, _Body, call, config_path
 from server.rig.measure import MAX_TILTS, TILT_MAX, TILT_MIN
+from server.runtime import CommandRejected, LoopUnavailable
 
 router = APIRouter()
 _COMMAND = "ball_friction"
+_FITTING: set[asyncio.Task] = set()  # the fits under way (a task needs a reference)
 
 
 def _tilt(value: float) -> float:
@@ -52,21 +56,31 @@ class StartBody(_Body):
 
 
 async def _status(lab: Lab) -> dict[str, Any]:
-    """The loop's status of the measurement, with the fit once all releases are in."""
+    """The loop's status of the measurement; once all releases are in, the fit starts in
+    the background (a status call never waits for it) and ``result`` is its figures."""
     status = await call(lab, "status", command=_COMMAND)
     number = status.get("number")
-    if status.get("done"):
-        async with lab.ball_friction_fit:
-            fit = lab.ball_friction
-            if fit is None or fit["number"] != number:
-                runs = await call(lab, "runs", timeout=10.0, command=_COMMAND)
-                fit = {"number": runs["number"], **await run_in_threadpool(_fit, lab, runs)}
-                lab.ball_friction = fit
-                lab.publish_event({"kind": "calibration", "message": f"ball friction: "
-                                   f"{fit.get('summary') or fit['error']}"})  # fmt: skip
     fit = lab.ball_friction
-    status["result"] = fit if fit is not None and fit["number"] == number else None
+    if status.get("done") and (fit is None or fit["number"] != number):
+        fit = lab.ball_friction = {"number": number, "fitting": True}  # no await before: once
+        task = asyncio.create_task(_fit_in_background(lab, number))
+        _FITTING.add(task)
+        task.add_done_callback(_FITTING.discard)
+    mine = fit is not None and fit["number"] == number
+    status["fitting"] = mine and bool(fit.get("fitting"))
+    status["result"] = fit if mine and not status["fitting"] else None
     return status
+
+
+async def _fit_in_background(lab: Lab, number: int) -> None:
+    try:
+        runs = await call(lab, "runs", timeout=10.0, command=_COMMAND)
+        fit = await run_in_threadpool(_fit, lab, runs)
+    except (AuthError, CommandRejected, LoopUnavailable, TimeoutError) as exc:
+        fit = {"error": f"the releases could not be fetched from the loop: {exc}"}
+    lab.ball_friction = {"number": number, **fit}
+    summary = fit.get("summary") or fit["error"]
+    lab.publish_event({"kind": "calibration", "message": f"ball friction: {summary}"})
 
 
 def _fit(lab: Lab, runs: dict[str, Any]) -> dict[str, Any]:
@@ -108,7 +122,13 @@ async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
     status = await _status(lab)
     fit = status["result"]
     if fit is None or "b2" not in fit:
-        why = fit["error"] if fit else "no measured b2 yet: run the measurement first"
+        why = (
+            fit["error"]
+            if fit
+            else "b2 is still being fitted: a moment"
+            if status["fitting"]
+            else "no measured b2 yet: run the measurement first"
+        )
         raise AuthError(409, f"result: {why}")
     if lab.config.rig == "sim":
         raise AuthError(409, f"rig: the simulated rig has no rig config to write (b2 = "
