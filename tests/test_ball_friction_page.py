@@ -7,6 +7,7 @@ through the real server on a real port: on the simulated rig with a b2 the test 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import time
@@ -104,6 +105,21 @@ def test_stop_cancels_the_measurement_and_the_motor_goes_off():
         lab.b2(action="runs")
     core.apply({"type": "mode", "mode": "hold"})  # re-armed as after any stop
     core.apply({"type": "mode", "mode": "balance"})
+
+
+def test_a_motor_fault_during_the_measurement_trips_the_lab_and_ends_it():
+    """The loop's safety rules stay on while the procedure commands the motor."""
+    core = sim_core(PRESET)
+    lab = Ticker(core)
+    lab.run(0.1)
+    lab.b2(action="start", tilts=TILTS)
+    lab.run(0.5)
+    read = core.rig.read
+    core.rig.read = lambda t: dataclasses.replace(read(t), motor_ok=False, fault="overheated")
+    lab.run(0.02)
+    assert core.safety == {"ok": False, "reason": "motor: overheated"}
+    assert core.rig.actuator.active.stop and lab.samples[-1]["mode"] == "stop"
+    assert "cancelled (stop)" in lab.b2(action="status")["ended"]
 
 
 def test_the_loop_refuses_bad_tilts_naming_the_field():
