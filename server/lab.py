@@ -623,12 +623,14 @@ class LabCore:
         )
 
     def _end_ball_friction(self, why: str) -> None:
-        """The measurement's end, done or not. From calibrate, hold levels the beam and the
-        simulated or emulated rig's ball goes back where the exercise starts it; after a
-        stop nothing moves (hold re-arms as after any stop)."""
+        """The measurement's end, done or not. From calibrate, hold levels the beam; in
+        hold the simulated or emulated rig's ball goes back where the exercise starts it
+        (taken off, it would count as fallen); after a stop nothing moves (hold re-arms as
+        after any stop)."""
         self.ball_friction.cancel(why)
         if self.supervisor.mode == Mode.CALIBRATE:
             self.supervisor.request_mode("hold", self.t, why)
+        if self.supervisor.mode == Mode.HOLD:
             if isinstance(self.rig, SimRig):
                 self.rig.reset(initial_state(self.preset))
             elif hasattr(self.rig, "place_ball"):

@@ -107,6 +107,20 @@ def test_stop_cancels_the_measurement_and_the_motor_goes_off():
     core.apply({"type": "mode", "mode": "balance"})
 
 
+def test_hold_cancels_it_and_the_ball_is_put_back_without_a_trip():
+    core = sim_core(PRESET)
+    lab = Ticker(core)
+    lab.run(0.1)
+    lab.b2(action="start", tilts=TILTS)
+    lab.run(0.3)  # the ball is off while the beam tilts
+    assert core.rig.truth().contact == "lost"
+    core.apply({"type": "mode", "mode": "hold"})
+    lab.run(0.5)
+    assert "cancelled (hold)" in lab.b2(action="status")["ended"]
+    assert core.safety["ok"] and core.supervisor.mode.value == "hold"
+    assert core.rig.truth().contact == "flat" and abs(core.rig.truth().theta) < 0.01
+
+
 def test_a_motor_fault_during_the_measurement_trips_the_lab_and_ends_it():
     """The loop's safety rules stay on while the procedure commands the motor."""
     core = sim_core(PRESET)
