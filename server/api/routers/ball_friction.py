@@ -25,8 +25,8 @@ from server.api.auth import AuthError
 from server.api.deps import Teacher
 from server.api.errors import responses
 from server.api.lab_state import Lab
+from server.api.loop_calls import STATE, WITH_BODY, Body, call, config_path
 from server.api.models import Number
-from server.api.routers.calibration import STATE, WITH_BODY, _Body, call, config_path
 from server.rig.measure import MAX_TILTS, TILT_MAX, TILT_MIN
 from server.runtime import CommandRejected, LoopUnavailable
 
@@ -47,7 +47,7 @@ def _tilt(value: float) -> float:
 Tilt = Annotated[Number, AfterValidator(_tilt)]
 
 
-class StartBody(_Body):
+class StartBody(Body):
     tilts: list[Tilt] | None = Field(
         None, min_length=1, max_length=MAX_TILTS,
         description=f"the beam's tilt for each release, rad ({TILT_MIN:g} to {TILT_MAX:g} in "

@@ -11,24 +11,22 @@ calibration started, the lab not in hold, steps missing) is a 409 saying why.
 from __future__ import annotations
 
 import asyncio
-import importlib
 import time
-from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, HTMLResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from server import tomlio
 from server.api.auth import AuthError
 from server.api.deps import Teacher
-from server.api.errors import BODY, responses
-from server.api.lab_state import Lab
+from server.api.errors import responses
+from server.api.loop_calls import STATE, WITH_BODY, Body, call, config_path
 from server.api.models import bounded
+from server.api.routers import ball_friction
 from server.api.routers.pages import WEBUI
-from server.jsonsafe import json_safe
 from server.limits import Limit
 from server.rig.calibration import Calibration, save_calibration
 from server.rig.calibration_session import (
@@ -37,20 +35,14 @@ from server.rig.calibration_session import (
     SETTLE_TIMEOUT,
     STEPS,
 )
-from server.runtime import CommandRejected, LoopUnavailable
+from server.runtime import CommandRejected
 
-#: fields whose refusal means "not now" (409) rather than "bad value" (422)
-_STATE_FIELDS = ("rig", "action", "mode", "steps")
 _POLL = 0.1  # s between status polls while a capture runs
 
 router = APIRouter()
-STATE = responses(401, 403, 409, 503)  # what a teacher's calibration command can answer
-WITH_BODY = responses(*BODY, 401, 403, 409, 503)
+# the ball-friction measurement's endpoints live beside the camera's, on the same page
+router.include_router(ball_friction.router)
 JPEG = {200: {"content": {"image/jpeg": {}}, "description": "the camera view"}}
-
-
-class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 def _setting(name: str) -> Any:
@@ -59,7 +51,7 @@ def _setting(name: str) -> Any:
     return bounded(Limit(low, high)) | None
 
 
-class SettingsBody(_Body):
+class SettingsBody(Body):
     threshold: _setting("threshold") = Field(None, description="detector threshold, grey levels")
     red_gain: _setting("red_gain") = Field(
         None, description="white balance: red gain relative to green"
@@ -69,32 +61,8 @@ class SettingsBody(_Body):
     )
 
 
-class StepBody(_Body):
+class StepBody(Body):
     step: int = Field(ge=1, le=STEPS, strict=True, description=f"marker step, 1..{STEPS}")
-
-
-async def call(
-    lab: Lab, action: str, timeout: float = 2.0, command: str = "calibration", **args: Any
-) -> Any:
-    """One calibration-page command (``command``: its type) to the loop; a refusal about
-    the state becomes a 409."""
-    if lab.runtime is None:
-        raise LoopUnavailable("the control loop is not running")
-    fut = lab.runtime.submit({"type": command, "action": action, **args})
-    try:
-        result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
-    except CommandRejected as exc:
-        if exc.field in _STATE_FIELDS:
-            raise AuthError(409, f"{exc.field}: {exc.message}") from None
-        raise
-    return result if action == "view" else json_safe(result)  # the view holds bytes
-
-
-def config_path(lab: Lab) -> Path:
-    """Where the calibration is saved: the rig config, or the data folder's
-    ``emulated-rig.toml`` for the emulated rig."""
-    rig = lab.config.rig
-    return Path(rig) if rig.endswith(".toml") else lab.config.data_dir / f"{rig}-rig.toml"
 
 
 @router.get("/calibration", response_class=HTMLResponse, include_in_schema=False)
@@ -188,7 +156,3 @@ async def calibration_save(lab: Teacher) -> dict[str, Any]:
 async def calibration_finish(lab: Teacher) -> dict[str, Any]:
     """End calibrating: the beam goes back to level (the emulated rig's ball comes back)."""
     return await call(lab, "finish")
-
-
-# the ball-friction measurement's endpoints live beside the camera's, on the same page
-router.include_router(importlib.import_module("server.api.routers.ball_friction").router)
