@@ -56,7 +56,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def apply_values(preset: Preset, params: Params, values: dict[str, Any]) -> tuple[Preset, Params]:
-    """Overrides by key: a gain name, ``sensor.<setting>`` or ``params.<field>``."""
+    """Overrides by key: a gain name, ``twin``, ``sensor.<setting>`` or ``params.<field>``."""
     data = preset.to_dict()
     param_changes: dict[str, Any] = {}
     for key, value in values.items():
@@ -72,8 +72,10 @@ def apply_values(preset: Preset, params: Params, values: dict[str, Any]) -> tupl
             data.setdefault("sensor", {})[key[7:]] = value
         elif key in data["gains"]:
             data["gains"][key]["value"] = value
+        elif key == "twin":  # the model beside the rig on or off (checked by the preset)
+            data["twin"] = value
         else:
-            valid = [*sorted(data["gains"]), "sensor.<setting>", "params.<field>"]
+            valid = [*sorted(data["gains"]), "twin", "sensor.<setting>", "params.<field>"]
             raise PresetError(key, f"unknown key for --set; valid: {', '.join(valid)}")
     return Preset.from_dict(data, source=preset.source), params.replace(**param_changes)
 

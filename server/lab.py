@@ -30,7 +30,7 @@ from server.rig.torque_constant import TorqueCheck, commands_torque, torque_mode
 from server.rig_io import CommandRefused, MotorCommand
 from server.rigs import initial_state, make_rig
 from server.telemetry import make_sample
-from server.twin import Twin
+from server.twin import NO_PREDICTION, Twin
 from sim.params import Params
 
 #: Beyond this beam angle from the level of the face that is up (0 for the top face, pi
@@ -140,6 +140,8 @@ class LabCore:
                 "message": f"model: {preset.model!r} applies to the simulated rig only; the "
                 f"{self.rig.kind} rig is the real world (its physics are its own)",
             })  # fmt: skip
+        if not preset.twin:  # a twin switched on again starts afresh
+            self.twin.forget()
         self.preset = preset
         self.plans = throw_plans(preset, self.params) if plans is None else plans
         self.revolve = revolve
@@ -216,7 +218,10 @@ class LabCore:
         d_ref = tk.action.d_ref if not math.isnan(tk.action.d_ref) else sup.d_ref
         sample = make_sample(t, tk.mode.value, r, tk.estimate, tk.action, tk.theta_ref, d_ref,
                              cmd, truth)  # fmt: skip
-        sample.update(self.twin.update(sample, cmd, tk.estimate))
+        if self.preset.twin:
+            sample.update(self.twin.update(sample, cmd, tk.estimate, sup.state_estimate))
+        else:  # switched off: no model run in the loop (its cost: benchmarks/twin_cost.py)
+            sample.update(NO_PREDICTION)
         self.rig.advance(t + self.period)
         return sample
 
@@ -388,6 +393,11 @@ class LabCore:
         then the motor off; the twin runs the model from the same measured start for
         :data:`DROP_DURATION` (the telemetry's ``theta_twin``/``d_twin`` beside the
         measurement) and reports the residual."""
+        if not self.preset.twin:
+            raise CommandError(
+                "twin", "the drop runs the model beside the rig, and this exercise turns it "
+                "off (twin = false in its preset)",
+            )  # fmt: skip
         d = c.get("d", 0.03)
         if (refusal := limits.DROP.refusal(d)) is not None:
             raise CommandError("d", refusal)

@@ -87,6 +87,10 @@ class Preset:
     #: simplifications kept), so an exercise can compare the two in closed loop; the
     #: controllers are the same either way. Only the simulated rig has a choice.
     model: str = "exact"
+    #: the lab's model run beside the rig in every mode (server.twin: the telemetry's
+    #: *_twin columns, the 3D view's ghost, the residual's events); false turns it off
+    #: (a python model step per tick less in the loop: benchmarks/twin_cost.py)
+    twin: bool = True
 
     # -- loading ------------------------------------------------------------------------
     @classmethod
@@ -109,6 +113,7 @@ class Preset:
         known = {
             "name", "title", "pipeline", "modes", "initial_mode", "gains", "reference",
             "sensor", "program", "duration", "criteria", "handout", "description", "model",
+            "twin",
         }  # fmt: skip
         _no_unknown("preset", data, known)
         name = data.get("name")
@@ -159,12 +164,16 @@ class Preset:
         model = data.get("model", "exact")
         if model not in MODELS:
             raise PresetError("model", f"must be one of {', '.join(MODELS)}, got {model!r}")
+        twin = data.get("twin", True)
+        if not isinstance(twin, bool):
+            raise PresetError("twin", f"must be true or false, got {twin!r}")
         return cls(
             name=name, title=data.get("title", name), pipeline=pipeline, modes=modes,
             initial_mode=initial_mode, gains=gains, d_min=d_min, d_max=d_max,
             d_initial=d_initial, ball_initial=ball, sensor=sensor, program=program,
             duration=duration, criteria=criteria, handout=handout,
             description=data.get("description", ""), source=source, model=model,
+            twin=twin,
         )  # fmt: skip
 
     # -- derived ------------------------------------------------------------------------
@@ -230,6 +239,8 @@ class Preset:
             out["duration"] = self.duration
         if self.model != "exact":
             out["model"] = self.model
+        if not self.twin:
+            out["twin"] = False
         out["gains"] = {
             k: {kk: vv for kk, vv in asdict(g).items() if vv not in ("", math.inf, -math.inf)}
             for k, g in self.gains.items()

@@ -47,12 +47,18 @@ COLUMN_MEANINGS: dict[str, str] = {
     "d_dot_estimate": "controller: the ball velocity the mode used, m/s",
     "tau_command": "controller: the torque commanded (feed-forward in position mode), N m",
     "theta_twin": "model: the beam angle the lab's model predicts for now, run forward "
-    "from the estimate of up to 0.5 s before on the reported torques (empty without a "
-    "ball on a face to start from), rad",
-    "d_twin": "model: the ball position the model predicts for now, likewise, m",
+    "from the estimate of up to 0.5 s before on the reported torques (empty without an "
+    "estimate to start from, or with the preset's twin = false), rad",
+    "d_twin": "model: the ball position the model predicts for now, likewise, on the face it "
+    "is on (beam-frame, as `d`; empty with the model's ball on an end or in flight), m",
     "d_estimator": "controller, thesis pipeline: the estimator's (7.2)-(7.3) d between "
     "frames, before the moving mean (d_estimate is after it: Fig. 7.2's three curves "
     "with d_measured), m",
+    "alpha_twin": "model: the ball angle the model predicts for now on the end it is on "
+    "(sim.geometry's: 0 at the tip, counter-clockwise, on either end; empty off an end), rad",
+    "ball_x_twin": "model: the ball centre x the model predicts for now, on a face, on an "
+    "end or in flight (as `ball_x`: the 3D view's ghost ball), m",
+    "ball_y_twin": "model: the ball centre y, likewise, m",
 }
 COLUMNS = tuple(COLUMN_MEANINGS)
 #: The columns only a simulated world has.

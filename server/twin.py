@@ -1,24 +1,34 @@
 """The model beside the rig: a digital twin that predicts, and says where the rig left it.
 
-Every :data:`HORIZON` seconds the twin takes the loop's estimate of the state (the beam
-from the encoder, the ball from the twin's own delay-compensating Kalman filter, the
-LQR pipeline's, whatever pipeline the exercise runs) and runs the lab's model forward on
-the loop's commands, tick by tick, until the next restart: a noise-free simulated rig
+Every :data:`HORIZON` seconds (:data:`HORIZONS` for the tip) the twin takes the loop's
+estimate of the state and runs the lab's model forward on the loop's commands, tick by
+tick, until the next restart: a noise-free simulated rig
 (:class:`~server.rig.simrig.SimRig`, its motor controller's position loop included, so a
-position-mode command acts as it does inside the motor). Each tick it gives
-its prediction for now (``theta_twin``, ``d_twin``); at the end of each horizon it
-compares the prediction with the measurement (the encoder, the camera's newest d at its
-capture time). Where the two part by more than :data:`THETA_BOUND` or :data:`D_BOUND`
-it raises an event: a teaching tool (where the model is wrong) and a fault detector (a
-slipping coupling, a ball that sticks). It predicts in hold and balance (and the open-loop
-drop); without a ball on a face to start from (no ball seen, the ball on an end or in
-flight: a throw, a revolve, the rounded end) there is no prediction: the ball's weight
-acts on the beam, and a beam-only model would part from the rig at once.
+position-mode command acts as it does inside the motor).
+The estimate is, in hold and balance (and the open-loop drop), the encoder's beam and
+the twin's own delay-compensating Kalman filter's ball on the face, whatever pipeline
+the exercise runs; in a throw, a revolve and on the rounded end it is the running
+behaviour's own estimator's whole hybrid state (the model predictor's through lift-off,
+flight, the catch and over the end; the tip filter's alpha), taken into the world's
+frame (:meth:`~server.control.supervisor.Supervisor.state_estimate`), so the prediction
+follows the ball off the face. Each tick it gives its prediction for now
+(:data:`TWIN_COLUMNS`: the beam, ``d`` on a face, ``alpha`` on an end, the ball's centre
+everywhere); at the end of each horizon it compares the prediction with the measurement
+(the encoder; the camera's newest frame at its capture time: its d on a face in hold
+and balance, its ball centre's distance from the model's in a manoeuvre). Where the two
+part by more than the mode's :data:`BOUNDS` it raises an event: a teaching tool (where
+the model is wrong) and a fault detector (a slipping coupling, a ball that sticks).
+Without an estimate to start from (no ball seen, a revolve waiting for a calm beam, the
+rounded end's PID, whose estimator keeps no rate) there is no prediction: the ball's
+weight acts on the beam, and a beam-only model would part from the rig at once. A
+preset's ``twin = false`` turns it off (its columns empty, no model run: its cost is a
+python SimRig step per tick, ``benchmarks/twin_cost.py``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -30,10 +40,15 @@ from server.rig.simrig import SimRig
 from server.rig_io import MotorCommand
 from sim import Params, linearize
 from sim.sensors import SensorSettings
+from sim.state import State
 
 NAN = math.nan
 #: Seconds each prediction runs before the twin starts again from the estimate.
 HORIZON = 0.3
+#: Shorter horizons: on the tip the ball sits on an unstable equilibrium (9.7 rad/s), so
+#: an estimate's error grows 18-fold in 0.3 s: there the lab's own model's ball parted
+#: by 68-94 mm (the shipped exercise on its solution's b2, seeds 0-1), in 0.1 s by 4.4 mm.
+HORIZONS = {"balance_round": 0.1}
 #: Residuals at a horizon's end beyond which the rig has left its model: beam angle, rad;
 #: ball position, m. On its own model, steps of the reference gave at most 0.023 rad and
 #: 2 mm (thesis-pid, the revolve's LQR) and 0.088 rad and 4.3 mm (ex04's printed gains,
@@ -41,12 +56,33 @@ HORIZON = 0.3
 #: heavier 0.19-1.2 rad.
 THETA_BOUND = 0.15
 D_BOUND = 0.015
+#: The bounds per mode: beam angle, rad; the ball, m (in hold and balance its d, as
+#: above; in the manoeuvres, seeded from the behaviour's own estimator, the camera's ball
+#: centre's distance from the model's at the frame's capture time, on a face, on an end
+#: and in flight alike). Measured on the shipped exercises on the sim rig, seeds 0-4
+#: (tests/test_twin.py runs seed 0), on the lab's own model and on a beam 25 % heavier:
+#: throw (throw and ex08, 10 runs; a catch a tick early or late moves the ball most):
+#: own at most 0.14 rad and 15 mm, heavier 0.086-0.64 rad and 28-186 mm (caught in every
+#: run, by the ball); revolve: own 0.009 rad and 1.2 mm, heavier 0.022-0.29
+#: rad and 3.7-20 mm where it turned (in one run its friction fit stopped it before the
+#: turn: 0.008 rad, 0.9 mm); rounded end (0.1 s horizon): on the solution's b2 own
+#: 0.009 rad and 4.4 mm, on the default b2 (the ball walks off) 0.001 rad and 1.6 mm,
+#: heavier 0.023-0.11 rad (the ball 1-10 mm: the beam is what tells).
+BOUNDS = {"hold": (THETA_BOUND, D_BOUND), "balance": (THETA_BOUND, D_BOUND),
+          "throw": (0.25, 0.025), "revolve": (0.02, 0.003),
+          "balance_round": (0.02, 0.01)}  # fmt: skip
 #: At most one event per this many seconds (a rig that left its model stays left).
 EVENT_GAP = 5.0
-#: The modes the twin predicts in: the ball on a face, where its filter's flat-face model
-#: holds (in a throw, a revolve or on the rounded end the ball leaves the face, and a
-#: prediction started from the face's filter would part from a rig that is right).
+#: The modes the twin's own filter starts it in: the ball on a face, where its flat-face
+#: model holds (in a throw, a revolve or on the rounded end the ball leaves the face, and
+#: a prediction started from the face's filter would part from a rig that is right).
 PREDICTED_MODES = ("hold", "balance")
+#: The modes the running behaviour's own estimator starts it in (the ball anywhere).
+SEEDED_MODES = ("throw", "revolve", "balance_round")
+#: The twin's telemetry columns (server.telemetry): the beam, the ball's d on a face,
+#: alpha on an end, its centre in the world (every contact: the 3D view's ghost).
+TWIN_COLUMNS = ("theta_twin", "d_twin", "alpha_twin", "ball_x_twin", "ball_y_twin")
+NO_PREDICTION = dict.fromkeys(TWIN_COLUMNS, NAN)
 #: Frames the filter takes after a (re)start before its speed is good enough to start
 #: from (it starts at rest: a rolling ball's first prediction would part at once).
 SETTLE_FRAMES = 6
@@ -63,7 +99,9 @@ class Twin:
         self._horizon = HORIZON  # the running prediction's length, s
         self._following = False  # the running prediction is a drop's: judged, reported
         self._t0 = -math.inf
-        self._path: list[tuple[float, float]] = []  # (t, predicted d) since the restart
+        #: (t, predicted d, ball x, ball y) since the restart
+        self._path: list[tuple[float, float, float, float]] = []
+        self._mode = ""  # the mode the running prediction started in
         self._last_event = -math.inf
         A, B = linearize("balancing", params)
         self._kalman = BallKalman(A, B)
@@ -72,31 +110,45 @@ class Twin:
         self._seq = -1
         self._frame = FaceFrame()  # the face the filter runs on (a revolve turns it over)
         self.events: list[dict[str, Any]] = []
-        #: the newest horizon's residuals (measured - predicted): beam rad, ball m
-        self.residual = {"theta": NAN, "d": NAN}
+        #: the newest judged horizon (a new dict each): the mode it started in and the
+        #: residuals (measured - predicted): beam rad, ball d m, ball centre distance m
+        self.residual: dict[str, Any] = {"mode": "", "theta": NAN, "d": NAN, "ball": NAN}
+        #: ticks the model has run (each one python SimRig step: the twin's cost)
+        self.ticks = 0
 
-    def update(self, sample: dict[str, Any], cmd: MotorCommand, est: Estimate) -> dict[str, float]:
+    def update(
+        self,
+        sample: dict[str, Any],
+        cmd: MotorCommand,
+        est: Estimate,
+        estimate: Callable[[], State | None] = lambda: None,
+    ) -> dict[str, float]:
         """The twin's columns for one tick: ``sample`` its telemetry (``t``, ``mode``,
-        ``theta``, ``theta_dot``, ``tau``, ``d_measured``), ``cmd`` its motor command,
-        ``est`` the supervisor's estimate (the newest frame's number and capture time)."""
+        ``theta``, ``theta_dot``, ``tau``, ``d_measured``, ``ball_x_measured``,
+        ``ball_y_measured``), ``cmd`` its motor command, ``est`` the supervisor's estimate
+        (the newest frame's number and capture time), ``estimate`` the running behaviour's
+        whole state in the world (called at a restart in :data:`SEEDED_MODES`)."""
         t = float(sample["t"])
         self._track(sample, est)
         if self._running and t - self._t0 >= self._horizon - 1e-9:
-            if self._following or sample.get("mode") in PREDICTED_MODES:
+            if self._following or sample.get("mode") == self._mode:
                 self._judge(sample, est.t_capture)
             self._running = False
         if not self._running:
-            self._running = self._seed(sample)
-            self._t0 = t
+            self._running = self._seed(sample, estimate)
+            self._t0, self._mode = t, str(sample.get("mode"))
             self._path = []
+            if not self._following:
+                self._horizon = HORIZONS.get(self._mode, HORIZON)
             if not self._running:
                 self._horizon, self._following = HORIZON, False
         if not self._running:
-            return {"theta_twin": NAN, "d_twin": NAN}
+            return dict(NO_PREDICTION)
         world = self._world
         st = world.truth()
-        predicted = {"theta_twin": st.theta, "d_twin": st.d if st.contact == "flat" else NAN}
-        self._path.append((t, predicted["d_twin"]))
+        predicted = dict(zip(TWIN_COLUMNS, (st.theta, st.d, st.alpha, st.x, st.y), strict=True))
+        self._path.append((t, st.d, st.x, st.y))
+        self.ticks += 1
         world.command(cmd)
         world.advance(world.t + self.period)
         return predicted
@@ -149,12 +201,22 @@ class Twin:
         k = self._frame.d_sign
         return k * self._kalman.d, k * self._kalman.d_dot
 
-    def _seed(self, s: dict[str, Any]) -> bool:
-        """Put the twin's world at the estimate; False when the ball is not known to be
-        on a face (or the motor is off)."""
+    def _seed(self, s: dict[str, Any], estimate: Callable[[], State | None]) -> bool:
+        """Put the twin's world at the estimate; False without one (the ball not known to
+        be on a face in hold and balance, no behaviour's estimate, the motor off)."""
+        mode = s.get("mode")
+        if mode in SEEDED_MODES and not self._following:
+            st = estimate()
+            if st is None:
+                return False
+            try:  # the model's range (the ball on its face or end, in flight off the beam)
+                self._world.reset(st)
+            except ValueError:
+                return False
+            return True
         theta, omega = float(s["theta"]), float(s["theta_dot"])
         d, d_dot = self._ball(s)
-        other = s.get("mode") not in PREDICTED_MODES and not self._following
+        other = mode not in PREDICTED_MODES and not self._following
         if other or not all(map(math.isfinite, (theta, omega, d, d_dot))):
             return False
         if abs(d) > 0.5 * self.params.d1:
@@ -168,13 +230,18 @@ class Twin:
         """Compare the ended horizon's prediction with the measurement; raise an event
         when they part beyond the bounds."""
         theta_res = float(s["theta"]) - self._world.truth().theta
-        d_res = NAN
-        d_cam = float(s.get("d_measured", NAN))
+        d_res = ball_res = NAN
         times = np.array([p[0] for p in self._path])
-        if math.isfinite(d_cam) and len(times) and times[0] <= t_cap <= times[-1]:
-            d_pred = float(np.interp(t_cap, times, [p[1] for p in self._path]))
-            d_res = d_cam - d_pred
-        self.residual = {"theta": theta_res, "d": d_res}
+        if len(times) and times[0] <= t_cap <= times[-1]:
+            path = np.array(self._path)
+            d_cam = float(s.get("d_measured", NAN))
+            if math.isfinite(d_cam):
+                d_res = d_cam - float(np.interp(t_cap, times, path[:, 1]))
+            cam = float(s.get("ball_x_measured", NAN)), float(s.get("ball_y_measured", NAN))
+            if all(map(math.isfinite, cam)):
+                model = (float(np.interp(t_cap, times, path[:, k])) for k in (2, 3))
+                ball_res = math.dist(cam, model)
+        self.residual = {"mode": self._mode, "theta": theta_res, "d": d_res, "ball": ball_res}
         t = float(s["t"])
         if self._following:
             self._following, self._horizon = False, HORIZON
@@ -187,16 +254,20 @@ class Twin:
                 "theta_residual": theta_res, "d_residual": d_res,
             })  # fmt: skip
             return
+        theta_bound, ball_bound = BOUNDS[self._mode]
         parted = []
-        if abs(theta_res) > THETA_BOUND:
-            parted.append(f"the beam {theta_res:+.3f} rad (bound {THETA_BOUND:g})")
-        if math.isfinite(d_res) and abs(d_res) > D_BOUND:
-            parted.append(f"the ball {1e3 * d_res:+.1f} mm (bound {1e3 * D_BOUND:g} mm)")
+        if abs(theta_res) > theta_bound:
+            parted.append(f"the beam {theta_res:+.3f} rad (bound {theta_bound:g})")
+        if self._mode in PREDICTED_MODES and math.isfinite(d_res) and abs(d_res) > ball_bound:
+            parted.append(f"the ball {1e3 * d_res:+.1f} mm (bound {1e3 * ball_bound:g} mm)")
+        elif self._mode in SEEDED_MODES and ball_res > ball_bound:
+            parted.append(f"the ball {1e3 * ball_res:.1f} mm from the model's "
+                          f"(bound {1e3 * ball_bound:g} mm)")  # fmt: skip
         if parted and t - self._last_event >= EVENT_GAP:
             self._last_event = t
             self.events.append({
                 "kind": "twin", "t": t,
                 "message": f"the rig left its model: {' and '.join(parted)} off the "
-                f"prediction {HORIZON:g} s ahead",
-                "theta_residual": theta_res, "d_residual": d_res,
+                f"prediction {self._horizon:g} s ahead in {self._mode}",
+                "theta_residual": theta_res, "d_residual": d_res, "ball_residual": ball_res,
             })  # fmt: skip

@@ -244,11 +244,34 @@ def ghost_ball_position(theta: float, d: float, p: Params) -> tuple[float, float
     return d * math.cos(theta) - up * math.sin(theta), d * math.sin(theta) + up * math.cos(theta)
 
 
+def twin_ball_position(sample: dict[str, Any], p: Params) -> tuple[float, float]:
+    """Where to draw the twin's ball, m: the model's ball centre (``ball_x_twin``,
+    ``ball_y_twin``: on a face, on an end, in flight), else (a recording from before those
+    columns) from ``theta_twin`` and ``d_twin`` on the face; NaN without a prediction."""
+    x, y = float(sample.get("ball_x_twin", math.nan)), float(sample.get("ball_y_twin", math.nan))
+    if math.isfinite(x) and math.isfinite(y):
+        return x, y
+    theta, d = float(sample.get("theta_twin", math.nan)), float(sample.get("d_twin", math.nan))
+    if math.isfinite(theta) and math.isfinite(d):
+        return ghost_ball_position(theta, d, p)
+    return math.nan, math.nan
+
+
 def replay_frame(data: dict[str, np.ndarray], t: float) -> tuple[dict[str, Any], list]:
     """The sample of a loaded recording at ``t`` s from its start, and its last 1 s trail."""
     i = int(np.clip(np.searchsorted(data["t"], t), 0, len(data["t"]) - 1))
     j = int(np.searchsorted(data["t"], data["t"][i] - 1.0))
-    keys = ("theta", "ball_x", "ball_y", "d_ref", "contact", "theta_twin", "d_twin")
+    keys = (
+        "theta",
+        "ball_x",
+        "ball_y",
+        "d_ref",
+        "contact",
+        "theta_twin",
+        "d_twin",
+        "ball_x_twin",
+        "ball_y_twin",
+    )
     sample = {k: data[k][i] for k in keys if k in data}
     trail = list(zip(data["ball_x"][j : i + 1], data["ball_y"][j : i + 1], strict=True))
     return sample, trail
@@ -337,10 +360,9 @@ class Scene:
             n.ghost.visible = math.isfinite(ghost)
             if n.ghost.visible:
                 n.ghost.wxyz = beam_wxyz(ghost)
-            d_twin = float(s.get("d_twin", math.nan))
-            n.ghost_ball.visible = math.isfinite(ghost) and math.isfinite(d_twin)
+            gx, gy = twin_ball_position(s, self.params)
+            n.ghost_ball.visible = math.isfinite(ghost) and math.isfinite(gx)
             if n.ghost_ball.visible:
-                gx, gy = ghost_ball_position(ghost, d_twin, self.params)
                 n.ghost_ball.position = (gx, 0.0, gy)
 
     # -- one lab page's own replay --------------------------------------------------------

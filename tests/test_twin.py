@@ -9,14 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from server.headless import find_preset
+from server.commands import CommandError
+from server.control.face_frame import FaceFrame
+from server.headless import apply_overrides, find_preset
 from server.lab import LabCore
 from server.loop import run_virtual
-from server.presets import Preset
+from server.presets import Preset, PresetError
 from server.rig.simrig import SimRig
+from server.rigs import make_rig
 from server.telemetry import COLUMNS
-from server.twin import D_BOUND, HORIZON, THETA_BOUND
-from sim import Params
+from server.twin import BOUNDS, D_BOUND, HORIZON, THETA_BOUND, TWIN_COLUMNS
+from sim import Params, Plant, State
 
 PARAMS = Params.thesis()
 
@@ -99,3 +102,125 @@ def test_on_the_emulated_rig_the_twin_agrees_as_on_the_simulated_one():
         lab.rig.close()
     assert _worst(residuals, "theta") < THETA_BOUND / 4 and _worst(residuals, "d") < D_BOUND / 4
     assert events == []
+
+
+# -- the manoeuvres: the behaviour's own estimator seeds the twin -------------------------
+def _manoeuvre(name: str, seconds: float, params: Params = PARAMS, world: Params | None = None):
+    """``seconds`` of the shipped preset ``name`` on the sim rig (``world``: its physics,
+    default the lab's model); (samples, (mode, residual) per judged horizon, twin events)."""
+    preset = find_preset(name)
+    lab = LabCore(preset, rig=make_rig("sim", preset, world or params), params=params)
+    rows, judged = [], []
+    last = [None]
+
+    def on(sample: dict) -> None:
+        rows.append(sample)
+        if lab.twin.residual is not last[0]:  # a new horizon was judged
+            last[0] = lab.twin.residual
+            judged.append(lab.twin.residual)
+
+    run_virtual(lab, seconds, on_sample=on)
+    events = [e for e in lab.drain_events() if e["kind"] == "twin"]
+    return rows, judged, events
+
+
+#: (preset, seconds, parameters): the shipped manoeuvre exercises on the lab's own model
+#: (the rounded end with its solution's identified ball friction, on which it holds)
+MANOEUVRES = [
+    ("throw", "throw", 5.5, PARAMS),
+    ("revolve", "revolve", 6.0, PARAMS),
+    ("balance-round", "balance_round", 3.0, PARAMS.replace(b2=2.574e-6)),
+]
+
+
+@pytest.mark.parametrize(
+    ("name", "mode", "seconds", "params"), MANOEUVRES, ids=[m[1] for m in MANOEUVRES]
+)
+def test_in_a_manoeuvre_the_twin_predicts_from_the_behaviour_s_estimate_within_its_bounds(
+    name, mode, seconds, params
+):
+    rows, judged, events = _manoeuvre(name, seconds, params)
+    inside = [r for r in rows if r["mode"] == mode]
+    assert inside, f"{mode} never ran"
+    predicted = [r for r in inside if math.isfinite(r["theta_twin"])]
+    assert len(predicted) > 0.8 * len(inside)
+    assert all(math.isfinite(r["ball_x_twin"]) for r in predicted)
+    off_face = [r for r in predicted if math.isnan(r["d_twin"])]
+    on_end = [r for r in predicted if math.isfinite(r["alpha_twin"])]
+    if name == "throw":  # the model's ball in flight: neither on a face nor on an end
+        assert any(math.isnan(r["alpha_twin"]) for r in off_face)
+    else:  # over the end (revolve) and on the tip (balance_round)
+        assert on_end and all(math.isnan(r["d_twin"]) for r in on_end)
+    theta_bound, ball_bound = BOUNDS[mode]
+    mine = [j for j in judged if j["mode"] == mode]
+    assert len(mine) >= 4
+    assert max(abs(j["theta"]) for j in mine) < theta_bound
+    assert np.nanmax([j["ball"] for j in mine]) < ball_bound
+    assert events == []
+
+
+def test_a_beam_heavier_than_modelled_raises_the_twin_event_on_the_rounded_end():
+    params = PARAMS.replace(b2=2.574e-6)
+    _, judged, events = _manoeuvre(
+        "balance-round", 3.0, params, params.replace(I1=1.25 * PARAMS.I1)
+    )
+    beam = max(abs(j["theta"]) for j in judged if j["mode"] == "balance_round")
+    assert beam > BOUNDS["balance_round"][0]
+    assert events, "no twin event"
+    assert events[0]["message"].startswith("the rig left its model:")
+    assert "balance_round" in events[0]["message"]
+
+
+def test_the_switch_turns_the_twin_off_its_columns_empty_and_its_model_never_run():
+    data = find_preset("throw").to_dict()
+    lab = LabCore(Preset.from_dict({**data, "twin": False}))
+    rows: list[dict] = []
+    run_virtual(lab, 4.0, on_sample=rows.append)
+    for col in TWIN_COLUMNS:
+        assert all(math.isnan(r[col]) for r in rows), col
+    assert lab.twin.ticks == 0
+    assert Preset.from_dict({**data, "twin": False}).to_dict()["twin"] is False
+
+
+def test_the_switch_must_be_true_or_false_in_a_preset_and_on_the_command_line():
+    data = find_preset("throw").to_dict()
+    with pytest.raises(PresetError, match=r"^twin: must be true or false, got 'no'"):
+        Preset.from_dict({**data, "twin": "no"})
+    off, _ = apply_overrides(find_preset("throw"), PARAMS, ["twin=false"])
+    assert off.twin is False and find_preset("throw").twin is True
+    with pytest.raises(PresetError, match=r"^twin: must be true or false, got 1"):
+        apply_overrides(find_preset("throw"), PARAMS, ["twin=1"])
+
+
+def test_the_drop_without_the_twin_is_refused_naming_the_switch():
+    lab = LabCore(Preset.from_dict({**find_preset("thesis-pid").to_dict(), "twin": False}))
+    lab.apply({"type": "mode", "mode": "hold"})
+    with pytest.raises(CommandError, match="twin"):
+        lab.apply({"type": "drop", "d": 0.03})
+
+
+@pytest.mark.parametrize(
+    "frame", [FaceFrame(0.0, -1.0), FaceFrame(math.pi, 1.0), FaceFrame(math.pi, -1.0)]
+)
+@pytest.mark.parametrize(
+    "state",
+    [
+        State("flat", 0.1, 0.3, d=0.04, d_dot=-0.05),
+        State("flat", 3.0, -0.2, d=-0.02, d_dot=0.1, face="bottom"),
+        State("rounded", 1.4, 0.5, alpha=0.2, alpha_dot=-1.0),
+        State("rounded", -1.2, 0.1, alpha=-0.3, alpha_dot=0.4, end="left"),
+        State("flight", 0.05, 1.0, x=0.03, y=0.06, x_dot=0.2, y_dot=-0.4, spin=5.0),
+    ],
+    ids=["top", "bottom", "right-end", "left-end", "flight"],
+)
+def test_a_behaviour_s_state_taken_into_the_world_puts_the_ball_at_the_frame_s_image(frame, state):
+    """The revolve's predictor runs in its face frame; the twin starts from its state in
+    the world: the same ball (world x mirrored by the frame's sign, y the same) on the
+    beam at the frame's angle, whatever its contact."""
+    inside = Plant(PARAMS, x0=state).state
+    world = Plant(PARAMS, x0=frame.state(state)).state
+    assert world.contact == state.contact
+    assert frame.theta(world.theta) == pytest.approx(state.theta)
+    assert frame.sign * world.theta_dot == pytest.approx(state.theta_dot)
+    mirrored = (frame.sign * world.x, world.y, frame.sign * world.x_dot, world.y_dot)
+    assert mirrored == pytest.approx((inside.x, inside.y, inside.x_dot, inside.y_dot), abs=1e-12)

@@ -167,3 +167,23 @@ def test_the_twin_is_a_ghost_beside_the_beam_and_the_reference_sits_on_the_face_
     assert n.ref.position[2] < 0
     bx, by = ghost_ball_position(math.pi, 0.03, p)
     assert by == pytest.approx(p.R) and bx == pytest.approx(-0.03)  # up, mirrored as seen
+
+
+def test_the_twin_s_ball_is_drawn_where_the_model_has_it_on_an_end_and_in_flight(scene):
+    """Issue 16: in a manoeuvre the model's ball leaves the face (d_twin empty); the
+    ghost ball is drawn at the model's ball centre (ball_x_twin, ball_y_twin) then, on the
+    tip of the upright beam or in the air above it, and hidden without one."""
+    p = scene.params
+    live = {"theta": 1.5, "d_ref": math.nan, "ball_x": 0.1, "ball_y": 0.0, "contact": "rounded"}
+    th = 0.5 * math.pi + 0.02  # the ball on the right end's tip (alpha 0), beam upright
+    tip = ((0.5 * p.d1 + p.R) * math.cos(th), (0.5 * p.d1 + p.R) * math.sin(th))
+    on_end = {"theta_twin": th, "d_twin": math.nan, "alpha_twin": 0.0}
+    scene.update({**live, **on_end, "ball_x_twin": tip[0], "ball_y_twin": tip[1]}, [])
+    n = scene.nodes
+    assert n.ghost.visible and n.ghost_ball.visible
+    assert tuple(n.ghost_ball.position) == pytest.approx((tip[0], 0.0, tip[1]))
+    flight = {"theta_twin": 0.1, "d_twin": math.nan, "ball_x_twin": 0.03, "ball_y_twin": 0.05}
+    scene.update({**live, **flight}, [])
+    assert n.ghost_ball.visible and tuple(n.ghost_ball.position) == pytest.approx((0.03, 0.0, 0.05))
+    scene.update({**live, **flight, "ball_x_twin": math.nan, "ball_y_twin": math.nan}, [])
+    assert n.ghost.visible and not n.ghost_ball.visible

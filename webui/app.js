@@ -7,7 +7,8 @@ const MAX_POINTS = 200 * WINDOW_S;
 const DEG = 180 / Math.PI;
 //: the plotted telemetry columns and their display scale (SI -> mm, degrees)
 const PLOTTED = { t: 1, d: 1000, d_measured: 1000, d_ref: 1000, theta: DEG, theta_ref: DEG,
-  tau: 1, alpha: DEG, alpha_measured: DEG, d_twin: 1000, theta_twin: DEG };
+  tau: 1, alpha: DEG, alpha_measured: DEG, d_twin: 1000, theta_twin: DEG,
+  alpha_twin: DEG };
 const noColumns = () => Object.fromEntries(Object.keys(PLOTTED).map((k) => [k, []]));
 
 const app = {
@@ -679,7 +680,7 @@ const PLOTS = [ // id, title, the y axis's symbol and unit, the traces' columns 
     [["theta", "θ"], ["theta_ref", "θ_ref"], ["theta_twin", "θ model"]]],
   ["plot-tau", "motor torque (reported)", "τ", "N m", [["tau", "τ"]]],
   ["plot-alpha", "ball on the rounded end", "α", "deg",
-    [["alpha_measured", "α camera"], ["alpha", "α true (sim)"]]],
+    [["alpha_measured", "α camera"], ["alpha", "α true (sim)"], ["alpha_twin", "α model"]]],
 ];
 //: points drawn per trace: the 15 s window at 40 Hz, about 2 px apart at 1366 px
 const MAX_DRAWN = 600;

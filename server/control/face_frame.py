@@ -21,6 +21,9 @@ from dataclasses import dataclass, replace
 
 from server.control.behaviour import Action, Estimate
 from server.control.transforms import ENDS, end_angle, signed_distance
+from sim.state import State
+
+_OTHER = {"top": "bottom", "bottom": "top", "right": "left", "left": "right"}
 
 
 def level_near(theta: float) -> float:
@@ -80,6 +83,28 @@ class FaceFrame:
             d=k * est.d, d_dot=k * est.d_dot, alpha=math.nan, alpha_dot=math.nan,
             x=x, x_dot=s * est.x_dot, d_measured=d_m, alpha_measured=a_m,
         )  # fmt: skip
+
+    def state(self, st: State) -> State:
+        """A hybrid state in the controller's frame (its model estimator's) in the
+        world's: the beam about ``level``, ``d`` beam-frame on the beam's own face, the
+        end the beam's own (the half turn and the mirror each swap them) with ``alpha``
+        counter-clockwise on it (the mirror turns it round), flight in world x."""
+        if self.identity:
+            return st
+        s, k = self.sign, self.d_sign
+        out = {"contact": st.contact, "theta": self.level + s * st.theta,
+               "theta_dot": s * st.theta_dot}  # fmt: skip
+        if st.contact == "flat":
+            face = st.face if self.face == "top" else _OTHER[st.face]
+            out |= {"d": k * st.d, "d_dot": k * st.d_dot, "face": face}
+        elif st.contact == "rounded":
+            end = st.end if k > 0 else _OTHER[st.end]
+            out |= {"alpha": s * st.alpha, "alpha_dot": s * st.alpha_dot, "end": end}
+        elif st.contact == "flight":
+            out |= {"x": s * st.x, "y": st.y, "x_dot": s * st.x_dot, "y_dot": st.y_dot}
+        if math.isfinite(st.spin):
+            out["spin"] = s * st.spin
+        return State.from_mapping(out)
 
     def reference(self, d: float) -> float:
         """A beam-frame ``d`` (m) as the controller's, or the controller's as beam-frame."""

@@ -93,6 +93,11 @@ class PredictedThrow:
             est.t, est.theta, est.theta_dot, frame, self.tau, est.frame_period
         )
 
+    def state_estimate(self) -> State | None:
+        """The model predictor's state now, through lift-off, flight and the catch (the
+        twin starts from it)."""
+        return self.predictor.state()
+
     def update(self, est: Estimate, dt: float) -> Action:
         action = self.throw.update(self._predict(est), dt)
         tau = (action.torque or 0.0) + action.torque_ff

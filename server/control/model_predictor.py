@@ -103,6 +103,12 @@ class ModelPredictor:
         found = self.frame is not None and self.frame.found
         return Estimate(**{**est.__dict__, "ball_found": found, "ball_age": age})
 
+    def state(self) -> State | None:
+        """The estimate of the whole hybrid state now (on a face, on an end, in flight);
+        None before :meth:`start` or with the ball lost."""
+        st = self.plant.state
+        return None if self.anchor is None or st.contact == "lost" else st
+
     def use_params(self, params: Params) -> None:
         """Predict with ``params`` from now on (a fitted friction; the same geometry),
         keeping the estimate and the history."""

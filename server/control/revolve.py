@@ -121,6 +121,11 @@ class RevolveBehaviour:
         self.predictor = ModelPredictor(self.params)
         self._enter("wait", est.t)
 
+    def state_estimate(self) -> State | None:
+        """The model predictor's state now, over the end and onto the other face (the
+        twin starts from it); None while waiting for a calm beam (not started yet)."""
+        return self.predictor.state()
+
     def _wait(self, est: Estimate, dt: float) -> Action:
         """Level the beam (keeping the ball pressed on) until it is calm with the ball in
         view; then start the predictor at the ball's measured place and rate."""

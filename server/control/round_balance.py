@@ -49,6 +49,7 @@ from server.control.thesis_blocks import LinearEstimator
 from server.control.timing import LOOP_PERIOD
 from server.control.tip_kalman import TipKalman
 from sim import Params, linearize
+from sim.state import State
 
 #: Beyond this |alpha| the ball is falling off the end: the manoeuvre has failed, rad.
 ALPHA_LIMIT = math.pi / 3
@@ -161,3 +162,18 @@ class RoundBalanceBehaviour:
         # beam turns *against* alpha and overshoots under the ball
         u = self.pid.update(0.0, alpha, dt)
         return Action(theta_ref=0.5 * math.pi + u, phase="balance_round")
+
+    def state_estimate(self) -> State | None:
+        """The ball on the right end as this controller's filter has it now, the beam from
+        the encoder (the twin starts from it); None for the PID, whose estimator (7.2)-(7.3)
+        keeps no rate, and for a ball beyond the end's quarter turns."""
+        if self.controller == "pid":
+            return None
+        if self.controller == "lqr-beam":
+            th, thd, alpha, alpha_dot = (float(v) for v in self.tip.x)
+            th += 0.5 * math.pi
+        else:
+            (th, thd), alpha, alpha_dot = self.beam, self.kalman.d, self.kalman.d_dot
+        if not abs(alpha) <= 0.5 * math.pi:
+            return None
+        return State("rounded", th, thd, alpha=alpha, alpha_dot=alpha_dot, end="right")

@@ -35,6 +35,7 @@ from server.control.timing import CAMERA_PERIOD, LOOP_PERIOD
 from server.control.transforms import end_angle, signed_distance
 from server.rig_io import MotorCommand, RigReading
 from sim.params import Params
+from sim.state import State
 
 #: The modes that run in the frame of the face up (the others: in the world's).
 FRAMED_MODES = (Mode.BALANCE, Mode.THROW, Mode.REVOLVE)
@@ -349,6 +350,14 @@ class Supervisor:
                 theta_dot_ref=action.theta_dot_ref, torque_ff=action.torque_ff,
             )  # fmt: skip
         return Tick(MotorCommand(torque=tau), action, est, theta_ref, mode)
+
+    def state_estimate(self) -> State | None:
+        """The running behaviour's estimate of the whole hybrid state now, in the world's
+        frame (the manoeuvres' model estimators, the tip's filter: the twin starts from
+        it); None for a mode without one."""
+        own = getattr(self.behaviour, "state_estimate", None)
+        st = own() if own is not None else None
+        return None if st is None else self.frame.state(st)
 
     def drain_events(self) -> list[dict[str, Any]]:
         out, self.events = self.events, []
