@@ -65,7 +65,9 @@ class Action:
 
 
 class Behaviour(Protocol):
-    """One mode's controller."""
+    """One mode's controller. A manoeuvre with its own estimator of the whole hybrid
+    state also has ``state_estimate() -> sim.state.State | None`` (in its frame), which
+    the twin starts from (:meth:`~server.control.supervisor.Supervisor.state_estimate`)."""
 
     def start(self, est: Estimate) -> None:
         """Called once when the mode is entered."""
