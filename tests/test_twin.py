@@ -14,6 +14,7 @@ from server.control.face_frame import FaceFrame
 from server.headless import apply_overrides, find_preset
 from server.lab import LabCore
 from server.loop import run_virtual
+from server.plans import family_for
 from server.presets import Preset, PresetError
 from server.rig.simrig import SimRig
 from server.rigs import make_rig
@@ -224,3 +225,35 @@ def test_a_behaviour_s_state_taken_into_the_world_puts_the_ball_at_the_frame_s_i
     assert frame.sign * world.theta_dot == pytest.approx(state.theta_dot)
     mirrored = (frame.sign * world.x, world.y, frame.sign * world.x_dot, world.y_dot)
     assert mirrored == pytest.approx((inside.x, inside.y, inside.x_dot, inside.y_dot), abs=1e-12)
+
+
+def test_over_the_left_end_and_back_from_the_turned_beam_the_twin_follows_the_revolve():
+    """The revolve runs in its face frame (mirrored over the left end, turned from the
+    bottom face): the twin's start, its state taken into the world, predicts as well as
+    over the right end from the top face."""
+    lab = LabCore(find_preset("revolve"), params=PARAMS, revolve=family_for(PARAMS))
+    rows, judged, events = [], [], []
+
+    def run(seconds: float) -> None:
+        for _ in range(round(seconds / lab.period)):
+            rows.append(lab.tick(lab.t_next))
+            events.extend(e for e in lab.drain_events() if e["kind"] == "twin")
+            if not judged or lab.twin.residual is not judged[-1]:
+                judged.append(lab.twin.residual)
+
+    run(1.9)  # balanced at 70 mm; a command stops the program's own revolve at 2 s
+    lab.apply({"type": "mode", "mode": "revolve", "end": "left"})
+    run(7.0)
+    lab.apply({"type": "mode", "mode": "balance"})
+    run(2.0)
+    lab.apply({"type": "mode", "mode": "revolve", "end": "right"})
+    run(7.0)
+    assert abs(rows[-1]["theta"]) < 0.05 and rows[-1]["contact"] == "flat"  # back on top
+    turning = [r for r in rows if r["mode"] == "revolve"]
+    assert all(math.isfinite(r["theta_twin"]) for r in turning)
+    assert sum(math.isfinite(r["alpha_twin"]) for r in turning) > 100  # over both ends
+    theta_bound, ball_bound = BOUNDS["revolve"]
+    mine = [j for j in judged if j["mode"] == "revolve"]
+    assert max(abs(j["theta"]) for j in mine) < theta_bound
+    assert np.nanmax([j["ball"] for j in mine]) < ball_bound
+    assert events == []
