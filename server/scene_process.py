@@ -24,11 +24,19 @@ from typing import Any
 from sim import Params
 
 TRAIL_LENGTH = 60  # points of the ball's trail the view keeps (2 s at 30 Hz)
-VIEW_KEYS = ("theta", "d_ref", "ball_x", "ball_y", "ball_x_measured", "ball_y_measured", "contact")
+#: what the view draws from a sample: the beam, the reference, the ball (true or seen)
+#: and the twin's ghost (server.twin: its beam, its ball on a face, on an end, in flight)
+VIEW_KEYS = ("theta", "d_ref", "ball_x", "ball_y", "ball_x_measured", "ball_y_measured", "contact",
+             "theta_twin", "d_twin", "ball_x_twin", "ball_y_twin")  # fmt: skip
 MAX_VIEWERS = 64  # simultaneous connections to the viser port (a class); more are closed
 NICENESS = 10  # the child's CPU priority below the web side's and the loop's
 _FEED_LEN = 4  # messages in flight to the child; more are merged into the next one
 _POLL = 0.5  # s between the child's checks that its parent still runs
+
+
+def view_sample(sample: dict[str, Any]) -> dict[str, Any]:
+    """The part of a loop sample the view draws (:data:`VIEW_KEYS`), sent to its process."""
+    return {k: sample[k] for k in VIEW_KEYS if k in sample}
 
 
 def merge(older: dict[str, Any], newer: dict[str, Any]) -> dict[str, Any]:
@@ -141,8 +149,9 @@ class SceneProcess:
 
     def update(self, sample: dict[str, Any], trail: list[tuple[float, float]]) -> None:
         """Show one loop sample; ``trail`` are the ball positions since the last update."""
-        shown = {k: sample[k] for k in VIEW_KEYS if k in sample}
-        self._send({"sample": shown, "trail": [(float(x), float(y)) for x, y in trail]})
+        self._send(
+            {"sample": view_sample(sample), "trail": [(float(x), float(y)) for x, y in trail]}
+        )
 
     def show_plan(self, points: list[list[float]] | None) -> None:
         """Draw the planned throw parabola (world x, y points), or hide it with None."""

@@ -187,3 +187,23 @@ def test_the_twin_s_ball_is_drawn_where_the_model_has_it_on_an_end_and_in_flight
     assert n.ghost_ball.visible and tuple(n.ghost_ball.position) == pytest.approx((0.03, 0.0, 0.05))
     scene.update({**live, **flight, "ball_x_twin": math.nan, "ball_y_twin": math.nan}, [])
     assert n.ghost.visible and not n.ghost_ball.visible
+
+
+def test_the_3d_view_s_process_is_fed_the_twin_so_the_ghost_shows_live(scene):
+    """The served 3D view runs in its own process, fed a sample's view keys: they carry
+    the twin's prediction, so the ghost beam and ball show there as in this process."""
+    from server.headless import find_preset
+    from server.lab import LabCore
+    from server.loop import run_virtual
+    from server.scene_process import view_sample
+
+    lab = LabCore(find_preset("thesis-pid"))
+    rows: list[dict] = []
+    run_virtual(lab, 1.0, on_sample=rows.append)
+    live = rows[-1]
+    assert math.isfinite(live["theta_twin"]) and math.isfinite(live["ball_x_twin"])
+    scene.update(view_sample(live), [])
+    n = scene.nodes
+    assert n.ghost.visible and n.ghost_ball.visible
+    expected = (live["ball_x_twin"], 0.0, live["ball_y_twin"])
+    assert tuple(n.ghost_ball.position) == pytest.approx(expected)
