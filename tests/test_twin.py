@@ -4,13 +4,17 @@ event naming what parted and by how much."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from server.commands import CommandError
+from server.control.behaviour import Estimate
 from server.control.face_frame import FaceFrame
+from server.control.model_predictor import perfect_estimate
+from server.control.round_balance import RoundBalanceBehaviour
 from server.headless import apply_overrides, find_preset
 from server.lab import LabCore
 from server.loop import run_virtual
@@ -257,3 +261,33 @@ def test_over_the_left_end_and_back_from_the_turned_beam_the_twin_follows_the_re
     assert max(abs(j["theta"]) for j in mine) < theta_bound
     assert np.nanmax([j["ball"] for j in mine]) < ball_bound
     assert events == []
+
+
+@pytest.mark.parametrize("controller", ["lqr", "lqr-beam", "pid"])
+def test_each_tip_controller_s_filter_gives_the_twin_the_ball_on_the_right_end(controller):
+    """The LQRs' filters keep alpha and its rate: holding the ball on the plant's tip (a
+    camera frame every tick), they give the twin the ball on the right end where the plant
+    has it; the PID's estimator (7.2)-(7.3) keeps no rate, so there is no start."""
+    params = PARAMS.replace(b2=2.574e-6)
+    x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
+          "alpha_dot": 0.0}  # fmt: skip
+    plant, tip = Plant(params, x0=x0), RoundBalanceBehaviour(params, controller)
+
+    def seen(k: int) -> Estimate:
+        st, t = plant.state, 0.005 * k
+        e = perfect_estimate(st, t)
+        return dataclasses.replace(e, alpha_measured=st.alpha, frame_seq=k, t_capture=t)
+
+    tip.start(seen(0))
+    for k in range(40):
+        action = tip.update(seen(k), 0.005)
+        plant.step(action.torque or 0.0, 0.005)
+    tip.update(seen(40), 0.005)
+    st, truth = tip.state_estimate(), plant.state
+    if controller == "pid":
+        assert st is None
+        return
+    assert (st.contact, st.end, truth.contact) == ("rounded", "right", "rounded")
+    assert st.theta == pytest.approx(truth.theta, abs=1e-3)
+    assert st.alpha == pytest.approx(truth.alpha, abs=0.005)
+    assert st.alpha_dot == pytest.approx(truth.alpha_dot, abs=0.05)
