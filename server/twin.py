@@ -59,17 +59,20 @@ D_BOUND = 0.015
 #: The bounds per mode: beam angle, rad; the ball, m (in hold and balance its d, as
 #: above; in the manoeuvres, seeded from the behaviour's own estimator, the camera's ball
 #: centre's distance from the model's at the frame's capture time, on a face, on an end
-#: and in flight alike). Measured on the shipped exercises on the sim rig, seeds 0-4
-#: (tests/test_twin.py runs seed 0), on the lab's own model and on a beam 25 % heavier:
-#: throw (throw and ex08, 10 runs; a catch a tick early or late moves the ball most):
-#: own at most 0.14 rad and 15 mm, heavier 0.086-0.64 rad and 28-186 mm (caught in every
-#: run, by the ball); revolve: own 0.009 rad and 1.2 mm, heavier 0.022-0.29
-#: rad and 3.7-20 mm where it turned (in one run its friction fit stopped it before the
-#: turn: 0.008 rad, 0.9 mm); rounded end (0.1 s horizon): on the solution's b2 own
-#: 0.009 rad and 4.4 mm, on the default b2 (the ball walks off) 0.001 rad and 1.6 mm,
-#: heavier 0.023-0.11 rad (the ball 1-10 mm: the beam is what tells).
+#: and in flight alike). Measured on the shipped exercises, seeds 0-4 on the sim rig
+#: (tests/test_twin.py runs seed 0) and 0-3 on the emulated one (real moteus code, the
+#: rendered camera), on the lab's own model, and on the sim rig with a beam 25 % heavier:
+#: throw (throw and ex08; a catch a tick early or late moves the ball most): own at most
+#: 0.14 rad and 15 mm (emulated 0.096 rad, 10.5 mm), heavier 0.086-0.64 rad and 28-186 mm
+#: (caught in every run, by the ball); revolve: own 0.009 rad and 1.2 mm, emulated 0.044
+#: rad and 4.6 mm (its motor's beam through the turn), heavier: 4 of 5 turns failed by
+#: themselves (the friction fit, the ball off), the one that turned parted by 0.29 rad and
+#: 20 mm (caught); rounded end (0.1 s horizon): on the solution's b2 own 0.009 rad and
+#: 4.4 mm (emulated 0.011 rad, 5.6 mm), on the default b2 (the ball walks off) 0.001 rad
+#: and 1.6 mm, heavier 0.023-0.11 rad (caught in every run; the ball 1-10 mm: the beam is
+#: what tells).
 BOUNDS = {"hold": (THETA_BOUND, D_BOUND), "balance": (THETA_BOUND, D_BOUND),
-          "throw": (0.25, 0.025), "revolve": (0.02, 0.003),
+          "throw": (0.25, 0.025), "revolve": (0.08, 0.008),
           "balance_round": (0.02, 0.01)}  # fmt: skip
 #: At most one event per this many seconds (a rig that left its model stays left).
 EVENT_GAP = 5.0
