@@ -28,6 +28,7 @@ from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import Preset
 from sim import Params
+from sim.params import IDENTIFIED_B2
 
 #: The twin's share of a tick at most, us (a twentieth of the 200 Hz loop's 5 ms).
 TARGET_US = 250.0
@@ -36,7 +37,7 @@ TARGET_US = 250.0
 RUNS = (
     ("thesis-pid", 4.0, Params.thesis()),
     ("throw", 6.0, Params.thesis()),
-    ("balance-round", 3.0, Params.thesis().replace(b2=2.574e-6)),
+    ("balance-round", 3.0, Params.thesis().replace(b2=IDENTIFIED_B2)),
 )
 
 

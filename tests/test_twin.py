@@ -25,6 +25,7 @@ from server.rigs import make_rig
 from server.telemetry import COLUMNS
 from server.twin import BOUNDS, D_BOUND, HORIZON, THETA_BOUND, TWIN_COLUMNS
 from sim import Params, Plant, State
+from sim.params import IDENTIFIED_B2
 
 PARAMS = Params.thesis()
 
@@ -134,7 +135,7 @@ def _manoeuvre(name: str, seconds: float, params: Params = PARAMS, world: Params
 MANOEUVRES = [
     ("throw", "throw", 5.5, PARAMS),
     ("revolve", "revolve", 6.0, PARAMS),
-    ("balance-round", "balance_round", 3.0, PARAMS.replace(b2=2.574e-6)),
+    ("balance-round", "balance_round", 3.0, PARAMS.replace(b2=IDENTIFIED_B2)),
 ]
 
 
@@ -165,7 +166,7 @@ def test_in_a_manoeuvre_the_twin_predicts_from_the_behaviour_s_estimate_within_i
 
 
 def test_a_beam_heavier_than_modelled_raises_the_twin_event_on_the_rounded_end():
-    params = PARAMS.replace(b2=2.574e-6)
+    params = PARAMS.replace(b2=IDENTIFIED_B2)
     _, judged, events = _manoeuvre(
         "balance-round", 3.0, params, params.replace(I1=1.25 * PARAMS.I1)
     )
@@ -268,7 +269,7 @@ def test_each_tip_controller_s_filter_gives_the_twin_the_ball_on_the_right_end(c
     """The LQRs' filters keep alpha and its rate: holding the ball on the plant's tip (a
     camera frame every tick), they give the twin the ball on the right end where the plant
     has it; the PID's estimator (7.2)-(7.3) keeps no rate, so there is no start."""
-    params = PARAMS.replace(b2=2.574e-6)
+    params = PARAMS.replace(b2=IDENTIFIED_B2)
     x0 = {"contact": "rounded", "theta": 0.5 * math.pi, "theta_dot": 0.0, "alpha": 0.02,
           "alpha_dot": 0.0}  # fmt: skip
     plant, tip = Plant(params, x0=x0), RoundBalanceBehaviour(params, controller)
@@ -291,3 +292,29 @@ def test_each_tip_controller_s_filter_gives_the_twin_the_ball_on_the_right_end(c
     assert st.theta == pytest.approx(truth.theta, abs=1e-3)
     assert st.alpha == pytest.approx(truth.alpha, abs=0.005)
     assert st.alpha_dot == pytest.approx(truth.alpha_dot, abs=0.05)
+
+
+def test_entered_from_hold_on_a_beam_a_turn_round_the_twin_waits_then_follows_the_tip():
+    """balance_round from hold presents the tip (here at 5 pi/2: the beam was left at
+    2 pi) and waits for the ball: nothing to predict; once it balances the placed ball,
+    the twin starts from the tip filter with the whole turn put back."""
+    preset = Preset.from_dict({"name": "tip-entry", "pipeline": "lqr", "initial_mode": "hold",
+                               "modes": ["hold", "balance", "balance_round"]})  # fmt: skip
+    params = PARAMS.replace(b2=IDENTIFIED_B2)
+    lab = LabCore(preset, params=params)
+    lab.rig.reset_ball(0.0, theta=2 * math.pi)
+    lab.apply({"type": "mode", "mode": "hold"})
+    run_virtual(lab, 0.3)
+    lab.apply({"type": "mode", "mode": "balance_round"})
+    waiting: list[dict] = []
+    run_virtual(lab, 2.0, on_sample=waiting.append)
+    assert waiting[-1]["phase"] == "wait_ball"
+    assert all(math.isnan(r["theta_twin"]) for r in waiting[-200:])
+    lab.apply({"type": "place_tip"})
+    rows: list[dict] = []
+    run_virtual(lab, 2.0, on_sample=rows.append)
+    balancing = [r for r in rows if r["phase"] == "balance_round"]
+    assert len(balancing) > 300
+    assert all(math.isfinite(r["alpha_twin"]) for r in balancing[50:])
+    assert max(abs(r["theta_twin"] - r["theta"]) for r in balancing[50:]) < 0.02
+    assert not [e for e in lab.drain_events() if e["kind"] == "twin"]

@@ -23,6 +23,7 @@ from dataclasses import replace
 from server.control.behaviour import Action, Estimate
 from server.control.calibration_move import CalibrationMove
 from server.control.round_balance import RoundBalanceBehaviour
+from sim.state import State
 
 #: Within this of upright the beam presents the tip: balancing may start, rad.
 TIP_WINDOW = 0.05
@@ -93,3 +94,10 @@ class TipEntry:
             self._balance(est)
             return replace(self.update(est, dt), note=SEEN)
         return Action(theta_ref=self.tip, phase=self.phase, ball_off=True)
+
+    def state_estimate(self) -> State | None:
+        """The balancer's state with the whole turns put back (the twin starts from it);
+        None while the tip is presented or waits for the ball (no ball on it to follow)."""
+        st = self.balancer.state_estimate() if self.phase == "balance_round" else None
+        turns = self.tip - 0.5 * math.pi
+        return st if st is None or turns == 0.0 else replace(st, theta=st.theta + turns)
