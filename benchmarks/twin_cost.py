@@ -11,7 +11,8 @@ Target: the twin adds under :data:`TARGET_US` per tick on the machine it runs on
 twentieth of the 200 Hz loop's 5 ms tick, so that on a Raspberry Pi 4, which runs such
 python code some 3-5 times slower, it stays within a quarter of the tick. The Pi 4's
 own figure is not measured (docs/raspberry-pi.md). Measured on the development machine
-(2 shared cores): 88-123 us per tick over two runs, 1.9-3.2 times the loop's CPU without it.
+(2 cores shared with other work): 56-123 us per tick over three runs, 1.8-3.2 times the
+loop's CPU without it.
 
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/twin_cost.py [--repeat N]``;
 exits 1 on a miss.
