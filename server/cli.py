@@ -47,7 +47,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     preset = find_preset(args.preset)
     params = Params.from_toml(args.params) if args.params else Params.thesis()
     values = load_solution(preset.name) if args.solution else {}
-    values.update(parse_overrides(args.set or []))  # --set wins over the solution
+    if args.config:
+        if args.params:
+            raise ValueError("--params: not with --config (the rig config holds the model)")
+        params, measured = _rig_config_run(args.config)
+        values.update(measured)  # the rig's delay wins over the solution's
+    values.update(parse_overrides(args.set or []))  # --set wins over both
     preset, params = apply_values(preset, params, values)
     revolve = warm_revolve(preset, params)
     if isinstance(revolve, PlanNotFound):
@@ -69,6 +74,26 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if out:
         print(f"wrote {out / 'run.csv'}, {out / 'summary.json'}, {out / 'plot.png'}")
     return 0 if summary["passed"] else 1
+
+
+def _rig_config_run(path: str) -> tuple[Any, dict[str, float]]:
+    """A rig config's model and its measured camera delay as ``--set`` values (printed)."""
+    from server.rig.config import RigConfig
+    from server.rig.loop_delay import measured_delay
+
+    config = RigConfig.load(path)
+    measured = measured_delay(config)
+    if measured:
+        record = config.loop_delay
+        how = f"{record.get('source', 'check-rig')}, {record.get('date', 'undated')}"
+        settings = ", ".join(f"{k}={v:g}" for k, v in measured.items())
+        print(f"rig config {path}: its model and its measured delay ({how}): {settings}")
+    else:
+        print(
+            f"rig config {path}: its model; no measured delay ([loop_delay]), the preset's "
+            f"camera: run flyingball check-rig --rig {path} --write"
+        )
+    return config.params(), measured
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -350,6 +375,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_check_rig(args: argparse.Namespace) -> int:
     from server.rig.check import emulated_probe, hardware_probe, report, run_checks
     from server.rig.config import RigConfig
+    from server.rig.loop_delay import TABLE, save_loop_delay
 
     config = RigConfig.load(args.config) if args.config else None
     if args.rig == "emulated":
@@ -357,13 +383,30 @@ def _cmd_check_rig(args: argparse.Namespace) -> int:
     else:
         if args.config:
             raise ValueError("--config: only with --rig emulated (CONFIG is the rig itself)")
-        probe = hardware_probe(RigConfig.load(args.rig))
+        config = RigConfig.load(args.rig)
+        probe = hardware_probe(config)
+    if args.write and config is None:
+        raise ValueError(
+            "--write: needs a rig config (--rig CONFIG, or --config with --rig emulated)"
+        )
     try:
         results = run_checks(probe, args.frames)
     finally:
         probe.close()
     print(report(probe.label, results))
-    return 0 if all(r.passed for r in results) else 1
+    passed = all(r.passed for r in results)
+    if args.write:
+        measured = next(r.measured for r in results if r.name == "loop delay")
+        if measured is None:
+            print(f"not saved: the loop delay was not measured ({config.path} keeps what it had)")
+            return 1
+        source = "emulated" if args.rig == "emulated" else "hardware"
+        save_loop_delay(config.path, measured, source, config.camera_source)
+        print(
+            f"saved [{TABLE}] to {config.path}; exercise 7 at this delay: flyingball run "
+            f"--preset ex07-delay-and-the-rounded-end --config {config.path}"
+        )
+    return 0 if passed else 1
 
 
 def _positive(text: str) -> float:
@@ -441,6 +484,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="sim: the model; emulated: the real driver code over a virtual CAN bus",
     )  # fmt: skip
     run.add_argument("--params", help="TOML file of physical parameters")
+    run.add_argument(
+        "--config", metavar="RIG_CONFIG",
+        help="run as this rig: its model and the camera delay check-rig --write measured "
+        "(sensor.latency, sensor.frame_period; --set wins)",
+    )  # fmt: skip
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
     srv = sub.add_parser("serve", help="the lab server: web page, API and 3D view")
@@ -494,6 +542,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="emulated, or the rig config TOML of the real rig")  # fmt: skip
     chk.add_argument("--config", help="with --rig emulated: use this config's tables")
     chk.add_argument("--frames", type=int, default=60, help="camera frames to measure")
+    chk.add_argument(
+        "--write", action="store_true",
+        help="store the measured loop delay as [loop_delay] in the rig config (CONFIG, or "
+        "--config with --rig emulated), and an opencv camera's [camera_source] latency",
+    )  # fmt: skip
     chk.set_defaults(func=_cmd_check_rig)
     pw = sub.add_parser("set-password", help="store the teacher password (hashed) in the data dir")
     pw.add_argument("--data-dir", default="data", help="the data dir `serve` uses")

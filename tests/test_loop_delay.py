@@ -6,13 +6,16 @@ stamps); the measurement sees only the encoder and the ball's image, like on a r
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from server.cli import main
 from server.loop import run_virtual
 from server.rig.check import MAX_STAMP_ERROR, RigProbe, check_loop_delay, emulated_probe
+from server.rig.config import RigConfig
 from server.rig.emulated import build_emulated_rig
-from server.rig.loop_delay import DelayProbe
+from server.rig.loop_delay import DelayProbe, measured_delay, save_loop_delay
 from sim import Params
 
 
@@ -77,3 +80,81 @@ def test_check_rig_reports_the_loop_delay_and_exercise_7_s_setting(capsys):
     line = next(x for x in out.splitlines() if "loop delay" in x)
     assert line.startswith("[PASS]") and "camera to command" in line
     assert "--preset ex07-delay-and-the-rounded-end --set sensor.latency=0.0" in line
+
+
+def test_check_rig_writes_the_measured_delay_into_the_rig_config(tmp_path, capsys):
+    """``--write``: the figure goes to ``[loop_delay]`` of the config (its other tables and
+    comments kept), within 7 ms of the emulated camera's 30 ms, and reads back."""
+    path = tmp_path / "rig.toml"
+    path.write_text("# our rig\n[detector]\nmin_area = 40  # the teacher's\n")
+    argv = ["check-rig", "--frames", "20", "--config", str(path), "--write"]
+    assert main(argv) == 1  # not calibrated: the only failure
+    out = capsys.readouterr().out
+    assert "FAILED: homography\n" in out and "[PASS] loop delay" in out
+    text = path.read_text()
+    assert text.startswith("# our rig\n") and "min_area = 40  # the teacher's" in text
+    record = RigConfig.load(path).loop_delay
+    assert record["latency"] == pytest.approx(0.03, abs=0.007)
+    assert record["frame_period"] == pytest.approx(0.03, abs=1e-6)
+    assert record["whole"] > record["latency"]
+    assert record["source"] == "emulated" and "check-rig" in record["method"]
+    assert record["date"][:4].isdigit()
+    assert f"saved [loop_delay] to {path}" in out
+    assert f"flyingball run --preset ex07-delay-and-the-rounded-end --config {path}" in out
+    # a second run at the written delay round-trips: the emulation takes the figure
+    assert main(argv) == 1
+    again = RigConfig.load(path).loop_delay
+    assert again["latency"] == pytest.approx(record["latency"], abs=0.007)
+
+
+def test_check_rig_write_needs_a_rig_config(capsys):
+    assert main(["check-rig", "--frames", "20", "--write"]) == 2
+    assert "--write: needs a rig config" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("line", "words"),
+    [
+        ("latency = 0.5\nframe_period = 0.03", "loop_delay.latency: must be within [0, 0.3] s"),
+        (
+            "latency = 0.03\nframe_period = 0",
+            "loop_delay.frame_period: must be within [0.001, 0.2] s",
+        ),
+        ("latency = 'slow'\nframe_period = 0.03", "loop_delay.latency: must be a number"),
+        ("frame_period = 0.03", "loop_delay.latency: missing"),
+    ],
+)
+def test_a_bad_loop_delay_in_a_rig_config_names_the_field_and_range(tmp_path, capsys, line, words):
+    path = tmp_path / "rig.toml"
+    path.write_text(f"[loop_delay]\n{line}\n")
+    with pytest.raises(ValueError, match=re.escape(words)):
+        RigConfig.load(path)
+    assert main(["check-rig", "--frames", "20", "--config", str(path)]) == 2
+    assert words in capsys.readouterr().err
+
+
+def test_an_opencv_camera_takes_the_latency_that_makes_its_stamps_right(tmp_path):
+    """An OpenCV camera stamps a frame its ``latency`` before the grab (it reports no
+    exposure time). Stamps 30 ms early (the emulated camera's injected error) with a
+    configured 50 ms: the written ``[camera_source] latency`` is 20 ms."""
+    path = tmp_path / "rig.toml"
+    path.write_text('[camera_source]\nkind = "opencv"\ndevice = 0\nlatency = 0.05\n')
+    result, _ = _measure(Params.thesis(), 0.03, 0, stamp_error=0.03)
+    save_loop_delay(path, result, "emulated", RigConfig.load(path).camera_source)
+    config = RigConfig.load(path)
+    assert config.camera_source.options["latency"] == pytest.approx(0.02, abs=0.007)
+    assert config.camera_source.options["device"] == 0
+    assert config.loop_delay["latency"] == pytest.approx(result.latency, abs=1e-4)
+
+
+def test_exercise_7_runs_at_the_rig_config_s_measured_delay(tmp_path, capsys):
+    path = tmp_path / "rig.toml"
+    path.write_text('[loop_delay]\nlatency = 0.085\nframe_period = 0.04\ndate = "2026-12-01"\n')
+    values = measured_delay(RigConfig.load(path))
+    assert values == {"sensor.latency": 0.085, "sensor.frame_period": 0.04}
+    argv = ["run", "--preset", "ex07-delay-and-the-rounded-end", "--config", str(path),
+            "--duration", "0.5", "--quiet"]  # fmt: skip
+    main(argv)
+    out = capsys.readouterr().out
+    assert "sensor.latency=0.085, sensor.frame_period=0.04" in out
+    assert "2026-12-01" in out

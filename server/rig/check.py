@@ -15,7 +15,8 @@ Checks, in this order:
    moves under the ball at rest in the middle, and the ball's image is timed against
    the encoder. Fails when the frames' capture stamps, which the delay-compensating
    estimators use, are off from what the camera's reaction shows by more than
-   :data:`MAX_STAMP_ERROR`.
+   :data:`MAX_STAMP_ERROR`. ``flyingball check-rig --write`` stores the figures in the
+   rig config (:func:`server.rig.loop_delay.save_loop_delay`).
 
 A check that cannot run (no motor, no camera) fails with the reason. The checks drive a
 :class:`RigProbe`; :func:`hardware_probe` and :func:`emulated_probe` build one.
@@ -40,7 +41,7 @@ from server.rig.config import RigConfig
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig, config_options
 from server.rig.hardware import HardwareRig
-from server.rig.loop_delay import DelayProbe
+from server.rig.loop_delay import DelayProbe, LoopDelay, opencv_latency
 from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
 from server.rig.motor_config import MotorConfig
 from server.rig_io import CameraMeasurement, MotorCommand
@@ -65,6 +66,7 @@ class CheckResult:
     name: str
     passed: bool
     figure: str  # what was measured, or why it failed
+    measured: LoopDelay | None = None  # the loop-delay check's figures (check-rig --write)
 
     def line(self) -> str:
         return f"[{'PASS' if self.passed else 'FAIL'}] {self.name:<18} {self.figure}"
@@ -89,6 +91,8 @@ class RigProbe:
     #: ``delay(make_core)`` with ``make_core(rig)``; None: cannot run here
     delay: Callable[[Callable[[Rig], DelayProbe]], DelayProbe] | None = None
     params: Params = field(default_factory=Params.thesis)
+    #: the configured ``latency`` of an OpenCV camera, s (0: none, or another kind)
+    opencv_latency: float = 0.0
     motor_error: str = ""
     camera_error: str = ""
     close: Callable[[], None] = field(default=lambda: None)
@@ -206,13 +210,14 @@ def check_loop_delay(probe: RigProbe) -> CheckResult:
         figure += (
             f"; the frames' capture stamps are {1e3 * off:+.0f} ms off (limit "
             f"{1e3 * MAX_STAMP_ERROR:g} ms): the estimators compensate the wrong delay. "
-            f"An opencv camera: set [camera_source] latency = {result.latency:.3f}"
+            "An opencv camera: set [camera_source] latency = "
+            f"{opencv_latency(probe.opencv_latency, result):.3f} (check-rig --write does)"
         )
     figure += (
         f". Exercise 7 at this rig's delay: flyingball run --preset "
         f"ex07-delay-and-the-rounded-end --set sensor.latency={result.latency:.3f}"
     )
-    return CheckResult(name, abs(off) <= MAX_STAMP_ERROR, figure)
+    return CheckResult(name, abs(off) <= MAX_STAMP_ERROR, figure, result)
 
 
 def check_homography(probe: RigProbe, now: datetime | None = None) -> CheckResult:
@@ -346,7 +351,7 @@ def hardware_probe(config: RigConfig) -> RigProbe:
     return RigProbe(
         str(config.path), motor, measure, time.sleep, config.calibration,
         motor_error=motor_error, camera_error=camera_error, close=close, delay=delay,
-        params=config.params(),
+        params=config.params(), opencv_latency=config.camera_source.options.get("latency", 0.0),
     )  # fmt: skip
 
 

@@ -25,7 +25,10 @@ Tables (all optional except where a command needs one; unknown tables are refuse
 - ``[torque]``: the torque constant's check (:mod:`server.rig.torque_constant`:
   ``ratio`` of reported to expected torque and the teacher's ``tolerance``), written by
   ``flyingball identify-torque --save``; beyond the tolerance the lab refuses the modes
-  that command torque through a model.
+  that command torque through a model;
+- ``[loop_delay]``: the camera's latency (exposure to arrival, s) and frame period the
+  loop-delay check measured, with when and how (:mod:`server.rig.loop_delay`), written by
+  ``flyingball check-rig --write``; ``flyingball run --config`` simulates at them.
 
 Each table is checked by its own class; errors are re-worded to name the file's
 ``table.field`` (``limits.torque: must be > 0 and <= 5 N m, got 7``).
@@ -42,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from server.limits import SENSOR
 from server.rig.calibration import Calibration
 from server.rig.camera import CameraSource, OpenCVSource, Picamera2Source, VideoFileSource
 from server.rig.detect import BallDetector, DetectorConfig
@@ -53,7 +57,7 @@ from sim.params import Params
 
 TABLES = (
     "transport", "motor", "limits", "camera_source", "camera", "detector", "model",
-    "identification", "torque",
+    "identification", "torque", "loop_delay",
 )  # fmt: skip
 #: [limits] key -> the MotorConfig field it sets.
 LIMIT_FIELDS = {
@@ -184,6 +188,7 @@ class RigConfig:
     model: Mapping[str, float | bool]  # measured Params fields (empty: Table 2.1's)
     identification: Mapping[str, Any] | None  # None: not identified yet
     torque: TorqueCheck | None = None  # None: the torque constant not checked yet
+    loop_delay: Mapping[str, Any] | None = None  # None: the loop's delay not measured yet
 
     @classmethod
     def load(cls, path: str | Path) -> RigConfig:
@@ -214,6 +219,7 @@ class RigConfig:
                 model=_model(data.get("model", {})),
                 identification=_identification(data.get("identification")),
                 torque=_torque(data.get("torque"), path),
+                loop_delay=_loop_delay(data.get("loop_delay")),
             )
         except ValueError as exc:
             raise ValueError(f"rig config {str(path)!r}: {exc}") from None
@@ -324,6 +330,20 @@ def _identification(table: Mapping[str, Any] | None) -> Mapping[str, Any] | None
 def _torque(table: Mapping[str, Any] | None, path: Path) -> TorqueCheck | None:
     """The stored ratio and tolerance (the rest is a record of the measurement)."""
     return None if table is None else TorqueCheck.from_table(dict(table), str(path))
+
+
+def _loop_delay(table: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
+    """The measured latency and frame period, in the simulated camera's ranges (they set
+    its ``sensor.latency`` and ``sensor.frame_period``); the rest records the measurement."""
+    if table is None:
+        return None
+    for name in ("latency", "frame_period"):
+        if name not in table:
+            raise ValueError(f"loop_delay.{name}: missing (run flyingball check-rig --write)")
+        refusal = SENSOR[name].refusal(table[name])
+        if refusal:
+            raise ValueError(f"loop_delay.{name}: {refusal}")
+    return dict(table)
 
 
 def _model(table: Mapping[str, Any]) -> Mapping[str, float | bool]:

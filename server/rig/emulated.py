@@ -319,7 +319,7 @@ def config_options(config: RigConfig, effects: CameraEffects = CameraEffects()) 
     exists: the config's [model] (with its identified I1, b1 and torque limit), its motor
     (with the emulator's long reply timeout), its detector, its calibrated homography (the
     rendered camera is then the calibrated one), its camera's frame rate and exposure
-    (on top of ``effects``)."""
+    (on top of ``effects``) and the camera latency ``check-rig --write`` measured."""
     options: dict[str, Any] = {
         "params": config.params(),
         "motor_config": config.motor.replace(reply_timeout=REPLY_TIMEOUT),
@@ -333,4 +333,6 @@ def config_options(config: RigConfig, effects: CameraEffects = CameraEffects()) 
         options["frame_period"] = 1.0 / camera["fps"]
     if "exposure_us" in camera:
         options["effects"] = dataclasses.replace(effects, exposure=1e-6 * camera["exposure_us"])
+    if config.loop_delay is not None:
+        options["latency"] = config.loop_delay["latency"]
     return options

@@ -22,19 +22,33 @@ reaction implies. It should match the frames' own stamps (``t_available - t_capt
 which the delay-compensating estimators rely on; ``stamp_error`` is the difference.
 :class:`DelayProbe` is a loop core (``period``, ``t_next``, ``tick``, ``safe_stop``), so
 it runs on the virtual clock for the emulated rig and in real time for the hardware.
+
+``flyingball check-rig --write`` stores the figures as the rig config's ``[loop_delay]``
+(:func:`save_loop_delay`): ``flyingball run --config`` then simulates the camera at the
+rig's latency and frame period (:func:`measured_delay`, exercise 7), the emulated rig of
+that config delays its frames by it, and an OpenCV camera, which has no capture stamps
+of its own, gets the ``[camera_source] latency`` that makes its stamps agree with the
+measurement (:func:`opencv_latency`), the stamps the estimators compensate with.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from server import tomlio
 from server.rig.base import Rig
 from server.rig_io import CameraMeasurement, MotorCommand
 from sim import Params
 from sim.model import Dynamics
+
+if TYPE_CHECKING:
+    from server.rig.config import CameraSourceConfig, RigConfig
 
 #: Size of each move, rad.
 STEP = 0.06
@@ -56,6 +70,12 @@ KP, KD, MAX_TORQUE = 0.8, 0.08, 0.05
 CENTRE_KP, CENTRE_KD = 1.0, 0.6
 #: Largest beam angle the check asks for, rad.
 MAX_ANGLE = 0.15
+#: The rig config's table of the measurement, and how it was made (stored with it).
+TABLE = "loop_delay"
+METHOD = (
+    "flyingball check-rig: position-mode beam doublets under the ball at rest, the ball's "
+    "image timed against the encoder with the flat face's equations of motion"
+)
 
 
 @dataclass(frozen=True)
@@ -238,3 +258,45 @@ class DelayProbe:
         A = np.column_stack(cols)
         coef, *_ = np.linalg.lstsq(A, rhs, rcond=None)
         return float(np.sum((A @ coef - rhs) ** 2)) * len(x) / max(len(xs), 1)
+
+
+def opencv_latency(configured: float, result: LoopDelay) -> float:
+    """The ``[camera_source] latency`` (exposure to grab, s) of an OpenCV camera that makes
+    its stamps agree with ``result``: the one it ran with (``configured``) less the stamps'
+    error, within the source's [0, 1] s (the detection's time is in the stamps, not in it).
+    """
+    return min(max(configured - result.stamp_error, 0.0), 1.0)
+
+
+def save_loop_delay(
+    path: str | Path, result: LoopDelay, source: str, camera: CameraSourceConfig
+) -> None:
+    """Store ``result`` as the rig config's ``[loop_delay]`` with its date, ``source``
+    (hardware or emulated) and method; for an OpenCV ``camera``, its corrected latency in
+    ``[camera_source]`` too (the other keys and tables stay as written)."""
+    if camera.kind == "opencv":
+        table = tomlio.read_table(path, "camera_source")
+        table["latency"] = round(opencv_latency(camera.options.get("latency", 0.0), result), 4)
+        tomlio.update_table(path, "camera_source", table)
+    values: dict[str, Any] = {
+        "latency": round(result.latency, 4),
+        "frame_period": round(result.frame_period, 5),
+        "whole": round(result.whole, 4),
+        "wait": round(result.wait, 4),
+        "stamped_latency": round(result.stamped_latency, 4),
+        "rms": round(result.rms, 6),
+        "frames": result.frames,
+        "source": source,
+        "method": METHOD,
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+    tomlio.update_table(path, TABLE, values)
+
+
+def measured_delay(config: RigConfig) -> dict[str, float]:
+    """The simulated camera's settings (``--set`` keys) at a rig config's measured delay;
+    empty when check-rig has not written one."""
+    record = config.loop_delay
+    if record is None:
+        return {}
+    return {"sensor.latency": record["latency"], "sensor.frame_period": record["frame_period"]}
