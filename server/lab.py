@@ -318,7 +318,10 @@ class LabCore:
                 )  # fmt: skip
                 if self.preset.initial_mode == "balance_round":  # on the tip, beam upright:
                     mode = "balance_round"  # levelling it in hold would drop the ball
-        self.supervisor.request_mode(mode, self.t, c.get("reason", "user request"), **kwargs)
+        reason = c.get("reason", "user request")
+        if mode == "revolve":  # every page's event line names the end chosen
+            reason += f" over the {kwargs.setdefault('end', ENDS[0])} end"
+        self.supervisor.request_mode(mode, self.t, reason, **kwargs)
         return {"mode": mode}
 
     def _cmd_drop(self, c: dict[str, Any]) -> dict[str, Any]:

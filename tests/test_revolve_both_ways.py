@@ -129,6 +129,20 @@ def _core(family, seed: int = 0) -> LabCore:
     return core
 
 
+@pytest.mark.parametrize("command", [{"end": "left"}, {}], ids=["left", "default-right"])
+def test_the_revolve_s_mode_event_names_the_end_chosen(family, command):
+    """Every page shows the events: an observer sees which way the beam will turn."""
+    core, log = _core(family), []
+    try:
+        core.apply({"type": "mode", "mode": "revolve", **command})
+        _ticks(core, 0.01, log)
+        messages = [e["message"] for e in log + core.drain_events() if e["kind"] == "mode"]
+        end = command.get("end", "right")
+        assert f"balance -> revolve: user request over the {end} end" in messages, messages
+    finally:
+        core.close()
+
+
 @pytest.mark.parametrize(("back", "level_back"), [("left", 0.0), ("right", 2 * math.pi)])
 def test_revolve_there_and_back_with_balance_and_hold_between(family, back, level_back):
     """Right from the top face; balance on the turned face at a reference (beam frame);
