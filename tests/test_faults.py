@@ -212,11 +212,46 @@ def test_the_driver_disconnecting_mid_throw_stops_the_throw(sim_lab):
         reply = asyncio_run(throw_and_vanish())
         state = sim_lab.wait_for(lambda s: s["mode"] == "stop", timeout=5.0)
         after = http.put("/api/reference", json={"d": 0.0}, headers=auth)
+        http.delete("/api/driver", headers=auth)  # the next test drives
     assert reply["type"] == "ack" and reply["result"]["mode"] == "throw", reply
-    assert state["mode"] == "stop" and state["driver"] is None, _events(sim_lab, "mode")
-    assert "the driver disconnected" in _events(sim_lab, "driver")
+    assert state["mode"] == "stop", _events(sim_lab, "mode")  # the throw stopped at once
+    assert any("the driver disconnected" in m for m in _events(sim_lab, "driver"))
     assert any("the driver disconnected during throw" in m for m in _events(sim_lab, "mode"))
-    assert after.status_code == 403  # the lease went with the socket
+    assert after.status_code == 200  # the lease waits for the page to come back
+
+
+def test_a_driver_page_that_reconnects_keeps_driving(sim_lab):
+    """A dropped connection (Wi-Fi, a page too slow to read) is not a lost lease: the
+    page's reconnect with its token is the driver again, and commands."""
+    with sim_lab.client() as http:
+        auth = _drive(http)
+        token = auth["Authorization"][7:]
+        url = sim_lab.url.replace("http", "ws") + "/ws"
+
+        async def drop_and_return():
+            async with websockets.connect(url) as ws:
+                await ws.send(json.dumps({"type": "auth", "id": 1, "token": token}))
+                first = json.loads(await ws.recv())
+                while first.get("id") != 1:
+                    first = json.loads(await ws.recv())
+                ws.transport.abort()  # no close frame: the connection is just gone
+            async with websockets.connect(url) as ws:
+                await ws.send(json.dumps({"type": "auth", "id": 2, "token": token}))
+                msg = json.loads(await ws.recv())
+                while msg.get("id") != 2:
+                    msg = json.loads(await ws.recv())
+                cmd = {"type": "reference", "d": 0.01}
+                await ws.send(json.dumps({"type": "command", "id": 3, "command": cmd}))
+                reply = json.loads(await ws.recv())
+                while reply.get("id") != 3:
+                    reply = json.loads(await ws.recv())
+                return first, msg, reply  # the page closes: its lease ends with it
+
+        first, again, after = asyncio_run(drop_and_return())
+        state = httpx.get(f"{sim_lab.url}/api/state").json()
+    assert first["result"]["role"] == "driver" and again["result"]["role"] == "driver", again
+    assert after["type"] == "ack" and after["result"]["d"] == 0.01, after
+    assert state["driver"] is None  # closed by the page (a tab closed): the rig is free
 
 
 def test_an_expired_lease_stops_a_throw_and_frees_the_rig(sim_lab, monkeypatch):

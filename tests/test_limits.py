@@ -43,6 +43,22 @@ def test_a_websocket_lease_ends_after_the_idle_time_without_a_command() -> None:
     assert not auth.is_driver(token, now=1152.0)
 
 
+def test_a_lease_whose_page_went_away_waits_for_it_to_reconnect() -> None:
+    auth = Auth(None, lease_timeout=60.0, reconnect_grace=10.0)
+    token = auth.acquire("driver at 10.0.0.7", now=0.0)
+    auth.bind()
+    auth.bind()  # two tabs
+    assert not auth.unbind(now=5.0)  # one tab closed: the other still holds it
+    assert auth.unbind(now=6.0) and auth.lease.detached == 6.0  # the last one
+    assert auth.is_driver(token, now=15.0)  # within the grace
+    auth.bind()  # the page is back
+    assert auth.lease.detached is None and auth.expire(now=100.0) is None
+    assert auth.unbind(now=100.0)
+    assert auth.expire(now=109.0) is None
+    dropped = auth.expire(now=110.5)  # not back within 10 s: the rig is free
+    assert dropped is not None and dropped.detached == 100.0 and auth.lease is None
+
+
 def test_a_revoked_driver_waits_for_the_cool_down() -> None:
     auth = Auth(None, revoke_cooldown=60.0)
     auth.sessions["t-teacher"] = 1e9

@@ -87,6 +87,9 @@ class Lease:
     owner: str  # who holds it (the client address): a revoke's cool-down applies to it
     last_seen: float  # the token's last use (a command, an auth, a heartbeat)
     ws_bound: int = 0  # open WebSocket connections that authenticated with this token
+    #: when its last WebSocket closed (None: one is open, or it never had one): the page
+    #: reconnects within ``reconnect_grace`` and drives on (a Wi-Fi hiccup, a slow page)
+    detached: float | None = None
     last_command: float = 0.0  # the driver's last command (idle expiry)
     name: str = ""  # how the class sees the driver (the owner if not given)
 
@@ -102,6 +105,9 @@ class Auth:
     password_hash: str | None
     lease_timeout: float = 60.0  # s without a command or heartbeat
     idle_timeout: float = 600.0  # s without a command: the lease ends, WebSocket or not
+    #: s a lease waits for its page to reconnect once its last WebSocket closed (the page
+    #: tries again after 0.5 s, then 1, 2 and 4 s: a closed tab frees the rig in 10 s)
+    reconnect_grace: float = 10.0
     revoke_cooldown: float = 60.0  # s before a driver the teacher revoked may drive again
     session_ttl: float = 4 * 3600.0  # s, teacher sessions
     login_window: float = 60.0  # s
@@ -158,13 +164,15 @@ class Auth:
     # -- driver ---------------------------------------------------------------------------
     def expire(self, now: float | None = None) -> Lease | None:
         """Drop the lease if it timed out (no use for ``lease_timeout`` without a WebSocket,
-        or no command for ``idle_timeout``); returns the dropped lease."""
+        its page gone for ``reconnect_grace``, or no command for ``idle_timeout``); returns
+        the dropped lease (its ``detached`` set when its page went away)."""
         now = time.monotonic() if now is None else now
         lease = self.lease
         if lease is None:
             return None
         quiet = lease.ws_bound == 0 and now - lease.last_seen > self.lease_timeout
-        if quiet or now - lease.last_command > self.idle_timeout:
+        gone = lease.detached is not None and now - lease.detached > self.reconnect_grace
+        if quiet or gone or now - lease.last_command > self.idle_timeout:
             self.lease = None
             return lease
         return None
@@ -198,6 +206,24 @@ class Auth:
             self.lease = None
             return True
         raise AuthError(403, "only the driver or the teacher can release the lease")
+
+    def bind(self) -> None:
+        """A WebSocket authenticated with the lease's token (the page is back)."""
+        if self.lease is not None:
+            self.lease.ws_bound += 1
+            self.lease.detached = None
+
+    def unbind(self, now: float | None = None) -> bool:
+        """A WebSocket of the lease's token closed; True when it was the last one (the
+        lease then waits ``reconnect_grace`` for the page to come back)."""
+        lease = self.lease
+        if lease is None:
+            return False
+        lease.ws_bound -= 1
+        if lease.ws_bound > 0:
+            return False
+        lease.detached = lease.last_seen = time.monotonic() if now is None else now
+        return True
 
     def is_driver(self, token: str | None, now: float | None = None, touch: bool = True) -> bool:
         now = time.monotonic() if now is None else now

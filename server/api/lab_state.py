@@ -459,6 +459,17 @@ class Lab:
     def driver_lost(self, why: str) -> None:
         """Announce that the lease ended; a throw or revolve in progress is stopped."""
         self.publish_event({"kind": "driver", "message": why, "driver": None})
+        self._stop_manoeuvre(why)
+
+    def driver_detached(self) -> None:
+        """The driver's page lost its connection: the lease waits for it to reconnect, but
+        a throw or revolve under way stops now (no one would see it through)."""
+        grace = self.auth.reconnect_grace
+        self.publish_event({"kind": "driver", "message": f"the driver disconnected: the lease "
+                            f"waits {grace:g} s for the page to reconnect"})  # fmt: skip
+        self._stop_manoeuvre("the driver disconnected")
+
+    def _stop_manoeuvre(self, why: str) -> None:
         mode = self.runtime.status.get("mode") if self.runtime else None
         if self.runtime is not None and self.runtime.running and mode in ("throw", "revolve"):
             self.emergency_stop(f"{why} during {mode}")
@@ -470,6 +481,7 @@ class Lab:
             await asyncio.sleep(0.5)
             if self.runtime is not None and self.runtime.ensure_reader():
                 self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
-            if self.auth.expire() is not None:
-                self.driver_lost("the driver lease expired (inactivity)")
+            if (lease := self.auth.expire()) is not None:
+                gone = "its page did not reconnect" if lease.detached is not None else "inactivity"
+                self.driver_lost(f"the driver lease expired ({gone})")
             self.hub.broadcast(json.dumps({"type": "state", **self.state()}))

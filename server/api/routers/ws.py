@@ -1,6 +1,8 @@
 """The WebSocket ``/ws``: state, telemetry and events out; ``auth`` and ``command``
 messages in (rate-limited per connection), each answered with an ``ack`` or an ``error``.
-A socket that holds the driver's lease releases it when it closes."""
+A socket that holds the driver's lease releases it when the page closes it; a connection
+lost otherwise (Wi-Fi, a page too slow to read) leaves the lease waiting for the page to
+reconnect (:attr:`~server.api.auth.Auth.reconnect_grace`)."""
 
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ _WS_ADAPTER: TypeAdapter = TypeAdapter(models.WsMessage)
 _WS_RATE = 20.0  # messages/s a client may send on average
 _WS_BURST = 40.0
 _WS_MAX_VIOLATIONS = 100  # over-limit messages before the connection is closed
+#: close codes of a page that left (normal closure, going away): its lease ends at once;
+#: a connection lost otherwise (1006, or closed here for not reading) may come back
+_PAGE_CLOSES = (1000, 1001)
 
 router = APIRouter()
 
@@ -39,10 +44,12 @@ async def ws_endpoint(websocket: WebSocket, lab: LabDep) -> None:
     client = lab.hub.add(websocket, address)
     lab.hub.send(client, json.dumps({"type": "state", **lab.state()}))
     allowance, stamp, violations = _WS_BURST, time.monotonic(), 0
+    closed_by_page = False  # the page said goodbye (tab closed, navigated away)
     try:
         while not client.closed:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
+                closed_by_page = message.get("code") in _PAGE_CLOSES
                 break
             now = time.monotonic()
             allowance = min(_WS_BURST, allowance + (now - stamp) * _WS_RATE)
@@ -58,7 +65,7 @@ async def ws_endpoint(websocket: WebSocket, lab: LabDep) -> None:
             await _ws_message(lab, client, message)
     finally:
         await lab.hub.remove(client)
-        _unbind(lab, client)
+        _unbind(lab, client, closed_by_page)
 
 
 def _ws_error(
@@ -69,15 +76,18 @@ def _ws_error(
     lab.hub.send(client, json.dumps(with_range(body, bounds)))
 
 
-def _unbind(lab: Lab, client: Any) -> None:
-    """A closed WebSocket that held the lease releases it (if no other socket holds it)."""
+def _unbind(lab: Lab, client: Any, closed_by_page: bool = False) -> None:
+    """A closed WebSocket that held the lease: when it was the last, the lease ends if the
+    page closed it, else it waits for the page to reconnect (a throw or revolve under way
+    stops at once either way)."""
     lease = lab.auth.lease
-    if lease is None or client.token != lease.token:
+    if lease is None or client.token != lease.token or not lab.auth.unbind():
         return
-    lease.ws_bound -= 1
-    if lease.ws_bound <= 0:
+    if closed_by_page:
         lab.auth.lease = None
         lab.driver_lost("the driver disconnected")
+    else:
+        lab.driver_detached()
 
 
 async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
@@ -104,8 +114,8 @@ async def _ws_message(lab: Lab, client: Any, message: dict[str, Any]) -> None:
         if msg.token != client.token:  # a new token: the old one's binding ends
             _unbind(lab, client)
             client.token = msg.token
-            if lab.auth.is_driver(msg.token) and lab.auth.lease is not None:
-                lab.auth.lease.ws_bound += 1
+            if lab.auth.is_driver(msg.token):
+                lab.auth.bind()
         if lab.auth.is_driver(msg.token):
             role = "driver"
         else:
