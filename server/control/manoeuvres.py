@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterable
 from server.control.behaviour import Action, Behaviour, Estimate
 from server.control.model_predictor import ModelPredictor
 from server.control.modes import Mode
+from server.control.onto_end import OntoEndBehaviour
 from server.control.revolve import RevolveBehaviour
 from server.control.round_balance import RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
@@ -114,7 +115,9 @@ def manoeuvre_factories(
     ``balance_round`` balances at once with the beam upright and the ball on the tip of
     the right end (a preset whose initial mode is ``balance_round`` starts the simulated
     ball there); from a beam away from upright it presents the tip first and waits for
-    the ball (:class:`~server.control.tip_entry.TipEntry`); ``revolve`` ends
+    the ball (:class:`~server.control.tip_entry.TipEntry`); requested from ``balance``
+    (``entered_from="balance"``) it carries the ball from the face onto the tip
+    (:class:`~server.control.onto_end.OntoEndBehaviour`); ``revolve`` ends
     balancing on the other face, where it stays until another mode is requested
     (``balance`` then balances that face: the supervisor's face frame).
     """
@@ -134,7 +137,9 @@ def manoeuvre_factories(
             raise ValueError(f"{revolve or 'revolve: the preset has no plan for the turn'}")
         return RevolveBehaviour(params, final_d=target, family=revolve)
 
-    def round_balance(controller: str = "lqr", **_: float) -> Behaviour:
+    def round_balance(controller: str = "lqr", entered_from: str = "", **_: float) -> Behaviour:
+        if entered_from == "balance":  # the ball on the face: carry it onto the tip first
+            return OntoEndBehaviour(params, controller, period=period)
         return TipEntry(RoundBalanceBehaviour(params, controller, period=period))
 
     return {Mode.THROW: throw, Mode.REVOLVE: revolve_, Mode.BALANCE_ROUND: round_balance}

@@ -218,6 +218,8 @@ class Supervisor:
     def _enter(self, entering: Mode, t: float, reason: str, /, **kwargs: Any) -> Transition:
         # build first: a manoeuvre that cannot be planned leaves the mode unchanged
         frame = self._frame_for(entering, kwargs.pop("end", "right"))
+        if entering == Mode.BALANCE_ROUND and self.machine.mode == Mode.BALANCE:
+            kwargs = {**kwargs, "entered_from": "balance"}  # the carry onto the end
         if entering == Mode.STOP:
             behaviour: Behaviour = Hold()
         else:
