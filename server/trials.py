@@ -121,3 +121,57 @@ def tip_trial(
     sensor = {"latency": latency, "noise": noise}
     core = sim_core("balance_round", params, x0, seed, plant, sensor)
     return run_trial(core, "balance_round", duration, controller=controller)
+
+
+#: How long the onto-end trial balances on the face before requesting balance_round, s.
+ONTO_END_BALANCE = 2.0
+
+
+def onto_end_trial(
+    params: Params,
+    seed: int,
+    duration: float,
+    controller: str = "lqr",
+    sensor: dict[str, float] | None = None,
+    push: tuple[float, float] | None = None,
+    after_failure: float = 0.0,
+) -> Trial:
+    """The ball balanced at d = 0 on the level beam (the LQR pipeline) for
+    :data:`ONTO_END_BALANCE` s, then ``balance_round`` requested from ``balance`` (the carry
+    onto the tip, then tip balancing with ``controller``), for ``duration`` s in all, or
+    until ``after_failure`` s after the first safety event. ``sensor``: the preset's
+    sensor settings (default: the sensor model's); ``push``: ``(delay s, velocity m/s)``,
+    the rig's push of the simulated ball that long after the carry starts."""
+    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
+    preset = Preset.from_dict(
+        {"name": "onto-end-trial", "pipeline": "lqr", "initial_mode": "balance",
+         "modes": ["hold", "balance", "balance_round"], "sensor": sensor or {}}
+    )  # fmt: skip
+    settings = SensorSettings(torque_limit=params.torque_limit, **(sensor or {}))
+    rig = SimRig(params, settings, seed=seed, x0=x0)
+    core = LabCore(preset, rig=rig, seed=seed, params=params)
+    out = Trial()
+    push_at = [math.inf]  # when the push is due (set as the carry starts)
+    failed_at = [math.inf]
+
+    def collect(sample: dict[str, Any]) -> None:
+        t = sample["t"]
+        if out.behaviour is None and t >= ONTO_END_BALANCE - 1e-9:
+            core.supervisor.request_mode("balance_round", t, "trial", controller=controller)
+            out.behaviour = core.supervisor.behaviour
+        if push and push_at[0] == math.inf and sample["phase"] == "carry":
+            push_at[0] = t + push[0]
+        if push and math.isfinite(push_at[0]) and t >= push_at[0] - 1e-9:
+            core.rig.push(push[1])
+            push_at[0] = -math.inf  # pushed once
+        out.samples.append(sample)
+        for e in core.drain_events():
+            if e["kind"] == "safety" and not out.failed:
+                out.failed, failed_at[0] = e["message"], t
+
+    try:
+        run_virtual(core, duration, collect, until=lambda s: s["t"] >= failed_at[0] + after_failure)
+        out.events, out.final = list(core.rig.events), core.rig.truth()
+    finally:
+        core.close()
+    return out

@@ -1,0 +1,61 @@
+"""The carry from flat balancing onto the rounded end's tip (issue 16), through the lab."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.control.manoeuvres import manoeuvre_factories
+from server.control.onto_end import OntoEndBehaviour
+from server.control.round_balance import RoundBalanceBehaviour
+from server.control.supervisor import Supervisor
+from server.headless import find_preset
+from server.trials import onto_end_trial
+from sim import Params
+from sim.params import IDENTIFIED_B2
+
+IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
+#: The carry's own test: a camera with no position noise (30 ms frames, 30 ms latency).
+#: With the default 0.25 mm noise it fails most seeds (benchmarks/onto_end_success.py).
+QUIET = {"noise": 0.0}
+
+
+def test_balance_round_requested_from_balance_is_the_carry():
+    gains = find_preset("lqr").gain_values()
+    sup = Supervisor("lqr", gains, IDENTIFIED, behaviours=manoeuvre_factories(IDENTIFIED, 0.005))
+    sup.request_mode("balance_round", 0.0, "from hold: the ball is on the tip")
+    assert type(sup.behaviour) is RoundBalanceBehaviour
+    sup.request_mode("hold", 0.0, "test")
+    sup.request_mode("balance", 0.0, "test")
+    sup.request_mode("balance_round", 0.0, "from balance: the ball is on the face")
+    assert type(sup.behaviour) is OntoEndBehaviour
+
+
+def test_the_carry_from_balance_ends_balanced_on_the_tip():
+    run = onto_end_trial(IDENTIFIED, 0, 16.0, sensor=QUIET)
+    assert not run.failed
+    phases = [s["phase"] for s in run.samples if s["mode"] == "balance_round"]
+    # approach, carry, balance_round: each once, in that order
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order == ["approach", "carry", "balance_round"]
+    tip = [i for i, s in enumerate(run.samples) if s["phase"] == "balance_round"]
+    held = run["alpha"][tip]
+    assert len(tip) * 0.005 >= 5.0  # balanced on the tip for 5 s after the carry
+    assert {run.samples[i]["contact"] for i in tip} == {"rounded"}
+    assert np.abs(held).max() < 0.1
+    assert np.abs(run["theta"][tip][-200:] - np.pi / 2).max() < 0.1  # the beam upright
+    assert run.final.contact == "rounded" and run.final.end == "right"
+
+
+def test_a_push_in_the_carry_goes_to_hold_with_the_beam_level():
+    """A ball pushed back as the carry starts is left on the face: the carry stops while
+    the beam is slow, the supervisor holds the beam level and the ball stays on it."""
+    run = onto_end_trial(IDENTIFIED, 0, 16.0, sensor=QUIET, push=(0.0, -0.05), after_failure=2.0)
+    assert run.failed == "ball did not go over the corner"
+    modes = [s["mode"] for s in run.samples]
+    failed = modes.index("hold")
+    assert run.samples[failed - 1]["phase"] == "carry"
+    assert set(modes[failed:]) == {"hold"}  # no stop: the lab never tripped
+    theta = run["theta"][failed:]
+    assert np.abs(theta).max() < 0.2  # it stopped near level, at the carry's start
+    assert np.abs(theta[-100:]).max() < 0.01 and np.abs(run["theta_dot"][-100:]).max() < 0.1
+    assert run.final.contact == "flat"  # the ball is still on the beam
