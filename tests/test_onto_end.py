@@ -6,8 +6,8 @@ import numpy as np
 
 from server.control.manoeuvres import manoeuvre_factories
 from server.control.onto_end import OntoEndBehaviour
-from server.control.round_balance import RoundBalanceBehaviour
 from server.control.supervisor import Supervisor
+from server.control.tip_entry import TipEntry
 from server.headless import find_preset
 from server.trials import onto_end_trial
 from sim import Params
@@ -22,8 +22,8 @@ QUIET = {"noise": 0.0}
 def test_balance_round_requested_from_balance_is_the_carry():
     gains = find_preset("lqr").gain_values()
     sup = Supervisor("lqr", gains, IDENTIFIED, behaviours=manoeuvre_factories(IDENTIFIED, 0.005))
-    sup.request_mode("balance_round", 0.0, "from hold: the ball is on the tip")
-    assert type(sup.behaviour) is RoundBalanceBehaviour
+    sup.request_mode("balance_round", 0.0, "from hold: the tip is presented")
+    assert type(sup.behaviour) is TipEntry
     sup.request_mode("hold", 0.0, "test")
     sup.request_mode("balance", 0.0, "test")
     sup.request_mode("balance_round", 0.0, "from balance: the ball is on the face")
