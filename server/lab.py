@@ -17,6 +17,7 @@ from server.commands import CommandError, throw_plans, warm_revolve
 from server.control.behaviour import Estimate
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
+from server.control.onto_end import carry_tracker
 from server.control.supervisor import Supervisor
 from server.control.tip_entry import TIP_WINDOW, tip_angle
 from server.control.transforms import ENDS
@@ -158,6 +159,8 @@ class LabCore:
         self.supervisor = supervisor
         self._check_rate(preset)
         self._guard_torque(preset)
+        if {"balance", "balance_round"} <= set(preset.modes):  # the carry onto the end's law
+            carry_tracker(self.params, self.period)  # now, not in the tick that requests it
         supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
             try:
