@@ -343,6 +343,8 @@ class LabCore:
             raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
         if mode == "balance_round" and self.supervisor.mode == Mode.HOLD:
             self._clear_for_tip()
+        if mode == "balance_round" and self.supervisor.mode == Mode.BALANCE:
+            self._check_carry()
         if mode == "hold" and self._ball_off and isinstance(self.rig, SimRig):
             self._put_back("the ball was off the beam for the rounded end")
         if mode == "hold" and self.supervisor.mode == Mode.STOP:
@@ -390,6 +392,18 @@ class LabCore:
         self._events.append({"kind": "sim", "t": self.t, "message": f"the {self.rig.kind} rig "
                              "took the ball off the beam: the beam turns upright to present the "
                              "right end's tip (then place the ball on the tip)"})  # fmt: skip
+
+    def _check_carry(self) -> None:
+        """The carry from balance onto the tip (:mod:`server.control.onto_end`) is known
+        to work on the simulated rig only: refused elsewhere, saying what to do instead."""
+        if isinstance(self.rig, SimRig):
+            return
+        raise CommandError(
+            "mode", "the carry from balance onto the end runs on the simulated rig only (on "
+            "the emulated rig, with the real camera's detection, its estimate lost the ball at "
+            "the corner in 3 of 3 runs); instead press hold, take the ball off and press "
+            "balance_round: the beam presents the tip for the ball to be placed",
+        )  # fmt: skip
 
     def _cmd_place_tip(self, c: dict[str, Any]) -> dict[str, Any]:
         """The simulated or emulated rig's hand puts the ball on the presented tip at

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.control.manoeuvres import manoeuvre_factories
 from server.control.onto_end import OntoEndBehaviour
@@ -59,3 +60,25 @@ def test_a_push_in_the_carry_goes_to_hold_with_the_beam_level():
     assert np.abs(theta).max() < 0.2  # it stopped near level, at the carry's start
     assert np.abs(theta[-100:]).max() < 0.01 and np.abs(run["theta_dot"][-100:]).max() < 0.1
     assert run.final.contact == "flat"  # the ball is still on the beam
+
+
+def test_off_the_simulated_rig_the_carry_is_refused_with_what_to_do_instead():
+    """On the emulated rig (the real driver, the rendered camera and its detector) the
+    carry's estimate lost the ball at the corner every time: the request says so."""
+    from server.commands import CommandError
+    from server.lab import LabCore
+    from server.loop import run_virtual
+    from server.presets import Preset
+
+    preset = Preset.from_dict({"name": "x", "pipeline": "lqr", "initial_mode": "balance",
+                               "modes": ["hold", "balance", "balance_round"]})  # fmt: skip
+    lab = LabCore(preset, rig="emulated", params=IDENTIFIED)
+    try:
+        run_virtual(lab, 0.5)
+        with pytest.raises(CommandError) as err:
+            lab.apply({"type": "mode", "mode": "balance_round"})
+        assert err.value.field == "mode" and "simulated rig only" in str(err.value)
+        assert "press hold, take the ball off" in str(err.value)
+        assert lab.supervisor.mode.value == "balance"  # nothing moved
+    finally:
+        lab.close()
