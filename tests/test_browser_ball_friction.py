@@ -9,8 +9,9 @@ import re
 
 import pytest
 
-from tests.conftest import TEACHER_PASSWORD, _lab
+from tests.conftest import _lab
 from tests.test_ball_friction_page import TILTS, TRUE_B2, sim_core
+from tests.test_browser_calibration import open_as_teacher
 from tests.test_browser_teacher import ARGS, CHROMIUM
 
 pytestmark = pytest.mark.skipif(
@@ -31,11 +32,7 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
 
-        page.goto(f"{lab.url}/calibration")
-        page.wait_for_selector("#login-card:not([hidden])")
-        page.fill("#password", TEACHER_PASSWORD)
-        page.click("#login-form button")
-        page.wait_for_selector("#login-card[hidden]", state="attached")
+        open_as_teacher(page, f"{lab.url}/calibration")
         page.fill("#b2-tilts", "0.5")  # refused, naming the field and the range
         page.click("#b2-start-btn")
         page.wait_for_function("document.getElementById('b2-error').textContent !== ''")

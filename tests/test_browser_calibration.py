@@ -18,6 +18,15 @@ pytestmark = pytest.mark.skipif(
 )
 
 
+def open_as_teacher(page, url: str) -> None:
+    """The calibration page at ``url``, logged in as the teacher with its own form."""
+    page.goto(url)
+    page.wait_for_selector("#login-card:not([hidden])")
+    page.fill("#password", TEACHER_PASSWORD)
+    page.click("#login-form button")
+    page.wait_for_selector("#login-card[hidden]", state="attached")
+
+
 def test_teacher_calibrates_on_the_page(tmp_path):
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
@@ -28,11 +37,7 @@ def test_teacher_calibrates_on_the_page(tmp_path):
         page = browser.new_page(viewport={"width": 1100, "height": 1000})
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(f"{http.base_url}/calibration")
-        page.wait_for_selector("#login-card:not([hidden])")
-        page.fill("#password", TEACHER_PASSWORD)
-        page.click("#login-form button")
-        page.wait_for_selector("#login-card[hidden]", state="attached")
+        open_as_teacher(page, f"{http.base_url}/calibration")
         assert page.inner_text("#role") == "teacher"
         page.wait_for_function("document.getElementById('rig').textContent !== 'rig ?'")
         assert page.inner_text("#rig") == "emulated rig (no hardware)"

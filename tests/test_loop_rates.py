@@ -102,7 +102,8 @@ def test_a_planned_manoeuvre_at_another_loop_rate_is_refused_naming_rate_hz(name
 def test_rounded_end_balancing_is_designed_for_the_loop_period():
     """At 500 Hz the tip LQR is discretized at 2 ms and the thesis estimator extrapolates
     in 2 ms steps (the factories ignored the period: 5 ms)."""
-    behaviour = manoeuvre_factories(rig_params("sim"), 0.002)[Mode.BALANCE_ROUND]()
+    entry = manoeuvre_factories(rig_params("sim"), 0.002)[Mode.BALANCE_ROUND]()
+    behaviour = entry.balancer  # after the entry's steps (TipEntry), the tip controller
     assert behaviour.design.dt == pytest.approx(0.002)
     assert behaviour.linear.loop_period == pytest.approx(0.002)
 

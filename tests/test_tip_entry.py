@@ -64,6 +64,14 @@ def _run(lab: LabCore, duration: float) -> list[dict]:
     return rows
 
 
+def _waiting(lab: LabCore, duration: float = 2.0) -> list[dict]:
+    """balance_round pressed from hold; the samples of the ``duration`` after it (the
+    beam presented the tip and waits)."""
+    _run(lab, 0.3)
+    lab.apply({"type": "mode", "mode": "balance_round"})
+    return _run(lab, duration)
+
+
 def _held_on_tip(rows: list[dict]) -> None:
     """The ball stayed on the right end, balanced (the ball wanders along the family of
     balanced states driven by the camera noise: rms alpha below 0.2 rad)."""
@@ -76,9 +84,7 @@ def _held_on_tip(rows: list[dict]) -> None:
 def test_from_hold_the_beam_presents_the_tip_waits_and_balances_the_placed_ball():
     lab = LabCore(PRESET, params=IDENTIFIED)
     try:
-        _run(lab, 0.3)
-        lab.apply({"type": "mode", "mode": "balance_round"})
-        waiting = _run(lab, 3.0)  # far beyond the ball-not-seen rule's 0.2 s
+        waiting = _waiting(lab, 3.0)  # far beyond the ball-not-seen rule's 0.2 s
         assert {r["mode"] for r in waiting} == {"balance_round"} and lab.safety["ok"]
         assert waiting[0]["phase"] == "present"
         assert waiting[-1]["phase"] == "wait_ball" and waiting[-1]["contact"] == "lost"
@@ -99,9 +105,7 @@ def test_the_ball_off_exception_ends_when_the_ball_is_back():
     """Once the ball is on the tip a ball leaving the beam is a fall again: a trip."""
     lab = LabCore(PRESET, params=IDENTIFIED)
     try:
-        _run(lab, 0.3)
-        lab.apply({"type": "mode", "mode": "balance_round"})
-        _run(lab, 2.0)
+        _waiting(lab)
         lab.apply({"type": "place_tip"})
         _run(lab, 1.0)
         lab.rig.remove_ball()  # not the lab's hands: the ball is gone
@@ -132,9 +136,7 @@ def test_place_tip_is_refused_outside_the_wait_and_out_of_range():
 def test_hold_from_the_wait_puts_the_simulated_ball_back():
     lab = LabCore(PRESET, params=IDENTIFIED)
     try:
-        _run(lab, 0.3)
-        lab.apply({"type": "mode", "mode": "balance_round"})
-        _run(lab, 2.0)
+        _waiting(lab)
         lab.apply({"type": "mode", "mode": "hold"})
         rows = _run(lab, 1.0)
         assert {r["mode"] for r in rows} == {"hold"} and lab.safety["ok"]
@@ -194,9 +196,7 @@ def test_on_a_real_rig_a_person_takes_the_ball_off_and_places_it():
 def test_the_emulated_rigs_hands_do_the_whole_entry():
     lab = LabCore(PRESET, rig="emulated", params=IDENTIFIED)
     try:
-        _run(lab, 0.3)
-        lab.apply({"type": "mode", "mode": "balance_round"})
-        _run(lab, 2.0)
+        _waiting(lab)
         lab.apply({"type": "place_tip"})
         _held_on_tip(_run(lab, 4.0))
     finally:
