@@ -448,10 +448,7 @@ class LabCore:
             raise CommandError("type", "a drop is under way")
         d = float(d)
         if isinstance(self.rig, SimRig):  # on the face up, the beam where hold holds it
-            level = math.pi * round(self.rig.truth().theta / math.pi)
-            face = "top" if math.cos(level) > 0 else "bottom"
-            self.rig.reset({"contact": "flat", "theta": level, "theta_dot": 0.0, "d": d,
-                            "d_dot": 0.0, "face": face})  # fmt: skip
+            self.rig.reset_ball(d)
             self.twin.forget()
         elif hasattr(self.rig, "place_ball"):  # the emulated rig puts the ball itself
             self.rig.place_ball(d)

@@ -14,6 +14,7 @@ import time
 
 import httpx
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from tests.conftest import TEACHER_PASSWORD, serving
 from tests.test_browser_journeys import _state, _wait
@@ -112,6 +113,13 @@ def _press_revolve(page, lab: str, end: str) -> None:
     move, say) must name its field, and a second press a moment later goes."""
     # the lease lasts as long as the page's connection (a page too slow under load loses it)
     assert page.inner_text("#role") == "driver", _events(lab)
+    try:
+        page.wait_for_selector("#mode-buttons button[data-mode=revolve]:not([disabled])")
+    except PlaywrightTimeout:
+        st = _state(lab)
+        raise AssertionError(
+            (st["mode"], st["allowed_modes"], st["safety"], _events(lab))
+        ) from None
     page.select_option("#revolve-end", end)
     refusals = []
     for _ in range(3):
@@ -164,8 +172,9 @@ def _strip_click_puts_the_ball_there(lab: str, student, level: float) -> None:
     mark = student.evaluate("parseFloat(document.getElementById('strip-ref').style.left)")
     assert mark == pytest.approx(30, abs=1)  # percent of the strip, where it was clicked
     student.evaluate("mm => setReference(mm)", 1000 * before["reference"]["d"])  # back
-    back = _wait(lab, _settled_at(before["sample"]["ball_x"], level), 20)
-    assert _settled_at(before["sample"]["ball_x"], level)(back), back["sample"]
+    x_before = before["reference"]["d"] * math.cos(level)  # where the ball was put back
+    back = _wait(lab, _settled_at(x_before, level), 20)
+    assert _settled_at(x_before, level)(back), back["sample"]
 
 
 def test_the_revolve_there_and_back_from_the_page(lab, student, observer):
@@ -177,14 +186,27 @@ def test_the_revolve_there_and_back_from_the_page(lab, student, observer):
     level = math.pi * round(start["sample"]["theta"] / math.pi)
     _wait(lab, lambda s: abs(s["sample"]["theta"] - level) < 0.1, 20)
     assert observer.is_disabled("#mode-buttons button[data-mode=revolve]")
-    for end, then in (("right", level + math.pi), ("left", level)):
+    failed = []  # a revolve loses the ball in 2-5 % of runs (benchmarks/revolve_success.py)
+    for end in ("right", "left"):
         observer.evaluate("window.shown = []")
         _press_revolve(student, lab, end)  # right: anticlockwise; left: clockwise
         _shown(observer, f"-> revolve: user request over the {end} end")  # the end chosen
-        _shown(observer, "mode revolve")
-        turned = _wait(lab, _balanced_at(then), 60.0)
+        observer.wait_for_function("() => app.state && app.state.mode === 'revolve'")
+        then = level + (math.pi if end == "right" else -math.pi)
+        turned = _wait(lab, lambda s, at=then: _balanced_at(at)(s) or not s["safety"]["ok"], 60)
         why = (end, turned["mode"], turned["phase"], turned["sample"]["theta"], turned["safety"])
+        if not turned["safety"]["ok"] and not failed:  # once: re-arm as the page says, again
+            failed.append(why)
+            _press(student, "hold")  # the simulator puts the ball back where it starts
+            _press(student, "balance")
+            level = 0.0
+            _wait(lab, lambda s: s["mode"] == "balance" and abs(s["sample"]["theta"]) < 0.1, 20)
+            _press_revolve(student, lab, end)
+            then = level + (math.pi if end == "right" else -math.pi)
+            turned = _wait(lab, _balanced_at(then), 60.0)
+            why = (end, turned["mode"], turned["phase"], turned["sample"]["theta"], failed)
         assert _balanced_at(then)(turned), why
+        level = then
         _shown(observer, f"mode {turned['mode']} / {turned['phase']}")
         seen = -1 if math.cos(then) < 0 else 1
         student.wait_for_function(f"app.stripSeen === {seen}")  # the strip: the beam as seen
@@ -211,7 +233,7 @@ def _press(page, mode: str) -> None:
 
 
 def _events(lab: str) -> list[str]:
-    return [e["message"] for e in httpx.get(f"{lab}/api/events", timeout=10).json()[-8:]]
+    return [e["message"] for e in httpx.get(f"{lab}/api/events", timeout=10).json()[-20:]]
 
 
 def _drop_from_the_page(page, lab: str, mm: int) -> str:

@@ -126,3 +126,21 @@ def test_on_a_real_rig_the_drop_starts_where_the_camera_sees_the_ball():
         assert rows[-1]["mode"] == "stop" and world.truth().theta < -0.01  # it tips over
     finally:
         lab.close()
+
+
+def test_reset_ball_on_the_turned_beam_keeps_the_face_up_and_the_balance():
+    """The simulator's Reset ball after a revolve: the ball at rest at d on the face now
+    up, the beam left where it is (it used to jump back to 0 under the running balance,
+    whose frame was the turned face's: the angle limit tripped)."""
+    lab = LabCore(find_preset("thesis-pid"))
+    lab.rig.reset({"contact": "flat", "theta": math.pi, "theta_dot": 0.0, "d": 0.0,
+                   "d_dot": 0.0, "face": "bottom"})  # fmt: skip
+    lab.apply({"type": "mode", "mode": "balance"})
+    run_virtual(lab, 1.0)
+    lab.apply({"type": "sim_reset", "d": 0.02})
+    rows: list[dict] = []
+    run_virtual(lab, 2.0, on_sample=rows.append)
+    assert lab.safety["ok"] and {r["mode"] for r in rows} == {"balance"}
+    truth = lab.rig.truth()
+    assert truth.contact == "flat" and truth.face == "bottom"
+    assert abs(rows[-1]["theta"] - math.pi) < 0.2

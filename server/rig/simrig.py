@@ -107,12 +107,18 @@ class SimRig:
     def normal_force(self) -> float:
         return self.plant.normal_force()
 
-    def reset_ball(self, d: float = 0.0, theta: float = 0.0) -> None:
-        """Put the ball at rest at ``d`` on the top face with the beam at ``theta``."""
+    def reset_ball(self, d: float = 0.0, theta: float | None = None) -> None:
+        """Put the ball at rest at ``d`` on the face up with the beam still at ``theta``
+        (default: the level nearest the beam now, so a beam a revolve turned over stays
+        turned and the mode balancing it keeps its face)."""
         half = 0.5 * self.params.d1
         if not (math.isfinite(d) and -half <= d <= half):
             raise ValueError(f"d: must be within [-{half:g}, {half:g}] m, got {d!r}")
-        self.reset({"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0})
+        if theta is None:
+            theta = math.pi * round(self.plant.th / math.pi)
+        face = "top" if math.cos(theta) >= 0 else "bottom"
+        self.reset({"contact": "flat", "theta": theta, "theta_dot": 0.0, "d": d, "d_dot": 0.0,
+                    "face": face})  # fmt: skip
 
     def reset(self, x0: State | Mapping[str, Any]) -> None:
         """Put the physics in state ``x0`` now. The clock and the sensors go on, but the
