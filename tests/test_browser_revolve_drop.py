@@ -237,20 +237,20 @@ def _events(lab: str) -> list[str]:
 
 
 def _drop_from_the_page(page, lab: str, mm: int) -> str:
-    """The drop from ``mm`` on the page's Model check; the recording's id. The
-    simulator's Reset ball first puts the ball at rest in the middle (after a stop it
-    re-arms into hold), so the hold the drop starts from (the ball not controlled) does
-    not roll it off the beam while the page is pressed."""
+    """The drop from ``mm`` on the page's Model check; the recording's id. Hold first
+    (it re-arms a stop and ends the exercise's program, whose revolve would move the
+    beam), then the simulator's Reset ball puts the ball at rest in the middle, so the
+    hold the drop starts from (the ball not controlled) does not roll it off the beam
+    while the page is pressed."""
     if not page.is_visible("#drop-start"):
         page.click("#model-check summary")  # a commissioning tool: folded away by default
     page.fill("#drop-d", "100")  # beyond the face: said next to the field, nothing sent
     page.click("#drop-start")
     assert "drop position" in page.inner_text('[data-error-for="drop_d"]')
+    _press(page, "hold")  # from any mode (a stop re-arms): the preset's program stops too
     with page.expect_response("**/api/sim/reset") as response:
         page.click("#sim-reset")
     assert response.value.status == 200, (response.value.json(), _events(lab))
-    if _state(lab)["mode"] != "hold":
-        _press(page, "hold")
     held = _wait(lab, lambda s: s["mode"] == "hold" and s["phase"] == "level", 20)
     level = math.pi * round(held["sample"]["theta"] / math.pi)  # the face up, held level
     _wait(lab, lambda s: abs(s["sample"]["theta"] - level) < 0.05, 20)
