@@ -68,7 +68,10 @@ def _declare_guard(router: APIRouter) -> None:
     """RequestGuard's answers, declared on the routes where it can give them (the
     state-changing ones); again for each app, which changes nothing the second time."""
     for route in router.routes:
-        if isinstance(route, APIRoute) and route.methods & STATE_CHANGING:
+        inner = getattr(route, "original_router", None)  # a router included in this one
+        if inner is not None:
+            _declare_guard(inner)
+        elif isinstance(route, APIRoute) and route.methods & STATE_CHANGING:
             route.responses = {**responses(*GUARD), **route.responses}
 
 
