@@ -379,7 +379,10 @@ def test_a_student_records_replays_and_downloads_a_run(lab, pages):
     student.wait_for_selector("#replay-bar:not([hidden])")
     student.wait_for_function("Number(document.querySelector('#plot-d').dataset.points) > 300")
     duration = float(student.get_attribute("#replay-slider", "max"))
-    assert 1.9 <= duration <= 4.0, duration  # the replay spans the recording, from its start
+    samples = {r["id"]: r for r in httpx.get(f"{lab}/api/recordings").json()}[rec_id]["samples"]
+    # the replay spans the recording from its start: its samples at 200 Hz (how long the
+    # stop took to press depends on the machine's load, so no wall-clock bound)
+    assert duration >= 1.9 and abs(duration - samples * 0.005) < 0.05, (duration, samples)
     student.fill("#replay-slider", f"{duration / 2:.2f}")
     student.wait_for_function(
         "t => document.querySelector('#replay-time').textContent.startsWith(t)",
