@@ -401,7 +401,7 @@ class LabCore:
         raise CommandError(
             "mode", "the carry from balance onto the end runs on the simulated rig only (on "
             "the emulated rig, with the real camera's detection, its estimate lost the ball at "
-            "the corner in 3 of 3 runs); instead press hold, take the ball off and press "
+            "the corner in 6 of 6 runs); instead press hold, take the ball off and press "
             "balance_round: the beam presents the tip for the ball to be placed",
         )  # fmt: skip
 

@@ -56,6 +56,9 @@ def test_balance_round_from_hold_presents_the_tip_and_the_placed_ball_is_balance
         page.wait_for_selector("#conn.on")
         page.click("#driver-btn")
         page.wait_for_selector("#role.on")
+        observer = browser.new_context(viewport={"width": 1366, "height": 768}).new_page()
+        observer.goto(lab)  # a classmate's page: sees the wait, cannot place the ball
+        observer.wait_for_selector("#conn.on")
         assert page.is_hidden("#tip-entry")  # nothing to place in hold
         with page.expect_response("**/api/mode") as response:
             page.click("#mode-buttons button[data-mode=balance_round]")
@@ -64,6 +67,11 @@ def test_balance_round_from_hold_presents_the_tip_and_the_placed_ball_is_balance
         assert waiting["mode"] == "balance_round" and waiting["safety"]["ok"], waiting
         page.wait_for_selector("#tip-entry:not([hidden])")
         assert "balancing starts when the camera sees it" in page.inner_text("#mode-hint")
+        observer.wait_for_function(
+            "() => document.getElementById('mode').textContent.includes('wait_ball')"
+        )
+        assert "balancing starts when the camera sees it" in observer.inner_text("#mode-hint")
+        assert observer.is_disabled("#place-tip")  # only the driver places it
         with page.expect_response("**/api/place_tip") as response:
             page.click("#place-tip")
         assert response.value.status == 200, response.value.json()
@@ -74,4 +82,5 @@ def test_balance_round_from_hold_presents_the_tip_and_the_placed_ball_is_balance
             time.sleep(0.1)
         assert seen, events[-5:]
         page.wait_for_selector("#tip-entry", state="hidden")  # the wait is over
+        observer.wait_for_selector("#tip-entry", state="hidden")
         browser.close()

@@ -59,9 +59,8 @@ class TipEntry:
     def start(self, est: Estimate) -> None:
         self.tip = tip_angle(est.theta)
         if abs(est.theta - self.tip) < TIP_WINDOW and (est.frame_seq < 0 or on_tip(est, self.tip)):
-            self._balance(
-                est
-            )  # upright with the ball there (or no frame yet: the exercise's start)
+            # upright with the ball there (or no frame yet: the exercise's start)
+            self._balance(est)
             return
         self.move.start(est)
         self.move.level = est.theta  # the ramp starts where the beam is
