@@ -7,13 +7,16 @@ stamps); the measurement sees only the encoder and the ball's image, like on a r
 from __future__ import annotations
 
 import re
+import sys
+import types
 
+import numpy as np
 import pytest
 
 from server.cli import main
 from server.loop import run_virtual
 from server.rig.check import MAX_STAMP_ERROR, RigProbe, check_loop_delay, emulated_probe
-from server.rig.config import RigConfig
+from server.rig.config import CameraSourceConfig, RigConfig
 from server.rig.emulated import build_emulated_rig
 from server.rig.loop_delay import DelayProbe, measured_delay, save_loop_delay
 from sim import Params
@@ -51,9 +54,18 @@ def test_the_camera_latency_is_recovered_from_the_ball_s_image_and_the_encoder(
     assert result.rms < 0.0005  # the model explains the image to the camera's noise
 
 
-def test_wrong_capture_stamps_fail_the_check_and_say_what_to_set():
+@pytest.mark.parametrize(
+    ("camera", "key", "moved"),
+    [
+        (CameraSourceConfig("opencv", {"latency": 0.05}), "latency", 0.02),
+        (CameraSourceConfig("picamera2"), "stamp_offset", 0.03),
+    ],
+    ids=["opencv", "picamera2"],
+)
+def test_wrong_capture_stamps_fail_the_check_and_say_what_to_set(camera, key, moved):
     """A camera whose stamps claim exposures 30 ms too early (an opencv source with its
-    latency set 30 ms too high): the estimators would compensate 30 ms too much."""
+    latency set 30 ms too high, or a Pi camera whose sensor stamps run early): the
+    estimators would compensate 30 ms too much."""
     probe = emulated_probe()
     rig_probe = probe.delay
 
@@ -65,13 +77,16 @@ def test_wrong_capture_stamps_fail_the_check_and_say_what_to_set():
         return rig_probe(with_error)
 
     try:
-        result = check_loop_delay(RigProbe(**{**probe.__dict__, "delay": skewed}))
+        result = check_loop_delay(RigProbe(**{**probe.__dict__, "delay": skewed, "camera": camera}))
     finally:
         probe.close()
     assert not result.passed
-    assert "capture stamps are +3" in result.figure and "set [camera_source] latency = 0.0" in (
-        result.figure
+    assert "capture stamps are +3" in result.figure
+    advice = re.search(
+        rf"Set \[camera_source\] {key} = (-?[0-9.]+) \(check-rig --write", result.figure
     )
+    assert advice, result.figure  # the value that cancels the stamps' error, as measured
+    assert float(advice[1]) == pytest.approx(moved, abs=0.01)
 
 
 def test_check_rig_reports_the_loop_delay_and_exercise_7_s_setting(capsys):
@@ -145,6 +160,67 @@ def test_an_opencv_camera_takes_the_latency_that_makes_its_stamps_right(tmp_path
     assert config.camera_source.options["latency"] == pytest.approx(0.02, abs=0.007)
     assert config.camera_source.options["device"] == 0
     assert config.loop_delay["latency"] == pytest.approx(result.latency, abs=1e-4)
+
+
+def test_a_pi_camera_takes_the_stamp_offset_that_makes_its_stamps_right(tmp_path):
+    """picamera2 stamps a frame at the sensor's exposure start; stamps 30 ms early get a
+    ``stamp_offset`` of +30 ms, which the source adds to every frame's stamp."""
+    path = tmp_path / "rig.toml"
+    path.write_text('[camera_source]\nkind = "picamera2"\nfps = 30.0\n')
+    result, _ = _measure(Params.thesis(), 0.03, 0, stamp_error=0.03)
+    save_loop_delay(path, result, "emulated", RigConfig.load(path).camera_source)
+    config = RigConfig.load(path)
+    offset = config.camera_source.options["stamp_offset"]
+    assert offset == pytest.approx(0.03, abs=0.007)
+    assert config.camera_source.options["fps"] == 30.0
+    stamps = _fake_pi_camera_stamps(config.camera_source)
+    assert stamps == pytest.approx([1.0 - 0.005 + offset, 1.02 - 0.005 + offset])
+
+
+def _fake_pi_camera_stamps(camera: CameraSourceConfig) -> list[float]:
+    """The stamps :class:`Picamera2Source` from ``camera`` gives two frames whose sensor
+    stamps are 1.0 s and 1.02 s with a 5 ms exposure, through a stand-in for the Pi's
+    ``picamera2`` module (the real one exists only on a Pi)."""
+
+    class Request:
+        def __init__(self, t: float) -> None:
+            self.t = t
+
+        def __enter__(self) -> Request:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            return None
+
+        def make_array(self, name: str) -> np.ndarray:
+            return np.zeros((480, 640, 3), np.uint8)
+
+        def get_metadata(self) -> dict[str, int]:
+            return {"SensorTimestamp": round(self.t * 1e9), "ExposureTime": 5000}
+
+    class Picamera2:
+        def __init__(self) -> None:
+            self.times = iter((1.0, 1.02))
+
+        def create_video_configuration(self, **kwargs: object) -> dict[str, object]:
+            return kwargs
+
+        def configure(self, config: object) -> None: ...
+        def start(self) -> None: ...
+        def set_controls(self, controls: object) -> None: ...
+
+        def capture_metadata(self) -> dict[str, object]:
+            return {"ColourGains": (1.5, 1.5)}
+
+        def captured_request(self) -> Request:
+            return Request(next(self.times))
+
+    module = types.ModuleType("picamera2")
+    module.Picamera2 = Picamera2
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(sys.modules, "picamera2", module)
+        source = CameraSourceConfig(camera.kind, {**camera.options, "warmup": 0.0}).open()
+    return [source.read().t_capture for _ in range(2)]
 
 
 def test_exercise_7_runs_at_the_rig_config_s_measured_delay(tmp_path, capsys):

@@ -189,11 +189,17 @@ class Picamera2Source:
     (the original rig: 5 ms, ISO 200), and the colour gains the automatic white balance
     settled on. Frames are centre-cropped to 480x480;
     ``t_capture`` is the exposure start, ``SensorTimestamp - ExposureTime``, on the
-    ``time.monotonic`` clock.
+    ``time.monotonic`` clock, plus ``stamp_offset`` s: the correction ``check-rig
+    --write`` measures when the sensor's stamps disagree with the encoder's view.
     """
 
     def __init__(
-        self, fps: float = 60.0, exposure_us: int = 5000, gain: float = 2.0, warmup: float = 2.0
+        self,
+        fps: float = 60.0,
+        exposure_us: int = 5000,
+        gain: float = 2.0,
+        warmup: float = 2.0,
+        stamp_offset: float = 0.0,
     ) -> None:
         from picamera2 import Picamera2  # only on the Pi (optional extra "pi")
 
@@ -218,12 +224,13 @@ class Picamera2Source:
             }
         )
         self._seq = 0
+        self._offset = stamp_offset
 
     def read(self) -> Frame | None:
         with self._cam.captured_request() as request:
             image = center_crop(request.make_array("main"))
             md = request.get_metadata()
-        t = (md["SensorTimestamp"] - 1000 * md["ExposureTime"]) * 1e-9
+        t = (md["SensorTimestamp"] - 1000 * md["ExposureTime"]) * 1e-9 + self._offset
         frame = Frame(np.ascontiguousarray(image), t, self._seq)
         self._seq += 1
         return frame

@@ -37,11 +37,11 @@ import numpy as np
 from server.loop import run_realtime, run_virtual
 from server.rig.base import Rig
 from server.rig.calibration import Calibration
-from server.rig.config import RigConfig
+from server.rig.config import CameraSourceConfig, RigConfig
 from server.rig.detect import BallDetector
 from server.rig.emulated import build_emulated_rig, config_options
 from server.rig.hardware import HardwareRig
-from server.rig.loop_delay import DelayProbe, LoopDelay, opencv_latency
+from server.rig.loop_delay import DelayProbe, LoopDelay, stamp_correction
 from server.rig.motor import MotorFault, MotorState, SyncMoteusMotor
 from server.rig.motor_config import MotorConfig
 from server.rig_io import CameraMeasurement, MotorCommand
@@ -91,8 +91,8 @@ class RigProbe:
     #: ``delay(make_core)`` with ``make_core(rig)``; None: cannot run here
     delay: Callable[[Callable[[Rig], DelayProbe]], DelayProbe] | None = None
     params: Params = field(default_factory=Params.thesis)
-    #: the configured ``latency`` of an OpenCV camera, s (0: none, or another kind)
-    opencv_latency: float = 0.0
+    #: the camera's ``[camera_source]``, whose stamps the loop-delay check corrects
+    camera: CameraSourceConfig = field(default_factory=CameraSourceConfig)
     motor_error: str = ""
     camera_error: str = ""
     close: Callable[[], None] = field(default=lambda: None)
@@ -209,10 +209,16 @@ def check_loop_delay(probe: RigProbe) -> CheckResult:
     if abs(off) > MAX_STAMP_ERROR:
         figure += (
             f"; the frames' capture stamps are {1e3 * off:+.0f} ms off (limit "
-            f"{1e3 * MAX_STAMP_ERROR:g} ms): the estimators compensate the wrong delay. "
-            "An opencv camera: set [camera_source] latency = "
-            f"{opencv_latency(probe.opencv_latency, result):.3f} (check-rig --write does)"
+            f"{1e3 * MAX_STAMP_ERROR:g} ms): the estimators compensate the wrong delay"
         )
+        if correction := stamp_correction(probe.camera, result):
+            figure += (
+                ". Set "
+                + ", ".join(
+                    f"[camera_source] {key} = {value:.3f}" for key, value in correction.items()
+                )
+                + " (check-rig --write does)"
+            )
     figure += (
         f". Exercise 7 at this rig's delay: flyingball run --preset "
         f"ex07-delay-and-the-rounded-end --set sensor.latency={result.latency:.3f}"
@@ -351,7 +357,7 @@ def hardware_probe(config: RigConfig) -> RigProbe:
     return RigProbe(
         str(config.path), motor, measure, time.sleep, config.calibration,
         motor_error=motor_error, camera_error=camera_error, close=close, delay=delay,
-        params=config.params(), opencv_latency=config.camera_source.options.get("latency", 0.0),
+        params=config.params(), camera=config.camera_source,
     )  # fmt: skip
 
 
@@ -387,7 +393,7 @@ def emulated_probe(config: RigConfig | None = None, seed: int = 0) -> RigProbe:
         )  # fmt: skip
     return RigProbe(
         f"emulated with {config.path}", rig.motor, measure, wait, config.calibration,
-        close=rig.close, delay=delay, params=params,
+        close=rig.close, delay=delay, params=params, camera=config.camera_source,
     )  # fmt: skip
 
 

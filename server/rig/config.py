@@ -80,6 +80,7 @@ _CAMERA_KEYS: dict[str, dict[str, tuple[float, float, bool]]] = {
         "exposure_us": (10, 1_000_000, True),
         "gain": (1.0, 16.0, False),
         "warmup": (0.0, 30.0, False),
+        "stamp_offset": (-0.1, 0.1, False),  # s added to the sensor's exposure start
     },
     "opencv": {"device": (0, 63, True), "fps": (1.0, 200.0, False), "latency": (0.0, 1.0, False)},
     "video": {"speed": (0.01, math.inf, False)},
@@ -145,6 +146,11 @@ class CameraSourceConfig:
                 )
         if self.kind == "video" and not isinstance(self.options.get("path"), str):
             raise ValueError("camera_source.path: a video source needs the file's path (a string)")
+
+    def key_range(self, key: str) -> tuple[float, float]:
+        """The allowed ``[low, high]`` of the option ``key`` of this kind of camera."""
+        low, high, _ = _CAMERA_KEYS[self.kind][key]
+        return low, high
 
     @classmethod
     def from_spec(cls, spec: str) -> CameraSourceConfig:

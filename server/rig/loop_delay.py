@@ -26,9 +26,11 @@ it runs on the virtual clock for the emulated rig and in real time for the hardw
 ``flyingball check-rig --write`` stores the figures as the rig config's ``[loop_delay]``
 (:func:`save_loop_delay`): ``flyingball run --config`` then simulates the camera at the
 rig's latency and frame period (:func:`measured_delay`, exercise 7), the emulated rig of
-that config delays its frames by it, and an OpenCV camera, which has no capture stamps
-of its own, gets the ``[camera_source] latency`` that makes its stamps agree with the
-measurement (:func:`opencv_latency`), the stamps the estimators compensate with.
+that config delays its frames by it, and the camera gets the ``[camera_source]`` setting
+that makes its capture stamps agree with the measurement (:func:`stamp_correction`),
+the stamps the estimators compensate with: an OpenCV camera, which has no stamps of its
+own, its ``latency``; picamera2, whose sensor stamps can be off by the driver's
+pipeline, its ``stamp_offset``.
 """
 
 from __future__ import annotations
@@ -260,24 +262,35 @@ class DelayProbe:
         return float(np.sum((A @ coef - rhs) ** 2)) * len(x) / max(len(xs), 1)
 
 
-def opencv_latency(configured: float, result: LoopDelay) -> float:
-    """The ``[camera_source] latency`` (exposure to grab, s) of an OpenCV camera that makes
-    its stamps agree with ``result``: the one it ran with (``configured``) less the stamps'
-    error, within the source's [0, 1] s (the detection's time is in the stamps, not in it).
-    """
-    return min(max(configured - result.stamp_error, 0.0), 1.0)
+#: per camera kind: the ``[camera_source]`` key that moves its capture stamps, and the
+#: sign of its effect on them (an OpenCV frame is stamped ``latency`` before its grab;
+#: picamera2's at the sensor's exposure start plus ``stamp_offset``)
+STAMP_KEYS = {"opencv": ("latency", -1.0), "picamera2": ("stamp_offset", 1.0)}
+
+
+def stamp_correction(camera: CameraSourceConfig, result: LoopDelay) -> dict[str, float]:
+    """The ``[camera_source]`` setting that makes ``camera``'s capture stamps agree with
+    ``result``: the one it ran with moved by the stamps' error, within the key's range
+    (the detection's time is in the stamps, not in it); empty for a video file, whose
+    stamps are the recording's."""
+    if camera.kind not in STAMP_KEYS:
+        return {}
+    key, sign = STAMP_KEYS[camera.kind]
+    low, high = camera.key_range(key)
+    value = camera.options.get(key, 0.0) + sign * result.stamp_error  # stamps early: later
+    return {key: round(min(max(value, low), high), 4)}
 
 
 def save_loop_delay(
     path: str | Path, result: LoopDelay, source: str, camera: CameraSourceConfig
 ) -> None:
     """Store ``result`` as the rig config's ``[loop_delay]`` with its date, ``source``
-    (hardware or emulated) and method; for an OpenCV ``camera``, its corrected latency in
-    ``[camera_source]`` too (the other keys and tables stay as written)."""
-    if camera.kind == "opencv":
-        table = tomlio.read_table(path, "camera_source")
-        table["latency"] = round(opencv_latency(camera.options.get("latency", 0.0), result), 4)
-        tomlio.update_table(path, "camera_source", table)
+    (hardware or emulated) and method, and ``camera``'s :func:`stamp_correction` in
+    ``[camera_source]`` (the other keys and tables stay as written)."""
+    if correction := stamp_correction(camera, result):
+        tomlio.update_table(
+            path, "camera_source", tomlio.read_table(path, "camera_source") | correction
+        )
     values: dict[str, Any] = {
         "latency": round(result.latency, 4),
         "frame_period": round(result.frame_period, 5),
