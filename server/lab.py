@@ -631,6 +631,8 @@ class LabCore:
             return session.status()
         if action == "status":
             return session.status() if session is not None else {"active": False}
+        if action == "use":
+            return self._use_b2(c)
         if session is None:
             raise CommandError("action", "no ball-friction measurement: start one first")
         if action == "runs":
@@ -646,8 +648,52 @@ class LabCore:
                 return {"active": False}
             return session.status()
         raise CommandError(
-            "action", f"unknown action {action!r}; valid: start, status, runs, cancel"
+            "action", f"unknown action {action!r}; valid: start, status, runs, cancel, use"
         )
+
+    def _use_b2(self, c: dict[str, Any]) -> dict[str, Any]:
+        """A saved ``b2`` (N m s/rad) in the running lab: the model, the twin and, through
+        :meth:`configure`, the estimators, behaviours and plans (``plans``, ``revolve``:
+        planned for it on the web side; ``preset``: the exercise they were planned for).
+
+        Only in hold or stop, outside a camera calibration: a model swapped under a
+        balancing or turning beam would jump its estimate and its plan mid-manoeuvre. The
+        lab stays in its mode (a stop stays a stop) and the program does not restart."""
+        mode = self.supervisor.mode
+        if mode not in (Mode.HOLD, Mode.STOP):
+            raise CommandError(
+                "mode", f"a new b2 goes into use in hold or stop (the lab is in {mode.value}): "
+                "press hold first, then save again",
+            )  # fmt: skip
+        if self.calibration is not None:
+            raise CommandError("action", "the camera calibration is in progress: finish it first")
+        if c.get("preset", self.preset.name) != self.preset.name:
+            raise CommandError("action", "the exercise changed while b2 was planned: save again")
+        try:
+            params = self.params.replace(b2=c.get("b2"))
+        except ValueError as exc:
+            raise CommandError("b2", str(exc).removeprefix("Params.b2: ")) from None
+        old, pending, start = (self.params, self.twin), bool(self.program), self._program_start
+        self._events += self.supervisor.drain_events()  # the old supervisor's last news
+        self.params, self.twin = params, Twin(params, self.period)
+        try:
+            self.configure(self.preset, c.get("plans"), c.get("revolve"))
+        except BaseException:
+            self.params, self.twin = old
+            raise
+        self.supervisor.drain_events()  # the new supervisor's exercise start never ran
+        self.program, self._program_start = [], start  # the run (and the plots' time) go on
+        why = f"ball friction b2 = {params.b2:.4e} N m s/rad in use"
+        if mode == Mode.STOP:
+            self.supervisor.request_mode("stop", self.t, why)
+        elif self.supervisor.mode != Mode.HOLD:
+            self.supervisor.request_mode("hold", self.t, why)
+        self.supervisor.drain_events()
+        if pending:  # as a person's command: the exercise's program stops here
+            self._events.append({"kind": "program", "t": self.t,
+                                 "message": "program stopped by a new b2"})  # fmt: skip
+        self._events.append({"kind": "calibration", "t": self.t, "message": why})
+        return {"b2": params.b2, "mode": mode.value}
 
     def _end_ball_friction(self, why: str) -> None:
         """The measurement's end, done or not. From calibrate, hold levels the beam; in
@@ -750,6 +796,7 @@ class LabCore:
             "model": self.rig.model if isinstance(self.rig, SimRig) else "",
             "calibrating": self.calibration is not None,
             "measuring": self._measuring(),  # the page's ball-friction measurement
+            "b2": self.params.b2,  # the ball friction the model uses, N m s/rad
             "run_start": self._program_start,  # loop time the exercise (re)started, s
         }  # fmt: skip
 

@@ -147,6 +147,49 @@ def test_the_loop_refuses_bad_tilts_naming_the_field():
     assert not core.status()["measuring"] and core.supervisor.mode.value == "hold"
 
 
+def test_a_new_b2_goes_into_use_in_hold_and_the_lab_stays_in_hold():
+    """The loop takes a saved b2 without a restart: model, twin and supervisor rebuilt
+    through configure; the exercise (initial mode balance, a program) does not restart."""
+    events = [{"t": 0.0, "mode": "hold"}, {"t": 3.0, "mode": "balance"}]
+    preset = {**PRESET, "name": "b2-use", "initial_mode": "balance", "program": {"events": events}}
+    core = sim_core(preset)
+    lab = Ticker(core)
+    lab.run(0.5)  # the program's hold; its balance at 3 s is still to come
+    thesis, new = Params.thesis().b2, 1.5e-5
+    assert core.status()["b2"] == thesis and core.supervisor.mode.value == "hold"
+    core.drain_events()
+    assert lab.b2(action="use", b2=new) == {"ok": True, "b2": new, "mode": "hold"}
+    assert core.status()["b2"] == new
+    assert core.supervisor.params.b2 == core.twin.params.b2 == new
+    assert core.rig.params.b2 == TRUE_B2  # the world's ball is not the model's
+    messages = [e["message"] for e in core.drain_events()]
+    assert messages == ["program stopped by a new b2",
+                        "ball friction b2 = 1.5000e-05 N m s/rad in use"], messages  # fmt: skip
+    lab.run(3.5)  # past the program's balance: it did not restart
+    assert core.supervisor.mode.value == "hold" and core.status()["run_start"] == 0.0
+    assert not any(e["kind"] == "mode" for e in core.drain_events())
+    core.apply({"type": "mode", "mode": "balance"})
+    with pytest.raises(CommandError, match="press hold first") as exc:
+        lab.b2(action="use", b2=2e-5)  # a balancing beam keeps its model
+    assert exc.value.field == "mode" and core.params.b2 == new
+    core.apply({"type": "mode", "mode": "hold"})
+    with pytest.raises(CommandError, match=r"must be >= 0") as exc:
+        lab.b2(action="use", b2=-1.0)
+    assert exc.value.field == "b2" and core.params.b2 == new
+
+
+def test_a_new_b2_in_stop_keeps_the_motor_off():
+    core = sim_core(PRESET)
+    lab = Ticker(core)
+    lab.run(0.2)
+    core.safe_stop("STOP pressed")
+    lab.run(0.1)
+    assert lab.b2(action="use", b2=3e-5)["mode"] == "stop"
+    lab.run(0.2)
+    assert core.supervisor.mode.value == "stop" and lab.samples[-1]["mode"] == "stop"
+    assert core.rig.actuator.active.stop and core.status()["b2"] == 3e-5
+
+
 # -- the server on a real port -------------------------------------------------------------
 ENDPOINTS = [
     ("GET", "/api/calibration/ball-friction", None),
@@ -274,17 +317,33 @@ def test_stop_during_the_measurement_stops_the_beam(b2_server):
     assert status["result"] is None
 
 
-def test_the_emulated_rig_writes_b2_to_its_rig_config(emulated_server):
+def test_the_emulated_rig_writes_b2_to_its_rig_config_and_uses_it(emulated_server):
     """The real moteus library over the virtual CAN bus, the rendered camera: the
-    emulated rig's b2 (the thesis's) recovered and written to the rig config."""
+    emulated rig's b2 (the thesis's) recovered, written to the rig config and in use in
+    the running lab; a save while the lab balances is refused and changes nothing."""
+    path = emulated_server.data_dir / "emulated-rig.toml"
     with emulated_server.client() as http:
         teacher = _teacher(http)
         status = _measure(http, teacher)
+        assert emulated_server.state()["b2"] == Params.thesis().b2  # the model's, as started
+        assert http.post("/api/mode", json={"mode": "balance"}, headers=teacher).status_code == 200
+        emulated_server.wait_for(lambda s: s["sample"].get("mode") == "balance")
+        refused = http.post("/api/calibration/ball-friction/save", headers=teacher)
+        balancing, written = emulated_server.state(), path.exists()
+        assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
         saved = http.post("/api/calibration/ball-friction/save", headers=teacher)
+        state = emulated_server.wait_for(lambda s: s["sample"].get("mode") == "hold")
+        events = [e["message"] for e in http.get("/api/events").json()]
     fit = status["result"]
     print(f"emulated, true b2 {Params.thesis().b2:.4e}: {fit['summary']}")
     assert fit["b2"] == pytest.approx(Params.thesis().b2, rel=0.10)
+    assert refused.status_code == 409, refused.text
+    assert refused.json()["detail"].startswith("mode: ") and "press hold first" in refused.text
+    assert balancing["mode"] == "balance" and balancing["b2"] == Params.thesis().b2
+    assert not written  # nothing written
     assert saved.status_code == 200, saved.text
-    path = emulated_server.data_dir / "emulated-rig.toml"
-    assert saved.json()["saved"] == {"path": str(path), "b2": fit["b2"]}
+    assert saved.json()["saved"] == {"path": str(path), "b2": fit["b2"], "in_use": fit["b2"]}
     assert tomllib.loads(path.read_text())["model"]["b2"] == fit["b2"]
+    assert state["b2"] == fit["b2"] and state["mode"] == "hold" and state["safety"]["ok"]
+    assert emulated_server.app.state.lab.params.b2 == fit["b2"]  # the web side's planners
+    assert any(m.endswith(" N m s/rad in use") for m in events), events

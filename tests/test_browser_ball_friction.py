@@ -49,7 +49,9 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
         result = page.inner_text("#b2-result")
         rows = page.locator("#b2-releases tbody tr").count()
         page.click("#b2-save-btn")
-        page.wait_for_function("document.getElementById('b2-saved').textContent !== ''")
+        page.wait_for_function(  # past "Writing b2 ...": the server's answer
+            "/^(?!Writing).+/.test(document.getElementById('b2-saved').textContent)"
+        )
         saved = page.inner_text("#b2-saved")
         page.click("#b2-cancel-btn")  # Done: the measurement is forgotten
         page.wait_for_function(

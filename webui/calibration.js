@@ -49,8 +49,10 @@ async function refresh() {
     cal.lab = await request("GET", "/api/state");
     $("mode").textContent = `mode ${cal.lab.mode || "?"}`;
     $("rig").textContent = rigLabel(cal.lab);
+    $("b2-in-use").textContent = cal.lab.b2 == null ? ""
+      : `The lab's model uses b2 = ${cal.lab.b2.toExponential(3)} N m s/rad.`;
   } catch (_) { /* the status call below reports */ }
-  if (!cal.teacher) return showLogin(true);
+  if (!cal.teacher) return showObserver();
   try {
     cal.status = await tapi("GET", "/api/calibration");
     showLogin(false);
@@ -71,6 +73,17 @@ async function refresh() {
     return;
   }
   renderB2();
+}
+
+// Not logged in as the teacher: the measurement's progress is the teacher's, but every
+// page sees (from the lab's state) that one runs and why the lab is in calibrate.
+function showObserver() {
+  showLogin(true);
+  for (const id of ["b2-start-btn", "b2-cancel-btn", "b2-save-btn"]) $(id).disabled = true;
+  $("b2-prompt").textContent = cal.lab && cal.lab.measuring
+    ? "The teacher is measuring the ball's friction b2: the lab is in calibrate until it ends."
+    : "";
+  $("b2-hands").textContent = "Log in as the teacher to measure b2.";
 }
 
 function render() {
@@ -331,9 +344,10 @@ $("b2-cancel-btn").onclick = async () => {
 };
 
 $("b2-save-btn").onclick = async () => {
+  $("b2-saved").textContent = "Writing b2 and planning the exercise's manoeuvres for it...";
   try {
     const res = await tapi("POST", "/api/calibration/ball-friction/save");
-    $("b2-saved").textContent = `Written to ${res.saved.path} ([model] b2); the lab uses it from its next start.`;
+    $("b2-saved").textContent = `Written to ${res.saved.path} ([model] b2); the running lab uses b2 = ${res.saved.in_use.toExponential(3)} N m s/rad now.`;
   } catch (err) {
     $("b2-saved").textContent = err.message;
   }

@@ -7,8 +7,9 @@ the last release is recorded the status call starts their fit here, in a worker 
 (the fit is not for a tick, nor for a request to wait on), once per measurement, and
 keeps the figures for the page. Save
 writes ``[model] b2`` to the rig config the lab runs on (the emulated rig's: the data
-folder's ``emulated-rig.toml``, as the camera calibration); the simulated rig has no
-rig config, so there the result is shown and save says so (409).
+folder's ``emulated-rig.toml``, as the camera calibration) and puts it in use in the
+running lab (:func:`_use`); the simulated rig has no rig config, so there the result is
+shown and save says so (409).
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ async def ball_friction_cancel(lab: Teacher) -> dict[str, Any]:
 @router.post("/api/calibration/ball-friction/save", responses={**STATE, **responses(507)})
 async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
     """Write the fitted b2 to the rig config's ``[model]`` (its other values and
-    comments kept); the running lab's model keeps its b2 until the lab restarts."""
+    comments kept) and put it in use in the running lab, which must be in hold or stop
+    (409 otherwise: press hold first); ``saved.in_use``: the b2 the loop's model uses."""
     status = await _status(lab)
     fit = status["result"]
     if fit is None or "b2" not in fit:
@@ -134,6 +136,10 @@ async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
         raise AuthError(409, f"rig: the simulated rig has no rig config to write (b2 = "
                         f"{fit['b2']:.4e} N m s/rad is shown only); on a real rig it goes to "
                         "the rig config the lab was started with")  # fmt: skip
+    mode = lab.runtime.status.get("mode") if lab.runtime else None
+    if mode not in ("hold", "stop"):  # the loop checks again when it takes it
+        raise AuthError(409, f"mode: b2 is saved and goes into use in hold or stop (the lab "
+                        f"is in {mode}): press hold first")  # fmt: skip
     from server.rig.ball_friction import save_b2
 
     path = config_path(lab)
@@ -143,4 +149,26 @@ async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
         raise AuthError(507, f"cannot save b2 to {path}: {exc}") from None
     message = f"ball friction b2 = {fit['b2']:.4e} N m s/rad saved to {path} ([model] b2)"
     lab.publish_event({"kind": "calibration", "message": message})
-    return {**status, "saved": {"path": str(path), "b2": fit["b2"]}}
+    try:
+        in_use = await _use(lab, fit["b2"])
+    except AuthError as exc:
+        raise AuthError(exc.status, f"{exc.message} (b2 was written to {path}; the lab "
+                        "uses it once saved again in hold)") from None  # fmt: skip
+    return {**status, "saved": {"path": str(path), "b2": fit["b2"], "in_use": in_use}}
+
+
+async def _use(lab: Lab, b2: float) -> float:
+    """Put ``b2`` in use in the running lab without a restart: the active exercise's
+    throws and revolve are planned for it here, in a worker thread (the revolve's plans
+    may take minutes to solve; every page hears how far they are), then the loop
+    rebuilds its model from them between two ticks. Returns the b2 the loop uses."""
+    from server.commands import prepare
+
+    params = lab.params.replace(b2=b2)
+    command = {"type": "preset", "preset": lab.preset.to_dict()}
+    planned = await run_in_threadpool(prepare, command, params, lab._planning_progress)
+    used = await call(lab, "use", timeout=10.0, command=_COMMAND, b2=b2,
+                      plans=planned["plans"], revolve=planned["revolve"],
+                      preset=lab.preset.name)  # fmt: skip
+    lab.params = params  # the web side's planners and fits as the loop's model
+    return used["b2"]
