@@ -1,6 +1,8 @@
 """The b2 measurement on the calibration page in Debian's Chromium, on a simulated rig
 whose ball has the friction the test set: log in, Start, watch the prompt, see b2 and
-the releases, try to write it (the simulated rig has no rig config), Done."""
+the releases, try to write it (the simulated rig has no rig config), Done; Cancel during
+the releases stops them, and another teacher's page and an observer's (other browser
+contexts) see the measurement run and stop."""
 
 from __future__ import annotations
 
@@ -58,6 +60,8 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
             "document.getElementById('b2-result').textContent === 'not measured yet'"
         )
         state = lab.state()
+        with lab.client() as http:  # why, if the lab is not where it should be
+            events = [e["message"] for e in http.get("/api/events").json()]
         browser.close()
     assert errors == []
     assert refused.startswith("tilts.0: must be within [-0.15, 0.15] rad"), refused
@@ -66,4 +70,59 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
     assert b2 == pytest.approx(TRUE_B2, rel=0.10)
     assert "R² 0.99" in result and rows == 2
     assert "no rig config" in saved
-    assert state["mode"] == "hold" and not state["measuring"]
+    assert state["mode"] == "hold" and not state["measuring"], events
+
+
+#: the text of an element of the page, for wait_for_function
+TEXT = "([id, text]) => document.getElementById(id).textContent.startsWith(text)"
+
+
+def test_cancel_stops_the_measurement_and_every_page_sees_it(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    factory = functools.partial(functools.partial, sim_core)
+    with (
+        _lab(tmp_path, viser_port=None, core_factory=factory) as lab,
+        sync_playwright() as p,
+    ):
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        errors: list[str] = []
+        pages = []
+        for _ in range(3):  # the measuring teacher, another teacher, an observer
+            page = browser.new_context(viewport={"width": 1100, "height": 1000}).new_page()
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            pages.append(page)
+        teacher, other, observer = pages
+        open_as_teacher(teacher, f"{lab.url}/calibration")
+        open_as_teacher(other, f"{lab.url}/calibration")
+        observer.goto(f"{lab.url}/calibration")
+        observer.wait_for_selector("#login-card:not([hidden])")
+        teacher.click("#b2-start-btn")  # the page's four default tilts
+        teacher.wait_for_function(TEXT, arg=["b2-prompt", "Release 1 of 4"])
+        other.wait_for_function(TEXT, arg=["b2-prompt", "Release "])
+        watching = {"prompt": other.inner_text("#b2-prompt"),
+                    "start": other.is_disabled("#b2-start-btn"),
+                    "cancel": other.inner_text("#b2-cancel-btn")}  # fmt: skip
+        observer.wait_for_function(TEXT, arg=["b2-prompt", "The teacher is measuring"])
+        buttons = [observer.is_disabled(f"#b2-{b}-btn") for b in ("start", "cancel")]
+        seen = {"prompt": observer.inner_text("#b2-prompt"), "buttons": buttons}
+        teacher.click("#b2-cancel-btn")
+        stopped = "Stopped: ball-friction measurement cancelled on the page."
+        for page in (teacher, other):
+            page.wait_for_function(TEXT, arg=["b2-prompt", stopped])
+        observer.wait_for_function("document.getElementById('b2-prompt').textContent === ''")
+        shown = {"result": teacher.inner_text("#b2-result"),
+                 "start": teacher.is_disabled("#b2-start-btn"),
+                 "done": teacher.inner_text("#b2-cancel-btn")}  # fmt: skip
+        state = lab.state()
+        with lab.client() as http:  # why, if the lab is not where it should be
+            events = [e["message"] for e in http.get("/api/events").json()]
+        browser.close()
+    assert errors == []
+    assert watching["prompt"].startswith("Release ") and " of 4 (tilt " in watching["prompt"]
+    assert watching["start"] and watching["cancel"] == "Cancel", watching
+    assert "the lab is in calibrate until it ends" in seen["prompt"]
+    assert seen["buttons"] == [True, True], seen
+    assert shown["result"] == "No b2: the measurement stopped before its last release.", shown
+    assert not shown["start"] and shown["done"] == "Done", shown
+    assert state["mode"] == "hold" and not state["measuring"] and state["safety"]["ok"], events

@@ -294,7 +294,8 @@ function renderB2() {
     ? `On the ${cal.lab && cal.lab.rig === "sim" ? "simulated" : "emulated"} rig the lab's own hands place and lift the ball: nothing to do but watch.`
     : "Do what the prompt says; the measurement goes on when the camera sees it done.";
   if (!fit) {
-    $("b2-result").textContent = "measuring...";
+    $("b2-result").textContent = active ? "measuring..."
+      : s.ended ? "No b2: the measurement stopped before its last release." : "fitting...";
     $("b2-releases").hidden = true;
     return;
   }
