@@ -382,6 +382,8 @@ function openEditor(name, fresh) {
   head.innerHTML = "<legend>Preset</legend>";
   field(head, "name", "name", target, "text").readOnly = !fresh;
   field(head, "title", "title", fresh ? `${base.title} (copy)` : base.title, "text");
+  // the lab's model beside the rig: the plots' "model" traces, the 3D view's ghost
+  field(head, "model beside the rig (twin)", "twin", base.twin !== false, "checkbox");
   const ref = document.createElement("fieldset");
   ref.innerHTML = "<legend>Reference, m</legend>";
   for (const k of ["min", "max", "d"]) field(ref, k, `reference.${k}`, base.reference[k]);
