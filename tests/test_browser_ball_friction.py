@@ -11,6 +11,7 @@ import re
 
 import pytest
 
+from sim.params import Params
 from tests.conftest import _lab
 from tests.test_ball_friction_page import TILTS, TRUE_B2, sim_core
 from tests.test_browser_calibration import open_as_teacher
@@ -55,6 +56,7 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
             "/^(?!Writing).+/.test(document.getElementById('b2-saved').textContent)"
         )
         saved = page.inner_text("#b2-saved")
+        in_use = page.inner_text("#b2-in-use")
         page.click("#b2-cancel-btn")  # Done: the measurement is forgotten
         page.wait_for_function(
             "document.getElementById('b2-result').textContent === 'not measured yet'"
@@ -70,6 +72,8 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
     assert b2 == pytest.approx(TRUE_B2, rel=0.10)
     assert "R² 0.99" in result and rows == 2
     assert "no rig config" in saved
+    used = re.fullmatch(r"The lab's model uses b2 = (\S+) N m s/rad\.", in_use)
+    assert float(used.group(1)) == pytest.approx(Params.thesis().b2, rel=1e-3), in_use  # kept
     assert state["mode"] == "hold" and not state["measuring"], events
 
 
