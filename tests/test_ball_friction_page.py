@@ -18,7 +18,7 @@ import pytest
 from server.commands import CommandError
 from server.lab import LabCore
 from server.presets import Preset
-from server.rig.ball_friction import fit_ball_friction
+from server.rig.ball_friction import fit_ball_friction, save_b2
 from server.rig.ball_friction_session import runs_from_lists
 from server.rigs import make_rig
 from sim.params import IDENTIFIED_B2, Params
@@ -347,3 +347,15 @@ def test_the_emulated_rig_writes_b2_to_its_rig_config_and_uses_it(emulated_serve
     assert state["b2"] == fit["b2"] and state["mode"] == "hold" and state["safety"]["ok"]
     assert emulated_server.app.state.lab.params.b2 == fit["b2"]  # the web side's planners
     assert any(m.endswith(" N m s/rad in use") for m in events), events
+
+
+def test_a_restarted_emulated_lab_starts_from_the_b2_its_page_saved(tmp_path):
+    """The emulated rig's pages save to the data folder's ``emulated-rig.toml``; the next
+    ``serve --rig emulated`` on that folder starts from it, as a real rig from its config
+    (before, the saved b2 was lost at the restart)."""
+    path = tmp_path / "data" / "emulated-rig.toml"
+    path.parent.mkdir()
+    save_b2(path, IDENTIFIED_B2)  # as the page's save writes it
+    with _lab(tmp_path, rig="emulated", viser_port=None) as lab:
+        assert lab.state()["b2"] == IDENTIFIED_B2
+        assert lab.app.state.lab.config.saved_config() == path  # and its pages save there

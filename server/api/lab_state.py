@@ -67,6 +67,19 @@ class ServerConfig:
     allowed_hosts: list[str] | None = None
     command_rate: float = COMMAND_RATE  # state-changing requests/s per client address
 
+    def __post_init__(self) -> None:
+        # the emulated rig restarts from what its calibration pages saved, as a real rig
+        # from its config (an explicit --config wins, and then is where they save)
+        if self.rig == "emulated" and self.rig_config is None and self.saved_config().is_file():
+            self.rig_config = str(self.saved_config())
+
+    def saved_config(self) -> Path:
+        """Where the calibration pages save: the real rig's config, the emulated rig's
+        (``rig_config``, else the data folder's ``emulated-rig.toml``)."""
+        if self.rig.endswith(".toml"):
+            return Path(self.rig)
+        return Path(self.rig_config or self.data_dir / f"{self.rig}-rig.toml")
+
 
 class Lab:
     """Everything the web side holds; methods run on the event loop unless noted."""

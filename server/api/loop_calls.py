@@ -5,7 +5,6 @@ about the state (the rig, the action, the mode, the steps) is a 409, a bad value
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -43,10 +42,3 @@ async def call(
             raise AuthError(409, f"{exc.field}: {exc.message}") from None
         raise
     return result if action == "view" else json_safe(result)  # the view holds bytes
-
-
-def config_path(lab: Lab) -> Path:
-    """Where the calibration is saved: the rig config, or the data folder's
-    ``emulated-rig.toml`` for the emulated rig."""
-    rig = lab.config.rig
-    return Path(rig) if rig.endswith(".toml") else lab.config.data_dir / f"{rig}-rig.toml"

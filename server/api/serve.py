@@ -114,9 +114,10 @@ def serve(args: argparse.Namespace) -> int:
             preset=args.preset,
             viser_host=args.host,
             viser_port=args.viser_port,
-            ready_message=f"{ready_message(args.host, args.port)} ({_rig_label(rig, args.config)})",
             loop_process=loop,
         )
+        label = _rig_label(rig, config.rig_config)  # the emulated rig's saved one included
+        config.ready_message = f"{ready_message(args.host, args.port)} ({label})"
         app = create_app(config)
     except ValueError as exc:
         loop.close()

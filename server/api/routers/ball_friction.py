@@ -26,7 +26,7 @@ from server.api.auth import AuthError
 from server.api.deps import Teacher
 from server.api.errors import responses
 from server.api.lab_state import Lab
-from server.api.loop_calls import STATE, WITH_BODY, Body, call, config_path
+from server.api.loop_calls import STATE, WITH_BODY, Body, call
 from server.api.models import Number
 from server.rig.measure import MAX_TILTS, TILT_MAX, TILT_MIN
 from server.runtime import CommandRejected, LoopUnavailable
@@ -142,7 +142,7 @@ async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
                         f"is in {mode}): press hold first")  # fmt: skip
     from server.rig.ball_friction import save_b2
 
-    path = config_path(lab)
+    path = lab.config.saved_config()
     try:
         await run_in_threadpool(save_b2, path, fit["b2"])
     except OSError as exc:  # disk full or gone: the old file stays (tomlio writes atomically)

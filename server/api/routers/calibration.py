@@ -23,7 +23,7 @@ from server import tomlio
 from server.api.auth import AuthError
 from server.api.deps import Teacher
 from server.api.errors import responses
-from server.api.loop_calls import STATE, WITH_BODY, Body, call, config_path
+from server.api.loop_calls import STATE, WITH_BODY, Body, call
 from server.api.models import bounded
 from server.api.routers import ball_friction
 from server.api.routers.pages import WEBUI
@@ -135,7 +135,7 @@ async def calibration_save(lab: Teacher) -> dict[str, Any]:
     settings, to the rig config."""
     status = await call(lab, "apply")
     tables = status.pop("calibration")
-    path = config_path(lab)
+    path = lab.config.saved_config()
 
     def write() -> None:
         save_calibration(path, Calibration.from_table(tables["camera"]))
