@@ -3,7 +3,8 @@
 :class:`FaceBalancer` balances the top face (theta = 0) or the bottom face turned up
 (theta = pi), with gains from :func:`~server.control.path_linearization.linearize_at`
 discretized at the loop's period; the throw and the revolve use it before and after
-their planned parts.
+their planned parts (and design its gains at the references they will need when they are
+built: :meth:`FaceBalancer.design`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import math
 
 import numpy as np
 
+from server.control import designs
 from server.control.behaviour import Estimate
 from server.control.discrete import dlqr, zoh
 from server.control.path_linearization import equilibrium_torque, linearize_at
@@ -92,13 +94,26 @@ class FaceBalancer:
         self.d_ref = d_ref
         self.d_set = d_ref if ramp_from is None else min(max(ramp_from, -half), half)
         self.v_set = 0.0
-        s_ref, self.ds_dd = self.dyn.path.from_thesis(self.seg, d_ref, 1.0)
+        self.ds_dd = self.dyn.path.from_thesis(self.seg, d_ref, 1.0)[1]
+        self.K = self.design(d_ref)
+
+    def design(self, d_ref: float) -> np.ndarray:
+        """The LQR gains at ``d_ref`` (m), designed once per parameters, face, reference,
+        weights and period (:mod:`server.control.designs`): a behaviour calls this when it
+        is built for the references it will move to, so its phases take them from memory."""
+        key = designs.key_of(
+            "face_lqr", self.params, self.face, float(d_ref), self.Q, self.R, self.period
+        )
+        return designs.cached(key, lambda: self._design(d_ref))
+
+    def _design(self, d_ref: float) -> np.ndarray:
+        s_ref = self.dyn.path.from_thesis(self.seg, d_ref, 1.0)[0]
         tau_eq = equilibrium_torque(self.dyn, self.seg, self.theta0, s_ref)
         A, B = linearize_at(self.dyn, self.seg, (self.theta0, 0.0, s_ref, 0.0), tau_eq)
         Ai = np.zeros((5, 5))
         Ai[:4, :4], Ai[4, 2] = A, 1.0
         Bi = np.vstack([B, [[0.0]]])
-        self.K = dlqr(*zoh(Ai, Bi, self.period), self.Q, self.R)[0][0]
+        return dlqr(*zoh(Ai, Bi, self.period), self.Q, self.R)[0][0]
 
     def reset(self) -> None:
         self.integral = 0.0

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
+from server.control import designs
 from server.control.discrete import dlqr, zoh
 from server.control.pid import check_dt
 from server.control.timing import LOOP_PERIOD
@@ -140,14 +141,19 @@ def design_tracking_lqr(
     """
     A, B = np.asarray(A, float), np.asarray(B, float).reshape(-1, 1)
     n = A.shape[0]
-    if q_integral == 0:
-        res = lqr(A, B, np.diag(np.asarray(q, float)), np.array([[r]]), dt)
-        res = LQRResult(np.hstack([res.K, [[0.0]]]), res.poles, res.S, res.dt)
-    else:
+    q = np.asarray(q, float)
+
+    def design() -> LQRResult:
+        if q_integral == 0:
+            res = lqr(A, B, np.diag(q), np.array([[r]]), dt)
+            return LQRResult(np.hstack([res.K, [[0.0]]]), res.poles, res.S, res.dt)
         Aa = np.zeros((n + 1, n + 1))
         Aa[:n, :n], Aa[n, output] = A, 1.0
         Ba = np.vstack([B, [[0.0]]])
-        res = lqr(Aa, Ba, np.diag([*np.asarray(q, float), q_integral]), np.array([[r]]), dt)
+        return lqr(Aa, Ba, np.diag([*q, q_integral]), np.array([[r]]), dt)
+
+    # made once per set of inputs (designs.py): a mode request takes it from memory
+    res = designs.cached(designs.key_of("tracking_lqr", A, B, output, q, q_integral, r, dt), design)
     ctrl = LQRController(A, B, res.K, output, np.zeros(n) if x_eq is None else x_eq, u_eq, u_limit)
     return ctrl, res
 

@@ -1,7 +1,8 @@
 """The model-based pipeline on the flat part: delay-compensating Kalman filter + LQR.
 
 At start-up the balancing model is linearized (``sim.linearize``, exact model) and an
-LQR with integral action on the ball position is designed from the preset's weights.
+LQR with integral action on the ball position is designed from the preset's weights
+(both once per input: :mod:`server.control.designs`).
 Each tick the ball filter is predicted with the encoder and the last torque; a new
 camera frame is applied at its capture time (the filter rewinds and replays,
 see :class:`~server.control.kalman.BallKalman`); the LQR acts on
@@ -18,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from server.control import designs
 from server.control.behaviour import Action, Estimate
 from server.control.kalman import BallKalman
 from server.control.lqr import design_tracking_lqr
-from sim.linearize import linearize
 from sim.params import Params
 
 
@@ -29,7 +30,7 @@ class LqrBalance:
     """Balance the ball at ``d_ref`` on the top face with torque from LQR."""
 
     def __init__(self, gains: dict[str, Any], params: Params, period: float) -> None:
-        A, B = linearize("balancing", params)
+        A, B = designs.linearized("balancing", params)  # made once per parameter set
         q = [gains["q_theta"], gains["q_theta_dot"], gains["q_d"], gains["q_d_dot"]]
         self.lqr, self.design = design_tracking_lqr(
             A, B, 2, np.array(q), gains["q_int"], gains["r"], period, u_limit=params.torque_limit

@@ -232,6 +232,8 @@ class OntoEndBehaviour:
         self.predictor = ModelPredictor(params, period)
         half = 0.5 * params.d1
         self.park_d, self.corner_d = half - PARK_GAP, half - CORNER_GAP
+        self.faces[0].design(self.park_d)  # now, not in the ticks that move to them
+        self.faces[1].design(self.corner_d)
         self.phase, self.since, self.good_since, self.k, self.tau = "approach", 0.0, 0.0, 0, 0.0
         self.off_level = False
 

@@ -74,6 +74,12 @@ def torque_bounds(
     return (lo, hi) if lo <= hi else (0.5 * (lo + hi),) * 2
 
 
+def final_balancer(params: Params) -> FaceBalancer:
+    """The balancer of the bottom face, up after the turn (its set point's rate ramps);
+    :func:`server.commands.prepare` designs its gains at a requested target."""
+    return FaceBalancer(params, "bottom", ref_accel=0.5)
+
+
 class RevolveBehaviour:
     """Approach, carry the ball over the right end with the half turn, balance on top."""
 
@@ -103,7 +109,9 @@ class RevolveBehaviour:
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
         # the set point's rate ramps: a step in it would kick the ball over the corner
         self.top = FaceBalancer(p, "top", ref_accel=APPROACH_ACCEL)
-        self.bottom = FaceBalancer(p, "bottom", ref_accel=0.5)
+        self.bottom = final_balancer(p)
+        self.top.design(self.start_d)  # now, not in the tick that starts the phase
+        self.bottom.design(final_d)
         self.predictor = ModelPredictor(p)
         self.fit = FrictionFit(self.dyn)
         self.friction_scale: float | None = None  # the fitted b2 / the model's

@@ -41,6 +41,7 @@ import math
 
 import numpy as np
 
+from server.control import designs
 from server.control.behaviour import Action, Estimate
 from server.control.kalman import BallKalman
 from server.control.lqr import revolving_lqr
@@ -48,7 +49,7 @@ from server.control.pid import PID
 from server.control.thesis_blocks import LinearEstimator
 from server.control.timing import LOOP_PERIOD
 from server.control.tip_kalman import TipKalman
-from sim import Params, linearize
+from sim import Params
 from sim.state import State
 
 #: Beyond this |alpha| the ball is falling off the end: the manoeuvre has failed, rad.
@@ -88,7 +89,7 @@ class RoundBalanceBehaviour:
             raise ValueError(f"torque_limit: must be within (0, 10] N m, got {torque_limit!r}")
         self.params = params or Params.thesis()
         self.controller = controller
-        A, B = linearize("revolving", self.params)
+        A, B = designs.linearized("revolving", self.params)  # made once per parameter set
         self.lqr, self.design = revolving_lqr(
             A, B, dt=period, maxima=ROUND_MAXIMA, u_limit=torque_limit
         )

@@ -18,10 +18,11 @@ pipeline and gains, and the revolve goes over either end from either face.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import math
 import statistics
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -78,6 +79,17 @@ def position_mode_command(
         torque=torque_ff, position=theta_ref, velocity=pm.velocity_scale * theta_dot_ref,
         kp=pm.kp, kd=pm.kd, max_torque=gains.torque_limit,
     )  # fmt: skip
+
+
+def balance_behaviour(
+    pipeline: str, gains: dict[str, Any], params: Params, period: float
+) -> Behaviour:
+    """The flat balance of ``pipeline`` with ``gains`` at the loop's ``period`` (s)."""
+    if pipeline == "thesis":
+        return ThesisBalance(gains, period)
+    from server.control.lqr_balance import LqrBalance
+
+    return LqrBalance(gains, params, period)
 
 
 class Supervisor:
@@ -154,11 +166,17 @@ class Supervisor:
         return position_mode_command(cascade_gains(merged, self.params), 0.0, 0.0, 0.0)
 
     def _balance(self) -> Behaviour:
-        if self.pipeline == "thesis":
-            return ThesisBalance(self.gains, self.period)
-        from server.control.lqr_balance import LqrBalance
+        return balance_behaviour(self.pipeline, self.gains, self.params, self.period)
 
-        return LqrBalance(self.gains, self.params, self.period)
+    def prepare(self, requests: Iterable[tuple[Mode, dict[str, Any]]]) -> None:
+        """Build the behaviour of each ``(mode, kwargs)`` request once and drop it: the
+        designs it makes are then taken from memory (:mod:`server.control.designs`) when
+        the mode is requested, not made in the tick. A request that would be refused
+        (a rate, the torque constant, a missing plan) is skipped: it designs nothing."""
+        for mode, kwargs in requests:
+            if mode in self.factories and mode in self.machine.enabled:
+                with contextlib.suppress(ValueError):
+                    self.factories[mode](**kwargs)
 
     def _build_behaviour(self, mode: Mode, frame: FaceFrame, kwargs: dict[str, Any]) -> Behaviour:
         """``mode``'s behaviour in ``frame``: ball positions (the reference, a revolve's

@@ -193,6 +193,8 @@ class ThrowBehaviour:
         # the set point starts at full rate.
         self.approach = FaceBalancer(self.params, "top", ref_accel=APPROACH_ACCEL)
         self.balancer = FaceBalancer(self.params, "top")
+        self.approach.design(plan.release_d)  # now, not in the tick that starts the phase
+        self.balancer.design(plan.target_d)
 
     def start(self, est: Estimate) -> None:
         self.phase = "approach"
