@@ -1,17 +1,33 @@
 """Commands on their way to the loop: the error that names a refused command's field, and
 the heavy computing a command needs before the loop may apply it between two ticks (a
-throw's plan, a preset's throws and revolve), done on the web side."""
+throw's plan, a preset's throws and revolve, the controller designs of a mode request or
+a gains apply), done on the web side."""
 
 from __future__ import annotations
 
+import contextlib
+from dataclasses import dataclass
 from typing import Any
 
-from server.control.manoeuvres import throw_key
+from server.control import designs
+from server.control.manoeuvres import PredictedThrow, throw_key
+from server.control.revolve import final_balancer
+from server.control.supervisor import balance_behaviour
 from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.plans import Progress, family_for
 from server.presets import Preset
 from sim.params import Params
+
+
+@dataclass(frozen=True)
+class LoopView:
+    """What the web side knows of the loop for :func:`prepare`: the exercise's pipeline,
+    its gains now (the last status's) and the loop's period, s."""
+
+    pipeline: str
+    gains: dict[str, Any]
+    period: float
 
 
 class CommandError(ValueError):
@@ -53,11 +69,18 @@ def warm_revolve(
 
 
 def prepare(
-    command: dict[str, Any], params: Params, progress: Progress | None = None
+    command: dict[str, Any],
+    params: Params,
+    progress: Progress | None = None,
+    loop: LoopView | None = None,
 ) -> dict[str, Any]:
     """Do a command's heavy computing before it goes to the loop (the web side calls this
     in a worker thread): a throw is planned, a preset's program throws and revolve are
-    planned (``progress`` hears how the revolve's planning goes).
+    planned (``progress`` hears how the revolve's planning goes), and the controller
+    designs a request makes (:mod:`server.control.designs`) go with it as ``designs``:
+    a throw's, a revolve's at its target, and a gains apply's (``loop``: the
+    exercise's pipeline and gains now, the loop's period), which the loop learns instead
+    of designing them between two ticks.
 
     A throw that cannot be planned raises :class:`CommandError` naming the field.
     """
@@ -66,10 +89,26 @@ def prepare(
     if command.get("type") == "mode" and command.get("mode") == "throw":
         key = throw_key(command.get("release"), command.get("target"))
         try:
-            return {**command, "plan": ThrowPlanner(params).plan(*key)}
+            plan = ThrowPlanner(params).plan(*key)
         except ValueError as exc:
             field = str(exc).split(":", 1)[0].removesuffix("_d") or "mode"
             raise CommandError(field, str(exc)) from exc
+        with designs.recording() as made:
+            PredictedThrow(params, *key, plan)
+        return {**command, "plan": plan, "designs": made}
+    if command.get("type") == "mode" and command.get("mode") == "revolve":
+        target = command.get("target")
+        if not isinstance(target, float | int) or isinstance(target, bool):
+            return command  # the default target's design is made at the preset's start
+        with designs.recording() as made, contextlib.suppress(ValueError):
+            for side in (1.0, -1.0):  # the frame of the face up mirrors it, or not
+                final_balancer(params).design(side * float(target))
+        return {**command, "designs": made}
+    if command.get("type") == "gains" and loop is not None:
+        with designs.recording() as made, contextlib.suppress(KeyError, TypeError, ValueError):
+            gains = {**loop.gains, **command.get("values", {})}
+            balance_behaviour(loop.pipeline, gains, params, loop.period)
+        return {**command, "designs": made}
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
         revolve = warm_revolve(preset, params, progress)

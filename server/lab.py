@@ -14,10 +14,10 @@ from typing import Any
 
 from server import limits
 from server.commands import CommandError, throw_plans, warm_revolve
+from server.control import designs
 from server.control.behaviour import Estimate
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
-from server.control.onto_end import carry_tracker
 from server.control.supervisor import Supervisor
 from server.control.tip_entry import TIP_WINDOW, tip_angle
 from server.control.transforms import ENDS
@@ -25,7 +25,9 @@ from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.metrics import BALL_FELL_OFF
 from server.presets import Preset, PresetError
+from server.rig.ball_friction_session import BallFrictionSession
 from server.rig.base import Rig
+from server.rig.measure import DEFAULT_TILTS
 from server.rig.simrig import SimRig
 from server.rig.torque_constant import TorqueCheck, commands_torque, torque_modes
 from server.rig_io import CommandRefused, MotorCommand
@@ -78,6 +80,8 @@ class LabCore:
         if isinstance(rig, str):
             rig = make_rig(rig, preset, self.params, seed)
         self.rig = rig
+        if not isinstance(rig, SimRig):  # a camera rig: the calibration's procedure is
+            import server.rig.calibration_session  # noqa: F401  imported now, not in a tick
         #: a simulated or emulated rig knows the true state (telemetry shows it)
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
@@ -159,8 +163,7 @@ class LabCore:
         self.supervisor = supervisor
         self._check_rate(preset)
         self._guard_torque(preset)
-        if {"balance", "balance_round"} <= set(preset.modes):  # the carry onto the end's law
-            carry_tracker(self.params, self.period)  # now, not in the tick that requests it
+        supervisor.prepare(self._requests(preset))  # designed now, not in a tick
         supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
             try:
@@ -168,6 +171,21 @@ class LabCore:
             except ValueError as exc:  # refused for the torque constant: start in hold
                 if str(exc) != self.torque_refusal:
                     raise
+
+    def _requests(self, preset: Preset) -> list[tuple[Mode, dict[str, Any]]]:
+        """The mode requests ``preset`` may make whose designs are known now: each mode
+        with its defaults, the carry onto the end, the program's throws (planned) and
+        revolves (their target on either face: the frame mirrors it)."""
+        modes = [Mode(m) for m in preset.modes if m != "throw"]  # a throw needs its plan
+        requests: list[tuple[Mode, dict[str, Any]]] = [(m, {}) for m in modes]
+        if {"balance", "balance_round"} <= set(preset.modes):  # the carry onto the end
+            requests.append((Mode.BALANCE_ROUND, {"entered_from": "balance"}))
+        for (release, target), plan in self.plans.items():
+            requests.append((Mode.THROW, {"release": release, "target": target, "plan": plan}))
+        for ev in preset.program:
+            if ev.mode == "revolve" and ev.target is not None:
+                requests += [(Mode.REVOLVE, {"target": s * ev.target}) for s in (1.0, -1.0)]
+        return requests
 
     def _check_rig_takes(self, supervisor: Supervisor, gains: dict[str, Any] | None = None) -> None:
         """Refuse gains whose position-mode command this rig's motor would refuse (the
@@ -273,7 +291,10 @@ class LabCore:
 
     # -- commands ---------------------------------------------------------------------------
     def apply(self, command: dict[str, Any]) -> dict[str, Any]:
-        """Apply one command between ticks; raises :class:`CommandError` if refused."""
+        """Apply one command between ticks; raises :class:`CommandError` if refused. The
+        controller designs :func:`~server.commands.prepare` made for it are learnt first
+        (the behaviours it builds take them from memory)."""
+        designs.learn(command.get("designs") or {})
         kind = command.get("type")
         busy = (
             "the camera calibration is in progress: finish it"
@@ -593,9 +614,6 @@ class LabCore:
         """The calibration page's b2 measurement (see :mod:`server.rig.ball_friction_session`):
         ``action`` start (``tilts``, rad), status, runs (the finished one's), cancel (a
         running one; a finished one is forgotten)."""
-        from server.rig.ball_friction_session import BallFrictionSession
-        from server.rig.measure import DEFAULT_TILTS
-
         action = c.get("action")
         session = self.ball_friction
         if action == "start":

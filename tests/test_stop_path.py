@@ -46,7 +46,7 @@ def test_stop_reaches_the_loop_while_commands_are_stuck_planning(
     lab = _lab(lab_server)
     release, entered = threading.Event(), threading.Semaphore(0)
 
-    def stuck_prepare(command, params, progress=None):  # a planner that takes forever
+    def stuck_prepare(command, params, progress=None, loop=None):  # a planner that takes forever
         entered.release()
         release.wait(30)
         return command

@@ -131,13 +131,16 @@ class Lab:
     def _prepare(
         self, command: dict[str, Any], progress: Callable[[int, int, str], None] | None = None
     ) -> dict[str, Any]:
-        """Worker thread: :func:`server.commands.prepare` (plan a throw, a preset's plans); the
-        lab's planners are imported here when first needed, not at start nor on the event
-        loop. A command it refuses is a ``PresetError`` naming the field (a 422)."""
-        from server.commands import CommandError, prepare
+        """Worker thread: :func:`server.commands.prepare` (plan a throw, a preset's plans,
+        design a request's controllers); the lab's planners are imported here when first
+        needed, not at start nor on the event loop. A command it refuses is a
+        ``PresetError`` naming the field (a 422)."""
+        from server.commands import CommandError, LoopView, prepare
 
+        status = self.runtime.status if self.runtime is not None else {}
+        loop = LoopView(self.preset.pipeline, status.get("gains") or {}, 1 / self.config.rate_hz)
         try:
-            return prepare(command, self.params, progress)
+            return prepare(command, self.params, progress, loop=loop)
         except CommandError as exc:
             raise PresetError(exc.field, exc.message) from None
 
