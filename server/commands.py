@@ -78,9 +78,9 @@ def prepare(
     in a worker thread): a throw is planned, a preset's program throws and revolve are
     planned (``progress`` hears how the revolve's planning goes), and the controller
     designs a request makes (:mod:`server.control.designs`) go with it as ``designs``:
-    a throw's, a revolve's at its target, and a gains apply's (``loop``: the
-    exercise's pipeline and gains now, the loop's period), which the loop learns instead
-    of designing them between two ticks.
+    a throw's, a revolve's at its target, a gains apply's and a preset's balance
+    (``loop``: the exercise's pipeline and gains now, the loop's period), which the loop
+    learns instead of designing them between two ticks.
 
     A throw that cannot be planned raises :class:`CommandError` naming the field.
     """
@@ -112,5 +112,9 @@ def prepare(
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
         revolve = warm_revolve(preset, params, progress)
-        return {**command, "plans": throw_plans(preset, params), "revolve": revolve}
+        with designs.recording() as made:  # its balance, as it starts or as its gains edit
+            if loop is not None:
+                balance_behaviour(preset.pipeline, preset.gain_values(), params, loop.period)
+        plans = throw_plans(preset, params)
+        return {**command, "plans": plans, "revolve": revolve, "designs": made}
     return command

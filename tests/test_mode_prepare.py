@@ -124,6 +124,16 @@ def test_a_gains_apply_runs_the_new_weights_designed_off_the_tick() -> None:
     assert not np.allclose(behaviour.design.K, old)
 
 
+def test_a_teacher_s_edit_of_the_running_exercise_s_weights_is_designed_off_the_tick() -> None:
+    lab = lab_for("lqr", "balance")
+    run_virtual(lab, 1.0)
+    data = lab.preset.to_dict()
+    data["gains"]["q_d"] = {**data["gains"]["q_d"], "value": 1.2e5}
+    command = from_web_side(lab, {"type": "preset", "preset": data, "restart": False})
+    assert designs_in_request(lab, command) == 0
+    assert lab.supervisor.gains["q_d"] == 1.2e5
+
+
 def test_a_gains_apply_not_prepared_still_takes_effect() -> None:
     lab = lab_for("lqr", "balance")
     run_virtual(lab, 1.0)
