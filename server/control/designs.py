@@ -8,7 +8,7 @@ parameters, the weights, the reference, the loop's period), so a design made onc
 taken from memory afterwards. :meth:`server.lab.LabCore.configure` builds the preset's
 behaviours once (``Supervisor.prepare``) so their designs are made there; a request
 whose design depends on what it asks (a gains apply's new weights, a throw's release
-and target, a revolve's target) has it made on the web side by
+and target, a revolve's target, a preset's balance) has it made on the web side by
 :func:`server.commands.prepare` under :func:`recording`, which sends the designs with
 the command for the loop to :func:`learn`.
 
