@@ -86,7 +86,7 @@ class LabCore:
         self._truth = rig if hasattr(rig, "truth") else None
         self._physics_seen = 0
         #: the lab's model run forward beside the rig (prediction, residual, events)
-        self.twin = Twin(self.params, self.period)
+        self.twin = self._new_twin(self.params)
         #: an open-loop drop under way: loop time of its release (None: none)
         self._drop_release: float | None = None
         #: what the supervisor measured at the last tick (None: no tick yet)
@@ -382,6 +382,11 @@ class LabCore:
             reason += f" over the {kwargs.setdefault('end', ENDS[0])} end"
         self.supervisor.request_mode(mode, self.t, reason, **kwargs)
         return {"mode": mode}
+
+    def _new_twin(self, params: Params) -> Twin:
+        """The model beside this rig, on the simulated rig's kernel (a compiled one is
+        ready: the twin then costs half as much)."""
+        return Twin(params, self.period, compiled=getattr(self.rig, "compiled", False))
 
     def _put_back(self, why: str) -> None:
         """The simulator puts the ball (and the beam) back where the exercise starts."""
@@ -693,7 +698,7 @@ class LabCore:
             raise CommandError("b2", str(exc).removeprefix("Params.b2: ")) from None
         old, pending, start = (self.params, self.twin), bool(self.program), self._program_start
         self._events += self.supervisor.drain_events()  # the old supervisor's last news
-        self.params, self.twin = params, Twin(params, self.period)
+        self.params, self.twin = params, self._new_twin(params)
         try:
             self.configure(self.preset, c.get("plans"), c.get("revolve"))
         except BaseException:

@@ -22,7 +22,7 @@ Without an estimate to start from (no ball seen, a revolve waiting for a calm be
 rounded end's PID, whose estimator keeps no rate) there is no prediction: the ball's
 weight acts on the beam, and a beam-only model would part from the rig at once. A
 preset's ``twin = false`` turns it off (its columns empty, no model run: its cost is a
-python SimRig step per tick, ``benchmarks/twin_cost.py``).
+SimRig step per tick, ``benchmarks/twin_cost.py``).
 """
 
 from __future__ import annotations
@@ -94,10 +94,15 @@ SETTLE_FRAMES = 6
 class Twin:
     """The model run forward beside one rig (see the module docstring)."""
 
-    def __init__(self, params: Params, period: float, model: str = "exact") -> None:
+    def __init__(
+        self, params: Params, period: float, model: str = "exact", compiled: bool = False
+    ) -> None:
+        """``compiled``: run the model with numba's kernel, as a simulated rig that already
+        compiled it does (half the twin's cost on the virtual clock); the python steps
+        otherwise, so that a lab's start never waits for numba."""
         self.params, self.period = params, period
         settings = SensorSettings(torque_limit=params.torque_limit, noise=0.0)
-        self._world = SimRig(params, settings, model=model, compiled=False)
+        self._world = SimRig(params, settings, model=model, compiled=compiled)
         self._running = False
         self._horizon = HORIZON  # the running prediction's length, s
         self._following = False  # the running prediction is a drop's: judged, reported
@@ -116,7 +121,7 @@ class Twin:
         #: the newest judged horizon (a new dict each): the mode it started in and the
         #: residuals (measured - predicted): beam rad, ball d m, ball centre distance m
         self.residual: dict[str, Any] = {"mode": "", "theta": NAN, "d": NAN, "ball": NAN}
-        #: ticks the model has run (each one python SimRig step: the twin's cost)
+        #: ticks the model has run (each one SimRig step: the twin's cost)
         self.ticks = 0
 
     def update(

@@ -51,6 +51,7 @@ class SimRig:
         #: the default moteus motor's limits, so the simulation refuses what it would
         self.limits = MotorConfig().command_limits()
         self.rng = np.random.default_rng(seed)
+        self.compiled = compiled  # numba's kernel (its first use compiles it, seconds)
         self._plant_options = {
             "max_step": physics_step,
             "kernel": "numba" if compiled else "python",
