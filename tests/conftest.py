@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import httpx
 import pytest
@@ -93,10 +94,20 @@ def _presets(folder: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _lab(root: Path, **options) -> Iterator[LabServer]:
-    """A lab server with the test presets and its own data dir under ``root``."""
+def serve_lab(config: ServerConfig) -> Iterator[tuple[str, Any]]:
+    """The lab server of ``config`` on a real 127.0.0.1 port, the teacher's password
+    :data:`TEACHER_PASSWORD`: its URL and its app."""
     mp = pytest.MonkeyPatch()
     mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
+    app = create_app(config)
+    mp.undo()
+    with serving(app) as port:
+        yield f"http://127.0.0.1:{port}", app
+
+
+@contextlib.contextmanager
+def _lab(root: Path, **options) -> Iterator[LabServer]:
+    """A lab server with the test presets and its own data dir under ``root``."""
     config = ServerConfig(
         data_dir=root / "data",
         presets_dir=_presets(root / "presets"),
@@ -104,15 +115,11 @@ def _lab(root: Path, **options) -> Iterator[LabServer]:
         viser_host="127.0.0.1",
         **options,
     )
-    app = create_app(config)
-    mp.undo()
-    with serving(app) as port:
+    with serve_lab(config) as (url, app):
         # what follows the printed address too: the 3D view, the sim rig's calibration page
         assert app.state.lab.start_finished.wait(60.0), "the lab's start did not finish"
         scene = app.state.lab.scene
-        yield LabServer(
-            f"http://127.0.0.1:{port}", config.data_dir, scene.port if scene else 0, app
-        )
+        yield LabServer(url, config.data_dir, scene.port if scene else 0, app)
 
 
 @pytest.fixture(scope="module")

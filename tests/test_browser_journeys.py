@@ -24,7 +24,7 @@ import pytest
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from server.presets import load_presets, shipped_presets_dir
-from tests.conftest import TEACHER_PASSWORD, serving
+from tests.conftest import TEACHER_PASSWORD, serve_lab
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = pytest.mark.skipif(
@@ -48,17 +48,13 @@ def _presets() -> list:
 def lab(tmp_path_factory):
     """The real server on the shipped presets with its 3D view running (the pages here do
     not load it: software WebGL is slow here)."""
-    from server.api.app import ServerConfig, create_app
+    from server.api.app import ServerConfig
 
-    mp = pytest.MonkeyPatch()
-    mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     config = ServerConfig(
         data_dir=tmp_path_factory.mktemp("journeys"), viser_host="127.0.0.1", viser_port=0
     )
-    app = create_app(config)
-    mp.undo()
-    with serving(app) as port:
-        yield f"http://127.0.0.1:{port}"
+    with serve_lab(config) as (url, _):
+        yield url
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ import httpx
 import pytest
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
-from tests.conftest import TEACHER_PASSWORD, serving
+from tests.conftest import TEACHER_PASSWORD, serve_lab
 from tests.test_browser_journeys import _state, _wait
 
 CHROMIUM = shutil.which("chromium")
@@ -27,16 +27,12 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from server.api.app import ServerConfig, create_app
+    from server.api.app import ServerConfig
 
-    mp = pytest.MonkeyPatch()
-    mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     config = ServerConfig(data_dir=tmp_path_factory.mktemp("revolve"), viser_port=None,
                           preset="revolve")  # fmt: skip
-    app = create_app(config)
-    mp.undo()
-    with serving(app) as port:
-        yield f"http://127.0.0.1:{port}"
+    with serve_lab(config) as (url, _):
+        yield url
 
 
 @pytest.fixture(scope="module")

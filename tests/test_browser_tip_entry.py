@@ -12,7 +12,7 @@ import httpx
 import pytest
 
 from server.control.tip_entry import SEEN
-from tests.conftest import TEACHER_PASSWORD, serving
+from tests.conftest import serve_lab
 from tests.test_browser_journeys import _wait
 
 CHROMIUM = shutil.which("chromium")
@@ -31,18 +31,14 @@ initial_mode = "hold"
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from server.api.app import ServerConfig, create_app
+    from server.api.app import ServerConfig
 
     presets = tmp_path_factory.mktemp("presets")
     (presets / "tip-entry.toml").write_text(PRESET)
-    mp = pytest.MonkeyPatch()
-    mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     config = ServerConfig(data_dir=tmp_path_factory.mktemp("tip"), viser_port=None,
                           presets_dir=presets, preset="tip-entry")  # fmt: skip
-    app = create_app(config)
-    mp.undo()
-    with serving(app) as port:
-        yield f"http://127.0.0.1:{port}"
+    with serve_lab(config) as (url, _):
+        yield url
 
 
 def test_balance_round_from_hold_presents_the_tip_and_the_placed_ball_is_balanced(lab):

@@ -14,7 +14,7 @@ from server.lab import LabCore
 from server.presets import Preset
 from server.rigs import make_rig
 from sim.params import IDENTIFIED_B2, Params
-from tests.conftest import TEACHER_PASSWORD, serving
+from tests.conftest import TEACHER_PASSWORD, serve_lab
 from tests.test_browser_teacher import ARGS, CHROMIUM, _field
 
 pytestmark = pytest.mark.skipif(
@@ -54,20 +54,16 @@ def tip_core(preset: dict) -> LabCore:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from server.api.app import ServerConfig, create_app
+    from server.api.app import ServerConfig
 
     root = tmp_path_factory.mktemp("twin-alpha")
     (root / "presets").mkdir()
     (root / "presets" / "tip-no-twin.toml").write_text(PRESET)
-    mp = pytest.MonkeyPatch()
-    mp.setenv("FLYINGBALL_TEACHER_PASSWORD", TEACHER_PASSWORD)
     config = ServerConfig(data_dir=root / "data", presets_dir=root / "presets",
                           preset="tip-no-twin", viser_port=None,
                           core_factory=functools.partial(functools.partial, tip_core))  # fmt: skip
-    app = create_app(config)
-    mp.undo()
-    with serving(app) as port:
-        yield f"http://127.0.0.1:{port}"
+    with serve_lab(config) as (url, _):
+        yield url
 
 
 def test_the_alpha_model_trace_switched_on_shows_the_model_on_the_tip(lab):
