@@ -15,7 +15,8 @@ from sim.sensors import Frame
 
 NAN = math.nan
 
-#: One processed camera frame: where the ball was at exposure time (``seq``,
+#: One processed camera frame: where the ball was at exposure time (the exposure's
+#: middle on the rig's camera: :meth:`server.rig.hardware.HardwareRig.ingest`; ``seq``,
 #: ``t_capture``, ``t_available``, ``found``, world ``x, y`` in m, pixel ``u, v``). The
 #: simulated sensor model produces the same record, so it is defined once, in sim.
 CameraMeasurement = Frame

@@ -77,7 +77,8 @@ def test_a_moving_ball_is_blurred_over_the_exposure():
         with emulated(x0=rolling, effects=effects, latency=0.006) as rig:
             rig.advance(0.006)  # the frame exposed at 0 arrives at 6 ms
             m, frame = rig.measurement, rig.hardware.newest_frame
-            assert m.seq == 0 and m.found and m.t_capture == 0.0
+            # stamped at the exposure's middle, where the blurred ball is
+            assert m.seq == 0 and m.found and m.t_capture == 0.5 * effects.exposure
             mask = BallDetector().grey(frame.image) > 5.0  # the blur's faint ends too
             cols = np.flatnonzero(mask.any(axis=0))
             widths[name], xs[name] = cols.max() - cols.min() + 1, m.x
@@ -92,8 +93,9 @@ def test_frames_arrive_with_jitter_in_order():
     delay = np.array([m.t_available - m.t_capture for m in got])
     captured = np.array([m.t_capture for m in got])
     assert np.allclose(np.diff(captured), FRAME)  # the sensor's frame clock is steady
-    assert delay.min() >= 0.030  # never sooner than the latency
-    assert 0.0015 < delay.mean() - 0.030 < 0.0025  # exponential, mean 2 ms
+    arrives = 0.030 - 0.5 * CameraEffects().exposure  # the latency from the exposure's middle
+    assert delay.min() >= arrives - 1e-12  # never sooner than the latency
+    assert 0.0015 < delay.mean() - arrives < 0.0025  # exponential, mean 2 ms
     assert delay.max() - delay.min() > 0.005  # a real spread, not a constant delay
     assert np.all(np.diff([m.t_available for m in got]) > 0)  # and in order
 

@@ -40,8 +40,9 @@ def test_the_camera_latency_is_recovered_from_the_ball_s_image_and_the_encoder(
     params, latency, seed
 ):
     result, exposure = _measure(params, latency, seed)
-    truth = result.stamped_latency - exposure / 2  # the blur's middle is what is seen
-    assert result.stamped_latency == pytest.approx(latency + 0.002, abs=0.003)  # + jitter
+    truth = result.stamped_latency  # stamped at the exposure's middle, what the blur shows
+    # from the exposure's middle, + jitter
+    assert result.stamped_latency == pytest.approx(latency - exposure / 2 + 0.002, abs=0.003)
     assert result.latency == pytest.approx(truth, abs=0.007)
     assert abs(result.stamp_error) < MAX_STAMP_ERROR
     # the whole delay: the latency, half a frame and the wait for the tick after arrival

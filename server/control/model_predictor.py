@@ -136,18 +136,41 @@ class ModelPredictor:
         return max(bisect.bisect_right(self.history, t + 1e-9, key=lambda h: h[0]) - 1, 0)
 
     def _correct(self, frame) -> None:
-        plant = self.plant
-        i0, i1 = self._index(self.anchor_t), self._index(frame.t_capture)
-        _, th0, thd0, _ = self.history[i0]
-        self._reset(replace(self.anchor, theta=th0, theta_dot=thd0), self.history[i0][0])
-        for k in range(i0, i1):
-            plant.step(self.history[k][3], self.period)
-        _, th, thd, _ = self.history[i1]
-        pred = replace(plant.state, theta=th, theta_dot=thd)
-        self.anchor_t = self.history[i1][0]
-        self.anchor = self._reset(self._blend(pred, frame.x, frame.y), self.anchor_t)
-        for k in range(i1, len(self.history) - 1):
-            plant.step(self.history[k][3], self.period)
+        """Replay the model from the last anchor to the frame's capture time (between
+        ticks too: a camera's clock is not the loop's), blend the frame in there and
+        replay on to the present tick."""
+        hist = self.history
+        t0 = max(self.anchor_t, hist[0][0])
+        t1 = min(max(frame.t_capture, t0), hist[-1][0])
+        th0, thd0 = self._beam_at(t0)
+        self._reset(replace(self.anchor, theta=th0, theta_dot=thd0), t0)
+        self._replay(t0, t1)
+        th, thd = self._beam_at(t1)
+        pred = replace(self.plant.state, theta=th, theta_dot=thd)
+        self.anchor_t = t1
+        self.anchor = self._reset(self._blend(pred, frame.x, frame.y), t1)
+        self._replay(t1, hist[-1][0])
+
+    def _beam_at(self, t: float) -> tuple[float, float]:
+        """The encoder's beam angle and rate at ``t``, linear between the kept ticks."""
+        i = self._index(t)
+        ti, th, thd, _ = self.history[i]
+        if i + 1 == len(self.history) or t <= ti + 1e-9:
+            return th, thd
+        tn, thn, thdn, _ = self.history[i + 1]
+        w = (t - ti) / (tn - ti)
+        return th + w * (thn - th), thd + w * (thdn - thd)
+
+    def _replay(self, t0: float, t1: float) -> None:
+        """Step the model from ``t0`` to ``t1`` (s) with the torques applied meanwhile
+        (each held from its tick to the next)."""
+        t = t0
+        while t < t1 - 1e-9:
+            i = self._index(t)
+            t_next = self.history[i + 1][0] if i + 1 < len(self.history) else t1
+            dt = min(t_next, t1) - t
+            self.plant.step(self.history[i][3], dt)
+            t += dt
 
     def _reset(self, st: State, t: float) -> State:
         """Reset the model to ``st``; a ball in flight inside the beam is put on its surface."""

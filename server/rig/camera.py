@@ -28,8 +28,9 @@ class Frame:
     """One camera image and when it was exposed."""
 
     image: np.ndarray  # H x W x 3 uint8, RGB
-    t_capture: float  # exposure time, s
+    t_capture: float  # exposure start, s
     seq: int  # frame counter from 0
+    exposure: float = 0.0  # s; a moving ball's blurred image is where it was at its middle
 
 
 @runtime_checkable
@@ -58,7 +59,8 @@ class RenderedCameraSource:
     (``N x 2``, blurred) or None; ``t`` becomes ``t_capture``. ``noise_std``: pixel noise,
     grey levels; ``shake``: standard deviation of the whole picture's displacement in the
     beam plane per frame, m (the camera's mount vibrating: the beam and ball move in the
-    image together, the homography does not), both drawn from ``seed``. Used by the
+    image together, the homography does not), both drawn from ``seed``; ``exposure``: how
+    long the scene's ball path was exposed, s (it goes with each frame). Used by the
     emulated rig and by tests (the calibration test renders a marker as the "ball").
     """
 
@@ -70,6 +72,7 @@ class RenderedCameraSource:
         noise_std: float = 0.0,
         seed: int = 0,
         shake: float = 0.0,
+        exposure: float = 0.0,
     ) -> None:
         if not (math.isfinite(shake) and 0.0 <= shake <= 0.01):
             raise ValueError(f"shake: must be within [0, 0.01] m, got {shake!r}")
@@ -78,6 +81,7 @@ class RenderedCameraSource:
         self.params = params or Params.thesis()
         self.noise_std = noise_std
         self.shake = shake
+        self.exposure = exposure
         self._rng = np.random.default_rng(seed)
         self._seq = 0
 
@@ -94,7 +98,7 @@ class RenderedCameraSource:
         image = camera_frame(
             theta, ball, camera, self.params, noise_std=self.noise_std, rng=self._rng
         )
-        frame = Frame(image, float(t), self._seq)
+        frame = Frame(image, float(t), self._seq, self.exposure)
         self._seq += 1
         return frame
 
@@ -189,7 +193,7 @@ class Picamera2Source:
     (the original rig: 5 ms, ISO 200), and the colour gains the automatic white balance
     settled on. Frames are centre-cropped to 480x480;
     ``t_capture`` is the exposure start, ``SensorTimestamp - ExposureTime``, on the
-    ``time.monotonic`` clock.
+    ``time.monotonic`` clock, and ``exposure`` the frame's ``ExposureTime``.
     """
 
     def __init__(
@@ -224,7 +228,7 @@ class Picamera2Source:
             image = center_crop(request.make_array("main"))
             md = request.get_metadata()
         t = (md["SensorTimestamp"] - 1000 * md["ExposureTime"]) * 1e-9
-        frame = Frame(np.ascontiguousarray(image), t, self._seq)
+        frame = Frame(np.ascontiguousarray(image), t, self._seq, 1e-6 * md["ExposureTime"])
         self._seq += 1
         return frame
 

@@ -105,7 +105,7 @@ class EmulatedRig:
         self.exposure = min(effects.exposure, frame_period)  # one frame exposes at a time
         self.source = RenderedCameraSource(
             self._shot, camera_model, emulator.plant.params, noise_std=effects.pixel_noise,
-            seed=seed, shake=effects.shake,
+            seed=seed, shake=effects.shake, exposure=self.exposure,
         )  # fmt: skip
         self.hardware = HardwareRig(
             motor, self.source, detector, camera_model, clock=lambda: emulator.t, threaded=False

@@ -140,13 +140,17 @@ class HardwareRig:
     def ingest(self, frame: Frame) -> CameraMeasurement:
         """Detect the ball in ``frame`` and publish it as the newest measurement.
 
-        ``t_available`` is ``clock()`` after detection. The camera thread calls this for
+        ``t_available`` is ``clock()`` after detection; ``t_capture`` is the middle of the
+        frame's exposure, where a moving ball's blurred image puts it (2.5 ms after the
+        start of the original rig's 5 ms: at the carry's 2 rad/s that is 0.45 mm of arc at
+        the beam's end, as much as the camera's noise). The camera thread calls this for
         every frame; a lockstep rig calls it at the frame's arrival time.
         """
         det = self.detector.detect(frame.image)
         x, y = self.camera_model.pixel_to_world(det.u, det.v) if det.found else (NAN, NAN)
         m = CameraMeasurement(
-            seq=frame.seq, t_capture=frame.t_capture, t_available=self.clock(),
+            seq=frame.seq, t_capture=frame.t_capture + 0.5 * frame.exposure,
+            t_available=self.clock(),
             found=det.found, x=x, y=y, u=det.u, v=det.v,
         )  # fmt: skip
         with self._lock:

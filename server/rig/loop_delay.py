@@ -99,7 +99,7 @@ class LoopDelay:
     @property
     def stamp_error(self) -> float:
         """Stamped minus measured latency, s: how far the frames' capture times are off
-        (up to half the exposure time is the blur's middle, not an error)."""
+        (the measurements are stamped at their exposure's middle, where the blur is)."""
         return self.stamped_latency - self.latency
 
     def line(self) -> str:
