@@ -297,8 +297,12 @@ class OntoEndBehaviour:
             return Action(torque=0.0, phase="carry", failed="ball fell off the end")
         k, self.k = self.k, self.k + 1
         if k >= self.tracker.first and pl.seg == 0 and pl.s > BEHIND:
-            # the beam alone did not take the ball over the corner: stop while it is slow
-            return Action(torque=0.0, phase="carry", failed="ball did not go over the corner")
+            # the beam alone did not take the ball over the corner (stop while it is slow),
+            # or the feedback lost it back onto the face (the beam ran off its profile)
+            why = "did not go over the corner"
+            if k > self.tracker.first:
+                why = "rolled back onto the face in the carry"
+            return Action(torque=0.0, phase="carry", failed=f"ball {why}")
         tau = self.tracker.torque(k, e.theta, e.theta_dot, pl.seg, pl.s, pl.sd)
         if k * self.tracker.period >= carry_duration() + SETTLE:  # at rest on the tip
             self.tip.start(raw)
