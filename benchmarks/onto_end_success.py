@@ -2,7 +2,9 @@
 
 Each seed runs :func:`server.trials.onto_end_trial` (LabCore on SimRig with the full
 sensor model: 30 ms frames, 30 ms latency, the camera's noise, 0.1 px quantization,
-16384-count encoder, 0.5 ms command latency): the LQR pipeline balances the ball at
+16384-count encoder, 0.5 ms command latency; with ``--rig emulated`` on the emulated rig:
+the real moteus driver over the virtual CAN bus, rendered frames with the camera's
+shake, pixel noise and 5 ms blur, and the real detector): the LQR pipeline balances the ball at
 d = 0 for 2 s, then ``balance_round`` is requested from ``balance`` (approach, carry,
 tip balancing with ``--controller``). Two nominal sets, plant and controller alike: the
 default parameters (the tuned ball friction b2) and the same with b2 as identified
@@ -13,13 +15,14 @@ on the end without a failure) and *on the tip* (held with |alpha| < 0.1 rad all 
 the issue's criterion). The tip balancing itself, started on the tip, lets the camera
 noise walk the ball along the balanced family beyond 0.1 rad within 5 s (docs/
 manoeuvres.md), so *held* is the figure the target is on. ``--noise`` sets the camera's
-noise (m; default the sensor model's 0.25 mm): the carry's own limit. Targets, on
+noise (m; default the sensor model's 0.25 mm; the emulated camera's shake): the carry's
+own limit. Targets, on
 *held* with the identified b2, what this carry reaches (:data:`TARGETS`): 15 % with
 the default camera, 70 % with a 0.05 mm one (other noises are not judged). The default
 b2 has none: its ball is not taken over the corner at all.
 
     .venv/bin/python benchmarks/onto_end_success.py [--seeds N] [--noise M]
-        [--controller lqr|lqr-beam|pid]
+        [--controller lqr|lqr-beam|pid] [--rig sim|emulated]
 """
 
 from __future__ import annotations
@@ -48,10 +51,12 @@ NOMINAL = {
 }
 
 
-def trial(params: Params, seed: int, noise: float | None, controller: str) -> tuple[str, float]:
+def trial(
+    params: Params, seed: int, noise: float | None, controller: str, rig: str = "sim"
+) -> tuple[str, float]:
     """``(outcome, max |alpha| over the hold)``; outcome: "on the tip", "held", or why not."""
     sensor = None if noise is None else {"noise": noise}
-    run = onto_end_trial(params, seed, 16.0, controller, sensor=sensor)
+    run = onto_end_trial(params, seed, 16.0, controller, sensor=sensor, rig=rig)
     tip = [i for i, s in enumerate(run.samples) if s["phase"] == "balance_round"]
     if not tip:
         return f"carry: {run.failed or 'did not end'}", math.nan
@@ -68,16 +73,20 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--noise", type=float, default=None, help="camera noise, m")
     ap.add_argument("--controller", choices=CONTROLLERS, default="lqr")
+    ap.add_argument("--rig", choices=("sim", "emulated"), default="sim")
     args = ap.parse_args()
     noise = "the sensor model's" if args.noise is None else f"{args.noise * 1e3:g} mm"
     print(
-        f"onto the end from balance, {args.seeds} seeds, camera noise {noise}, tip "
+        f"onto the end from balance on the {args.rig} rig, {args.seeds} seeds, camera noise "
+        f"{noise}, tip "
         f"balancing {args.controller!r}; held = {HOLD:g} s on the end after the carry"
     )
     t0 = time.perf_counter()
     held = {}
     for name, params in NOMINAL.items():
-        results = [trial(params, s, args.noise, args.controller) for s in range(args.seeds)]
+        results = [
+            trial(params, s, args.noise, args.controller, args.rig) for s in range(args.seeds)
+        ]
         outcomes = collections.Counter(r[0] for r in results)
         carried = sum(not r[0].startswith("carry") for r in results) / args.seeds
         held[name] = sum(r[0] in ("held", "on the tip") for r in results) / args.seeds
@@ -89,11 +98,12 @@ def main() -> int:
             print(f"  max |alpha| over the hold: median {np.median(peaks):.3f} rad, "
                   f"max {max(peaks):.3f} rad")  # fmt: skip
     print(f"({time.perf_counter() - t0:.0f} s)")
-    target = TARGETS.get(args.noise)
+    target = TARGETS.get(args.noise) if args.rig == "sim" else None  # set on the sim
     ok = target is None or held["identified b2"] >= target
     verdict = "not judged" if target is None else f"target >= {target:.0%} with identified b2"
-    print(f"onto the end ({noise} camera): identified b2 held {held['identified b2']:.0%}, "
-          f"default {held['default']:.0%} ({verdict}): {'PASS' if ok else 'FAIL'}")  # fmt: skip
+    print(f"onto the end ({args.rig} rig, {noise} camera): identified b2 held "
+          f"{held['identified b2']:.0%}, default {held['default']:.0%} ({verdict}): "
+          f"{'PASS' if ok else 'FAIL'}")  # fmt: skip
     return 0 if ok else 1
 
 

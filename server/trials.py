@@ -24,6 +24,7 @@ from server.control.turn_tracker import TrackerFamily
 from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import Preset
+from server.rig.emulated import CameraEffects, build_emulated_rig
 from server.rig.simrig import SimRig
 from sim import Params, State
 from sim.sensors import SensorSettings
@@ -135,21 +136,28 @@ def onto_end_trial(
     sensor: dict[str, float] | None = None,
     push: tuple[float, float] | None = None,
     after_failure: float = 0.0,
+    rig: str = "sim",
 ) -> Trial:
     """The ball balanced at d = 0 on the level beam (the LQR pipeline) for
     :data:`ONTO_END_BALANCE` s, then ``balance_round`` requested from ``balance`` (the carry
     onto the tip, then tip balancing with ``controller``), for ``duration`` s in all, or
     until ``after_failure`` s after the first safety event. ``sensor``: the preset's
     sensor settings (default: the sensor model's); ``push``: ``(delay s, velocity m/s)``,
-    the rig's push of the simulated ball that long after the carry starts."""
+    the rig's push of the simulated ball that long after the carry starts; ``rig``:
+    ``"sim"`` or ``"emulated"`` (the real moteus driver, the rendered camera and its
+    detector: ``sensor``'s ``noise`` is then the camera's shake, no push)."""
     x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
     preset = Preset.from_dict(
         {"name": "onto-end-trial", "pipeline": "lqr", "initial_mode": "balance",
          "modes": ["hold", "balance", "balance_round"], "sensor": sensor or {}}
     )  # fmt: skip
-    settings = SensorSettings(torque_limit=params.torque_limit, **(sensor or {}))
-    rig = SimRig(params, settings, seed=seed, x0=x0)
-    core = LabCore(preset, rig=rig, seed=seed, params=params)
+    if rig == "emulated":
+        shake = (sensor or {}).get("noise", CameraEffects.shake)
+        the_rig = build_emulated_rig(params, seed=seed, x0=x0, effects=CameraEffects(shake=shake))
+    else:
+        settings = SensorSettings(torque_limit=params.torque_limit, **(sensor or {}))
+        the_rig = SimRig(params, settings, seed=seed, x0=x0)
+    core = LabCore(preset, rig=the_rig, seed=seed, params=params)
     out = Trial()
     push_at = [math.inf]  # when the push is due (set as the carry starts)
     failed_at = [math.inf]
