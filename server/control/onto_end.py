@@ -234,6 +234,7 @@ class OntoEndBehaviour:
         self.park_d, self.corner_d = half - PARK_GAP, half - CORNER_GAP
         self.phase, self.since, self.good_since, self.k, self.tau = "approach", 0.0, 0.0, 0, 0.0
         self.off_level = False
+        self.over = False  # the ball went over the corner in the carry
 
     def start(self, est: Estimate) -> None:
         d = est.d_measured if math.isfinite(est.d_measured) else 0.0
@@ -284,7 +285,7 @@ class OntoEndBehaviour:
                 self.face.reset()
                 self.good_since = math.nan
             else:
-                self.phase, self.since, self.k = "carry", e.t, 0
+                self.phase, self.since, self.k, self.over = "carry", e.t, 0, False
         elif e.t - self.since > self.APPROACH_TIMEOUT:
             return Action(torque=0.0, phase="approach", failed="approach timed out")
         return Action(torque=tau, d_ref=goal, phase="approach")
@@ -296,12 +297,15 @@ class OntoEndBehaviour:
         if pl.seg == 3 and abs(pl.state.alpha - (0.5 * math.pi - e.theta)) > ALPHA_LIMIT:
             return Action(torque=0.0, phase="carry", failed="ball fell off the end")
         k, self.k = self.k, self.k + 1
+        self.over = self.over or pl.seg == 3
         if k >= self.tracker.first and pl.seg == 0 and pl.s > BEHIND:
             # the beam alone did not take the ball over the corner (stop while it is slow),
             # or the feedback lost it back onto the face (the beam ran off its profile)
-            why = "did not go over the corner"
-            if k > self.tracker.first:
-                why = "rolled back onto the face in the carry"
+            why = (
+                "rolled back onto the face in the carry"
+                if self.over
+                else "did not go over the corner"
+            )
             return Action(torque=0.0, phase="carry", failed=f"ball {why}")
         tau = self.tracker.torque(k, e.theta, e.theta_dot, pl.seg, pl.s, pl.sd)
         if k * self.tracker.period >= carry_duration() + SETTLE:  # at rest on the tip
