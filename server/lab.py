@@ -394,15 +394,15 @@ class LabCore:
                              "right end's tip (then place the ball on the tip)"})  # fmt: skip
 
     def _check_carry(self) -> None:
-        """The carry from balance onto the tip (:mod:`server.control.onto_end`) is known
-        to work on the simulated rig only: refused elsewhere, saying what to do instead."""
-        if isinstance(self.rig, SimRig):
+        """The carry from balance onto the tip (:mod:`server.control.onto_end`) is measured
+        on the simulated and emulated rigs only: refused on the real one until it is measured
+        there, saying what to do instead."""
+        if self.rig.kind in ("sim", "emulated"):
             return
         raise CommandError(
-            "mode", "the carry from balance onto the end runs on the simulated rig only (on "
-            "the emulated rig, with the real camera's detection, its estimate lost the ball at "
-            "the corner in 6 of 6 runs); instead press hold, take the ball off and press "
-            "balance_round: the beam presents the tip for the ball to be placed",
+            "mode", "the carry from balance onto the end is not yet measured on the real rig "
+            "(it runs on the simulated and emulated rigs); instead press hold, take the ball "
+            "off and press balance_round: the beam presents the tip for the ball to be placed",
         )  # fmt: skip
 
     def _cmd_place_tip(self, c: dict[str, Any]) -> dict[str, Any]:

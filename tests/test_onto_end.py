@@ -18,6 +18,8 @@ IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
 #: The carry's own test: a camera with no position noise (30 ms frames, 30 ms latency).
 #: With the default 0.25 mm noise it fails most seeds (benchmarks/onto_end_success.py).
 QUIET = {"noise": 0.0}
+#: The emulated rig's seed of the carry test (the default camera).
+SEED = 3
 
 
 def test_balance_round_requested_from_balance_is_the_carry():
@@ -62,23 +64,64 @@ def test_a_push_in_the_carry_goes_to_hold_with_the_beam_level():
     assert run.final.contact == "flat"  # the ball is still on the beam
 
 
-def test_off_the_simulated_rig_the_carry_is_refused_with_what_to_do_instead():
-    """On the emulated rig (the real driver, the rendered camera and its detector) the
-    carry's estimate lost the ball at the corner every time: the request says so."""
-    from server.commands import CommandError
-    from server.lab import LabCore
-    from server.loop import run_virtual
+def _balance_preset():
     from server.presets import Preset
 
-    preset = Preset.from_dict({"name": "x", "pipeline": "lqr", "initial_mode": "balance",
-                               "modes": ["hold", "balance", "balance_round"]})  # fmt: skip
-    lab = LabCore(preset, rig="emulated", params=IDENTIFIED)
+    return Preset.from_dict({"name": "x", "pipeline": "lqr", "initial_mode": "balance",
+                             "modes": ["hold", "balance", "balance_round"]})  # fmt: skip
+
+
+def test_the_carry_works_on_the_emulated_rig():
+    """The real moteus driver, rendered frames with the camera's shake, noise and 5 ms
+    blur, and the real detector: requested through the lab, the carry takes the ball over
+    the corner and onto the tip, where the tip balancing takes over (before the frames
+    were stamped at the blur's middle the estimate was 0.5 mm off towards the face at
+    the carry's speed and the feedback ran the beam off its profile)."""
+    from server.lab import LabCore
+    from server.loop import run_virtual
+    from server.rig.emulated import build_emulated_rig
+
+    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
+    lab = LabCore(_balance_preset(), rig=build_emulated_rig(IDENTIFIED, seed=SEED, x0=x0),
+                  seed=SEED, params=IDENTIFIED)  # fmt: skip
+    rows: list[dict] = []
     try:
-        run_virtual(lab, 0.5)
+        run_virtual(lab, 2.0)
+        lab.apply({"type": "mode", "mode": "balance_round"})
+        run_virtual(lab, 12.0, rows.append, until=lambda s: s["t"] > 0 and _tip_for(rows, 1.0))
+        events = [e["message"] for e in lab.drain_events() if e["kind"] == "safety"]
+    finally:
+        lab.close()
+    assert not events
+    phases = [r["phase"] for r in rows if r["mode"] == "balance_round"]
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order == ["approach", "carry", "balance_round"]
+    tip = [r for r in rows if r["phase"] == "balance_round"]
+    assert len(tip) * 0.005 >= 1.0  # 1 s of tip balancing after the carry
+    assert {r["contact"] for r in tip} == {"rounded"}  # the true ball on the end all along
+    assert abs(tip[-1]["theta"] - np.pi / 2) < 0.2  # the beam upright
+
+
+def _tip_for(rows: list[dict], seconds: float) -> bool:
+    return sum(r["phase"] == "balance_round" for r in rows) * 0.005 >= seconds
+
+
+def test_on_the_real_rig_the_carry_is_refused_with_what_to_do_instead():
+    """Not yet measured on hardware: the request says so and what works there. (The
+    emulated rig's HardwareRig is the real rig's code, with the emulator behind it.)"""
+    from server.commands import CommandError
+    from server.lab import LabCore
+    from server.rig.emulated import build_emulated_rig
+
+    emulated = build_emulated_rig(IDENTIFIED)
+    lab = LabCore(_balance_preset(), rig=emulated.hardware, params=IDENTIFIED)
+    try:
+        assert lab.supervisor.mode.value == "balance"
         with pytest.raises(CommandError) as err:
             lab.apply({"type": "mode", "mode": "balance_round"})
-        assert err.value.field == "mode" and "simulated rig only" in str(err.value)
+        assert err.value.field == "mode" and "not yet measured on the real rig" in str(err.value)
         assert "press hold, take the ball off" in str(err.value)
         assert lab.supervisor.mode.value == "balance"  # nothing moved
     finally:
         lab.close()
+        emulated.close()
