@@ -113,9 +113,10 @@ def test_check_rig_passes_on_the_emulated_rig(capsys):
     lines = _lines(out)
     assert len(lines) == 7 and all("[PASS]" in line for line in lines.values())
     assert _figure(r"frame rate\s+([\d.]+) Hz", out) == pytest.approx(1 / 0.03, abs=0.05)
-    # 30 ms of latency plus the emulated camera's arrival jitter (mean 2 ms): 32.0 measured
-    assert 30.5 < _figure(r"latency\s+mean ([\d.]+) ms", out) < 34.0
-    assert _figure(r"latency\s+mean [\d.]+ ms, max ([\d.]+) ms", out) > 33.0
+    # 30 ms from the exposure's start plus the emulated camera's arrival jitter (mean 2
+    # ms), less half the 5 ms exposure (a measurement is stamped at its middle): 29.5
+    assert 28.0 < _figure(r"latency\s+mean ([\d.]+) ms", out) < 31.5
+    assert _figure(r"latency\s+mean [\d.]+ ms, max ([\d.]+) ms", out) > 30.5
     assert "found in 20 of 20 frames" in out
     assert _figure(r"followed (\d+) % of a \+2.9 deg step", out) >= 90
     assert out.rstrip().endswith("all checks passed")
