@@ -149,6 +149,21 @@ def _sample(t: float) -> dict:
     return {c: 0.0 for c in COLUMNS} | {"t": t, "mode": "balance", "contact": "flat"}
 
 
+def test_late_batches_reach_the_disk_within_half_a_second_of_loop_time(tmp_path: Path) -> None:
+    """A busy web side takes the loop's batches late and several at once, so the wall
+    clock's once-a-second flush alone let a killed server lose more than a second of the
+    run (1.09 s in a full test run): rows are on disk once they span half a second."""
+    recorder = Recorder(tmp_path)
+    rec_id = recorder.start("late", {})
+    batches = [[_sample(0.005 * (7 * b + k)) for k in range(7)] for b in range(20)]  # 0.7 s
+    for batch in batches:  # all within far less than a wall-clock second
+        recorder.write(batch)
+    text = (tmp_path / "recordings" / f"{rec_id}.csv").read_text()
+    rows = list(csv.reader(io.StringIO(text)))[1:]
+    assert rows, "nothing on disk after 0.7 s of loop time"
+    assert 0.7 - float(rows[-1][0]) < 0.5  # what a crash now would lose
+
+
 def test_recordings_left_by_a_killed_server_are_repaired_at_start_up(tmp_path: Path) -> None:
     recorder = Recorder(tmp_path)
     rec_id = recorder.start("killed", {"preset": {"criteria": {"ball_lost": False}}})
@@ -218,7 +233,7 @@ def test_a_disk_full_later_keeps_the_rows_already_written(tmp_path: Path) -> Non
     folder = tmp_path / "recordings"
     kept = (folder / f"{rec_id}.csv").read_bytes()
     recorder._file = _FullDisk(recorder._file, room=150)  # part of one more row fits
-    recorder.write([_sample(0.05 + k * 0.005) for k in range(100)])
+    recorder.write([_sample(0.05 + k * 0.005) for k in range(90)])  # under PENDING_SPAN
     with pytest.raises(OSError, match="No space"):
         recorder.stop()
     data = (folder / f"{rec_id}.csv").read_bytes()

@@ -1,7 +1,8 @@
 """Recordings: loop samples written as CSV incrementally, with a JSON sidecar.
 
 A recording lives in ``DATA_DIR/recordings/<id>.csv`` and ``<id>.json``. The CSV is
-flushed at least once per second, so a crash loses at most a second; the sidecar holds
+flushed at least once per second and whenever its unwritten rows span half a second of
+loop time, so a crash loses at most a second; the sidecar holds
 the physical parameters, gains, preset and software version, and is rewritten
 atomically when the recording stops. A recording is a run: when it stops, its figures
 (:func:`server.metrics.summarize`) and the success criteria of the preset it was made
@@ -32,6 +33,10 @@ from server.telemetry import COLUMNS, csv_cell  # the columns of run.csv, writte
 
 _ID = re.compile(limits.RECORDING_ID)
 FLUSH_PERIOD = 1.0  # s
+#: Loop time the unwritten rows may span before they are written, s: half the flush
+#: period, so that a crash loses at most a second of the run even when the web side
+#: takes the loop's batches late and several at once (a busy machine).
+PENDING_SPAN = 0.5 * FLUSH_PERIOD
 
 
 #: The columns the run summary needs, kept in memory at full precision while recording.
@@ -65,6 +70,12 @@ def _atomic_write(path: Path, text: str) -> None:
     except OSError:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _span(t0: Any, t1: Any) -> float:
+    """Loop time from ``t0`` to ``t1``, s (0 when either is not a number)."""
+    numbers = all(isinstance(t, int | float) and not isinstance(t, bool) for t in (t0, t1))
+    return float(t1 - t0) if numbers else 0.0
 
 
 def _csv_text(rows: list[list[Any]]) -> bytes:
@@ -129,6 +140,7 @@ class Recorder:
         self.active: str | None = None
         self._file: BinaryIO | None = None
         self._pending: list[list[Any]] = []  # rows not yet on disk
+        self._pending_t0: float | None = None  # loop time of the first of them, s
         self._meta: dict[str, Any] = {}
         self._last_flush = 0.0
         self._columns: dict[str, list[Any]] = {}
@@ -199,7 +211,7 @@ class Recorder:
                 file.close()
             csv_path.unlink(missing_ok=True)
             raise
-        self._file, self._pending = file, []
+        self._file, self._pending, self._pending_t0 = file, [], None
         self.active = rec_id
         self._last_flush = time.monotonic()
         self._columns = {c: [] for c in _SUMMARY_COLUMNS}
@@ -207,7 +219,8 @@ class Recorder:
         return rec_id
 
     def write(self, samples: list[dict[str, Any]]) -> None:
-        """Append samples; they reach the disk once the last flush is a second old."""
+        """Append samples; they reach the disk once the last flush is a second old or
+        they span :data:`PENDING_SPAN` of loop time."""
         if self._file is None:
             return
 
@@ -216,10 +229,13 @@ class Recorder:
             for c, values in self._columns.items():
                 values.append(s.get(c, math.nan))
         self._meta["samples"] += len(samples)
+        if samples and self._pending_t0 is None:
+            self._pending_t0 = samples[0].get("t")
         now = time.monotonic()
-        if now - self._last_flush >= FLUSH_PERIOD:
+        span = _span(self._pending_t0, samples[-1].get("t") if samples else None)
+        if now - self._last_flush >= FLUSH_PERIOD or span >= PENDING_SPAN:
             self._flush()
-            self._last_flush = now
+            self._last_flush, self._pending_t0 = now, None
 
     def _flush(self) -> None:
         """Write the pending rows; on a full disk, cut the file back to its last whole row
@@ -278,6 +294,7 @@ class Recorder:
             self._file.close()
         self._file, self.active = None, None
         self._pending, self._columns, self._events = [], {}, []
+        self._pending_t0 = None
         for suffix in (".csv", ".json"):
             (self.folder / f"{rec_id}{suffix}").unlink(missing_ok=True)
         return rec_id
