@@ -8,7 +8,7 @@ import scipy.linalg
 import scipy.signal
 
 from server.control.discrete import zoh as discretize
-from server.control.round_balance import RoundBalanceBehaviour
+from server.control.round_balance import TIP_CONTROLLER, RoundBalanceBehaviour
 from server.control.tip_kalman import TipKalman
 from server.control.tip_limits import min_peak_alpha, tip_floor
 from server.headless import find_preset
@@ -38,7 +38,7 @@ def test_the_delay_margin_trial_is_the_lab_loop():
     """tip_trial runs the balance-round exercise as the lab does (LabCore on SimRig through
     run_virtual: command latency, encoder steps, the supervisor's estimate), not a copy of
     the loop: tick for tick the same telemetry as the shipped preset on the same plant."""
-    trial = tip_trial(IDENTIFIED, "lqr", 0.03, 0, 1.0, alpha0=0.0)
+    trial = tip_trial(IDENTIFIED, TIP_CONTROLLER, 0.03, 0, 1.0, alpha0=0.0)
     core = LabCore(find_preset("balance-round"), seed=0, params=IDENTIFIED)
     rows: list[dict] = []
     try:
@@ -121,6 +121,10 @@ def test_bad_arguments_name_the_field():
     A, B = linearize("revolving", IDENTIFIED)
     with pytest.raises(ValueError, match="torque_noise"):
         TipKalman(A, B, 0.01, torque_noise=-1.0)
+    with pytest.raises(ValueError, match=r"command_latency: must be within \[0, 0.001\] s"):
+        TipKalman(A, B, 0.01, command_latency=0.002)
+    with pytest.raises(ValueError, match="latency_spread"):
+        TipKalman(A, B, 0.01, latency_spread=-1e-4)
 
 
 def test_lqg_floor_matches_a_monte_carlo_of_the_same_loop():
@@ -185,9 +189,15 @@ def test_reading_the_ball_from_the_beam_outlasts_the_camera_latency():
 
 
 def test_reading_the_ball_from_the_beam_needs_the_beam_model():
-    """With the plant's beam inertia 5 % off the model the beam's push misleads it at
-    90 ms; at the default 30 ms it still holds."""
-    plant = IDENTIFIED.replace(I1=IDENTIFIED.I1 * 1.05)
-    assert tip_trial(IDENTIFIED, "lqr-beam", 0.09, 0, 4.0, plant=plant).failed
-    held = tip_trial(IDENTIFIED, "lqr-beam", 0.03, 0, 4.0, plant=plant)
+    """With the plant's beam inertia 2 % off the model the beam's push misleads the
+    filter at once: lqr-beam stops the balancing before the beam whips round, where the
+    camera-only LQR (the encoder only an input of the ball's row) still holds."""
+    plant = IDENTIFIED.replace(I1=IDENTIFIED.I1 * 1.02)
+    off = tip_trial(IDENTIFIED, "lqr-beam", 0.03, 0, 4.0, plant=plant)
+    assert (
+        off.failed.startswith("beam faster than 1 rad/s: lqr-beam lost the ball")
+        and off["t"][-1] < 0.5
+    )
+    assert np.abs(off["theta_dot"]).max() < 1.5 and off.final.contact == "rounded"
+    held = tip_trial(IDENTIFIED, "lqr", 0.03, 0, 4.0, plant=plant)
     assert not held.failed and held.final.contact == "rounded"

@@ -212,3 +212,25 @@ def test_place_tip_through_the_api_names_its_field(lab_server):
         early = http.post("/api/place_tip", json={}, headers=auth)
         assert early.status_code == 422 and early.json()["field"] == "mode", early.text
         assert http.post("/api/place_tip", json={}).status_code == 401  # observers may not
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_the_placed_ball_stays_close_to_the_tip(seed):
+    """With the identified b2 and the default camera the tip balancing (lqr-beam: the
+    encoder reads the ball's push between frames, the motor's command latency in its
+    model) keeps a ball placed 0.01 rad off within 0.1 rad for 5 s, rms below 0.03 rad
+    (these seeds: at most 0.078 and 0.020 rad; the LQG floor is 0.005 rad rms); the
+    camera-only LQR walked it 0.26-0.32 rad along the balanced family.
+    benchmarks/tip_entry_success.py measures it over 50 seeds."""
+    lab = LabCore(PRESET, seed=seed, params=IDENTIFIED)
+    try:
+        _waiting(lab)
+        lab.apply({"type": "place_tip", "alpha": 0.01 if seed % 2 else -0.01})
+        rows = _run(lab, 5.0)
+    finally:
+        lab.close()
+    assert {(r["mode"], r["contact"]) for r in rows} == {("balance_round", "rounded")}
+    assert rows[-1]["phase"] == "balance_round"
+    alpha = np.array([r["alpha"] for r in rows])
+    assert np.abs(alpha).max() < 0.1 and np.sqrt(np.mean(alpha**2)) < 0.03
+    assert np.abs([r["theta_dot"] for r in rows]).max() < 1.0

@@ -24,7 +24,7 @@ from server.control.model_predictor import ModelPredictor
 from server.control.modes import Mode
 from server.control.onto_end import OntoEndBehaviour
 from server.control.revolve import RevolveBehaviour
-from server.control.round_balance import RoundBalanceBehaviour
+from server.control.round_balance import TIP_CONTROLLER, RoundBalanceBehaviour
 from server.control.throw import ThrowBehaviour, ThrowPlan, ThrowPlanner
 from server.control.timing import LOOP_PERIOD
 from server.control.tip_entry import TipEntry
@@ -142,9 +142,9 @@ def manoeuvre_factories(
             raise ValueError(f"{revolve or 'revolve: the preset has no plan for the turn'}")
         return RevolveBehaviour(params, final_d=target, family=revolve)
 
-    def round_balance(controller: str = "lqr", entered_from: str = "", **_: float) -> Behaviour:
+    def round_balance(controller: str = "", entered_from: str = "", **_: float) -> Behaviour:
         if entered_from == "balance":  # the ball on the face: carry it onto the tip first
-            return OntoEndBehaviour(params, controller, period=period)
-        return TipEntry(RoundBalanceBehaviour(params, controller, period=period))
+            return OntoEndBehaviour(params, controller or "lqr", period=period)
+        return TipEntry(RoundBalanceBehaviour(params, controller or TIP_CONTROLLER, period=period))
 
     return {Mode.THROW: throw, Mode.REVOLVE: revolve_, Mode.BALANCE_ROUND: round_balance}

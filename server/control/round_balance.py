@@ -13,11 +13,14 @@ and own their estimator:
   :class:`server.control.kalman.BallKalman` on the alpha row of the same model (the
   camera's alpha applied at its capture time, predicted to now with the encoder and
   the torques applied).
-- ``controller="lqr-beam"``: the same LQR fed by
+- ``controller="lqr-beam"`` (:data:`TIP_CONTROLLER`, the default): the same LQR with
+  a third of the torque (:data:`BEAM_MAXIMA`) fed by
   :class:`server.control.tip_kalman.TipKalman`, which also reads the ball from the
-  beam (the encoder every tick sees the ball's push on the beam). With the identified
-  ``b2`` it holds the ball whatever the camera's latency, as long as the beam's model
-  is right (5 % of inertia off and it fails at 90 ms).
+  beam (the encoder every tick sees the ball's push on the beam) and models the
+  motor's command latency. With the identified ``b2`` and the default camera it keeps
+  a ball placed 0.01 rad off within 0.1 rad (rms about 0.01 rad, the LQG floor 0.005),
+  where ``lqr`` walks it 0.2-0.3 rad; but only while the beam's model is right: 2 % of
+  inertia off and it stops at once (:data:`BEAM_RATE_LIMIT`), where ``lqr`` holds.
 
 Physics that shapes the design (``docs/manoeuvres.md`` has the numbers): the ball
 leaves the 27 mm end as soon as the beam moves fast (a few rad/s), so the LQR weights
@@ -57,6 +60,10 @@ ALPHA_LIMIT = math.pi / 3
 #: Bryson maxima of the tip LQR: theta - pi/2, theta_dot, alpha, alpha_dot, integral of
 #: alpha, torque. The small torque keeps the beam slow enough for the ball to stay on.
 ROUND_MAXIMA = (0.1, 0.2, 0.1, 0.1, 0.1, 0.003)
+#: The same for ``lqr-beam``, with a third of the torque: each step of the torque is
+#: felt for an uncertain command latency, which the filter reads as the ball's push,
+#: so the gentler the torque the better the beam shows the ball.
+BEAM_MAXIMA = (*ROUND_MAXIMA[:5], 0.001)
 #: Standard deviation of the camera's alpha (0.25 mm noise on the 27.3 mm radius), rad.
 ALPHA_NOISE = 0.01
 #: Start of the tip trials, rad (0.14 mm off the tip). On the default plant the region
@@ -65,7 +72,16 @@ TIP_START = 0.005
 #: Frames without the ball after which the manoeuvre has failed, s.
 LOST_AFTER = 0.2
 
+#: ``lqr-beam`` holds a ball placed within 0.03 rad with the beam below 0.7 rad/s;
+#: faster, its model of the beam is off (2 % of inertia is enough) and the filter chases
+#: a ball that is not there, so the balancing stops before the beam whips round, rad/s.
+BEAM_RATE_LIMIT = 1.0
+
 CONTROLLERS = ("lqr", "lqr-beam", "pid")
+#: The controller that balances on the tip when the request names none (the carry onto
+#: the end, :mod:`server.control.onto_end`, has its own default). ``lqr-beam`` holds the
+#: ball 20 times closer to the tip than ``lqr`` with the default camera.
+TIP_CONTROLLER = "lqr-beam"
 
 
 class RoundBalanceBehaviour:
@@ -75,7 +91,7 @@ class RoundBalanceBehaviour:
     def __init__(
         self,
         params: Params | None = None,
-        controller: str = "lqr",
+        controller: str = TIP_CONTROLLER,
         torque_limit: float = 0.1,
         pid_gains: tuple[float, float, float] = (1.0, 0.0, 0.05),
         accel_noise: float = 5.0,
@@ -90,9 +106,8 @@ class RoundBalanceBehaviour:
         self.params = params or Params.thesis()
         self.controller = controller
         A, B = designs.linearized("revolving", self.params)  # made once per parameter set
-        self.lqr, self.design = revolving_lqr(
-            A, B, dt=period, maxima=ROUND_MAXIMA, u_limit=torque_limit
-        )
+        maxima = BEAM_MAXIMA if controller == "lqr-beam" else ROUND_MAXIMA
+        self.lqr, self.design = revolving_lqr(A, B, dt=period, maxima=maxima, u_limit=torque_limit)
         self.kalman = BallKalman(A, B, camera_noise=ALPHA_NOISE, accel_noise=accel_noise)
         self.tip = TipKalman(A, B, camera_noise=ALPHA_NOISE)
         kp, ki, kd = pid_gains
@@ -135,6 +150,9 @@ class RoundBalanceBehaviour:
             x = self.tip.x
         if abs(x[2]) > ALPHA_LIMIT:
             return Action(torque=0.0, phase="balance_round", failed="ball fell off")
+        if abs(est.theta_dot) > BEAM_RATE_LIMIT:
+            failed = f"beam faster than {BEAM_RATE_LIMIT:g} rad/s: lqr-beam lost the ball"
+            return Action(torque=0.0, phase="balance_round", failed=failed)
         self.tau = self.lqr.update(np.array([est.theta, est.theta_dot, x[2], x[3]]), 0.0, dt)
         return Action(torque=self.tau, phase="balance_round")
 
