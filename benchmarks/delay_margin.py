@@ -185,7 +185,7 @@ def main() -> int:
         "the beam's encoder sees the ball through its reaction: with a perfect encoder and "
         f"the torque known exactly (an idealization, no rig's) the 30 ms "
         f"floor would be {ideal.alpha:.3f} rad; with 1e-4 N m rms of unknown torque per tick "
-        f"{unknown.alpha:.2f} rad (lqr-beam trusts the beam's row to 3e-3 N m)"
+        f"{unknown.alpha:.2f} rad (lqr-beam trusts the beam's row to 1e-4 N m)"
     )
     print(
         "without noise, from alpha = 0.02 rad any torque program (<= 1 N m, full state) "

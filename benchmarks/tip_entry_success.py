@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from server.control.tip_limits import tip_floor
 from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import Preset
@@ -31,6 +32,9 @@ from sim.params import IDENTIFIED_B2
 
 #: Held 5 s after placement, of the seeds with the identified b2.
 TARGET = 0.9
+#: Held within :data:`NEAR` of the tip all 5 s, of the seeds with the identified b2.
+NEAR_TARGET = 0.9
+NEAR = 0.1  # rad
 HOLD = 5.0  # s on the end after the placement
 PRESET = {"name": "tip-entry", "pipeline": "lqr", "initial_mode": "hold",
           "modes": ["hold", "balance", "balance_round"]}  # fmt: skip
@@ -40,8 +44,8 @@ NOMINAL = {
 }
 
 
-def trial(params: Params, seed: int, rig: str, spread: float) -> tuple[bool, float, str]:
-    """``(held, max |alpha| over the hold, why not)`` for one seed."""
+def trial(params: Params, seed: int, rig: str, spread: float) -> tuple[bool, float, float, str]:
+    """``(held, max |alpha|, rms alpha over the hold, why not)`` for one seed."""
     alpha0 = float(np.random.default_rng(seed).uniform(-spread, spread))
     lab = LabCore(Preset.from_dict(PRESET), rig=rig, seed=seed, params=params)
     rows: list[dict] = []
@@ -56,7 +60,8 @@ def trial(params: Params, seed: int, rig: str, spread: float) -> tuple[bool, flo
         lab.close()
     alpha = np.abs([r["alpha"] for r in rows])
     held = all(r["mode"] == "balance_round" and r["contact"] == "rounded" for r in rows)
-    return held, float(np.nanmax(alpha)), "" if held else (events or ["left the end"])[0]
+    why = "" if held else (events or ["left the end"])[0]
+    return held, float(np.nanmax(alpha)), float(np.sqrt(np.nanmean(alpha**2))), why
 
 
 def main() -> int:
@@ -68,19 +73,25 @@ def main() -> int:
     print(f"balance_round from hold on the {args.rig} rig, {args.seeds} seeds, the ball placed "
           f"within +-{args.spread:g} rad of the tip; held = {HOLD:g} s on the end")  # fmt: skip
     t0 = time.perf_counter()
-    held = {}
+    held, near = {}, {}
     for name, params in NOMINAL.items():
         results = [trial(params, s, args.rig, args.spread) for s in range(args.seeds)]
         held[name] = sum(r[0] for r in results) / args.seeds
+        near[name] = sum(r[0] and r[1] <= NEAR for r in results) / args.seeds
         peaks = [r[1] for r in results if r[0]]
-        why = sorted({r[2] for r in results if r[2]})
-        print(f"{name}: held {held[name]:.0%}" + (
+        rms = [r[2] for r in results if r[0]]
+        why = sorted({r[3] for r in results if r[3]})
+        print(f"{name}: held {held[name]:.0%}, within {NEAR:g} rad {near[name]:.0%}" + (
             f"; max |alpha| median {np.median(peaks):.3f} rad, max {max(peaks):.3f} rad"
+            f"; rms alpha median {np.median(rms):.4f} rad, max {max(rms):.4f} rad"
             if peaks else "") + (f"; lost: {', '.join(why)}" if why else ""))  # fmt: skip
     print(f"({time.perf_counter() - t0:.0f} s)")
-    ok = held["identified b2"] >= TARGET
+    floor = tip_floor(NOMINAL["identified b2"], latency=0.03).alpha
+    ok = held["identified b2"] >= TARGET and near["identified b2"] >= NEAR_TARGET
     print(f"tip entry ({args.rig} rig): identified b2 held {held['identified b2']:.0%}, "
-          f"default {held['default']:.0%} (target >= {TARGET:.0%} with identified b2): "
+          f"within {NEAR:g} rad {near['identified b2']:.0%}, default {held['default']:.0%} "
+          f"(targets >= {TARGET:.0%} held, >= {NEAR_TARGET:.0%} within {NEAR:g} rad with "
+          f"identified b2; LQG floor on rms alpha {floor:.4f} rad): "
           f"{'PASS' if ok else 'FAIL'}")  # fmt: skip
     return 0 if ok else 1
 
