@@ -23,10 +23,12 @@ import time
 
 import numpy as np
 
+from server.control.round_balance import FALLBACK_NOTE, RoundBalanceBehaviour
 from server.control.tip_limits import tip_floor
 from server.lab import LabCore
 from server.loop import run_virtual
 from server.presets import Preset
+from server.rigs import make_rig
 from sim import Params
 from sim.params import IDENTIFIED_B2
 
@@ -44,24 +46,44 @@ NOMINAL = {
 }
 
 
-def trial(params: Params, seed: int, rig: str, spread: float) -> tuple[bool, float, float, str]:
-    """``(held, max |alpha|, rms alpha over the hold, why not)`` for one seed."""
+def trial(
+    params: Params,
+    seed: int,
+    rig: str,
+    spread: float,
+    plant: Params | None = None,
+    controller: str = "",
+) -> tuple[bool, float, float, str, bool]:
+    """``(held, max |alpha|, rms alpha over the hold, why not, fell back to lqr)`` for one
+    seed; the simulated rig runs ``plant`` (default: ``params``, the controller's model)
+    and ``controller`` is the tip balancing's (default: the lab's)."""
     alpha0 = float(np.random.default_rng(seed).uniform(-spread, spread))
-    lab = LabCore(Preset.from_dict(PRESET), rig=rig, seed=seed, params=params)
+    preset = Preset.from_dict(PRESET)
+    if plant is not None:
+        rig = make_rig(rig, preset, plant, seed)
+    lab = LabCore(preset, rig=rig, seed=seed, params=params)
     rows: list[dict] = []
     try:
         run_virtual(lab, 0.3)
         lab.apply({"type": "mode", "mode": "balance_round"})
+        if controller:  # the tip entry's balancer, started when the placed ball is seen
+            lab.supervisor.behaviour.balancer = RoundBalanceBehaviour(params, controller)
         run_virtual(lab, 2.0)
         lab.apply({"type": "place_tip", "alpha": alpha0})
         run_virtual(lab, HOLD, rows.append)
-        events = [e["message"] for e in lab.drain_events() if e["kind"] == "safety"]
+        events = lab.drain_events()
     finally:
         lab.close()
     alpha = np.abs([r["alpha"] for r in rows])
     held = all(r["mode"] == "balance_round" and r["contact"] == "rounded" for r in rows)
-    why = "" if held else (events or ["left the end"])[0]
-    return held, float(np.nanmax(alpha)), float(np.sqrt(np.nanmean(alpha**2))), why
+    why = (
+        ""
+        if held
+        else ([e["message"] for e in events if e["kind"] == "safety"] or ["left the end"])[0]
+    )
+    fell_back = any(e["message"] == FALLBACK_NOTE for e in events)
+    rms = float(np.sqrt(np.nanmean(alpha**2)))
+    return held, float(np.nanmax(alpha)), rms, why, fell_back
 
 
 def main() -> int:
@@ -81,10 +103,12 @@ def main() -> int:
         peaks = [r[1] for r in results if r[0]]
         rms = [r[2] for r in results if r[0]]
         why = sorted({r[3] for r in results if r[3]})
+        fell_back = sum(r[4] for r in results)
         print(f"{name}: held {held[name]:.0%}, within {NEAR:g} rad {near[name]:.0%}" + (
             f"; max |alpha| median {np.median(peaks):.3f} rad, max {max(peaks):.3f} rad"
             f"; rms alpha median {np.median(rms):.4f} rad, max {max(rms):.4f} rad"
-            if peaks else "") + (f"; lost: {', '.join(why)}" if why else ""))  # fmt: skip
+            if peaks else "") + (f"; lost: {', '.join(why)}" if why else "")
+            + f"; fell back to lqr in {fell_back} of {args.seeds}")  # fmt: skip
     print(f"({time.perf_counter() - t0:.0f} s)")
     floor = tip_floor(NOMINAL["identified b2"], latency=0.03).alpha
     ok = held["identified b2"] >= TARGET and near["identified b2"] >= NEAR_TARGET

@@ -36,6 +36,7 @@ class Trial:
 
     samples: list[dict[str, Any]] = field(default_factory=list)
     failed: str = ""  # the first safety event's message ("" if none)
+    notes: list[str] = field(default_factory=list)  # the mode's findings (control events)
     done: bool = False  # the mode said it finished
     behaviour: Behaviour | None = None  # the mode's controller (its fitted values)
     events: list[Event] = field(default_factory=list)  # the plant's physics events
@@ -64,6 +65,8 @@ def run_trial(
         for e in core.drain_events():
             if e["kind"] == "safety" and not out.failed:
                 out.failed = e["message"]
+            if e["kind"] == "control":
+                out.notes.append(e["message"])
             out.done |= e["kind"] == "mode" and "finished" in e["message"]
 
     def ended(_: dict[str, Any]) -> bool:

@@ -186,18 +186,3 @@ def test_reading_the_ball_from_the_beam_outlasts_the_camera_latency():
     assert not run.failed and run.final.contact == "rounded"
     assert np.sqrt(np.mean(np.square(run["alpha"][len(run.samples) // 2 :]))) < 0.2
     assert tip_trial(IDENTIFIED, "lqr", 0.06, 0, 10.0).failed == "ball fell off"
-
-
-def test_reading_the_ball_from_the_beam_needs_the_beam_model():
-    """With the plant's beam inertia 2 % off the model the beam's push misleads the
-    filter at once: lqr-beam stops the balancing before the beam whips round, where the
-    camera-only LQR (the encoder only an input of the ball's row) still holds."""
-    plant = IDENTIFIED.replace(I1=IDENTIFIED.I1 * 1.02)
-    off = tip_trial(IDENTIFIED, "lqr-beam", 0.03, 0, 4.0, plant=plant)
-    assert (
-        off.failed.startswith("beam faster than 1 rad/s: lqr-beam lost the ball")
-        and off["t"][-1] < 0.5
-    )
-    assert np.abs(off["theta_dot"]).max() < 1.5 and off.final.contact == "rounded"
-    held = tip_trial(IDENTIFIED, "lqr", 0.03, 0, 4.0, plant=plant)
-    assert not held.failed and held.final.contact == "rounded"

@@ -20,7 +20,10 @@ and own their estimator:
   motor's command latency. With the identified ``b2`` and the default camera it keeps
   a ball placed 0.01 rad off within 0.1 rad (rms about 0.01 rad, the LQG floor 0.005),
   where ``lqr`` walks it 0.2-0.3 rad; but only while the beam's model is right: 2 % of
-  inertia off and it stops at once (:data:`BEAM_RATE_LIMIT`), where ``lqr`` holds.
+  inertia off and the filter chases a ball that is not there, the beam whipping round
+  within 0.15 s. The camera-only ``BallKalman`` therefore runs alongside, and when the
+  beam turns faster than the right model ever lets it (:data:`FALLBACK_RATE`) the
+  balancing goes on as ``lqr`` in the same tick (:data:`FALLBACK_NOTE` in the event log).
 
 Physics that shapes the design (``docs/manoeuvres.md`` has the numbers): the ball
 leaves the 27 mm end as soon as the beam moves fast (a few rad/s), so the LQR weights
@@ -41,6 +44,7 @@ ball on the tip).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -72,10 +76,15 @@ TIP_START = 0.005
 #: Frames without the ball after which the manoeuvre has failed, s.
 LOST_AFTER = 0.2
 
-#: ``lqr-beam`` holds a ball placed within 0.03 rad with the beam below 0.7 rad/s;
-#: faster, its model of the beam is off (2 % of inertia is enough) and the filter chases
-#: a ball that is not there, so the balancing stops before the beam whips round, rad/s.
-BEAM_RATE_LIMIT = 1.0
+#: Beam rate beyond which ``lqr-beam``'s model of the beam is taken to be off and the
+#: balancing falls back to ``lqr``, rad/s. With the right model a ball placed within
+#: 0.01 rad keeps the beam below 0.37 rad/s, within 0.03 rad below 0.89 (50 seeds
+#: each); with 2 % of inertia off the filter chases a ball that is not there and the
+#: beam passes this within 0.15 s, from where ``lqr`` still holds the ball. (The
+#: encoder's innovation grows no earlier: the filter explains it as the ghost ball.)
+FALLBACK_RATE = 1.0
+#: The event of the fallback (the page's event line shows it).
+FALLBACK_NOTE = "lqr-beam: the beam's model is off, balancing on the camera (lqr)"
 
 CONTROLLERS = ("lqr", "lqr-beam", "pid")
 #: The controller that balances on the tip when the request names none (the carry onto
@@ -105,9 +114,15 @@ class RoundBalanceBehaviour:
             raise ValueError(f"torque_limit: must be within (0, 10] N m, got {torque_limit!r}")
         self.params = params or Params.thesis()
         self.controller = controller
+        self.requested = controller
         A, B = designs.linearized("revolving", self.params)  # made once per parameter set
-        maxima = BEAM_MAXIMA if controller == "lqr-beam" else ROUND_MAXIMA
-        self.lqr, self.design = revolving_lqr(A, B, dt=period, maxima=maxima, u_limit=torque_limit)
+        #: the LQR of each estimator this controller may run: lqr-beam falls back to lqr
+        self.lqrs = {
+            name: revolving_lqr(A, B, dt=period, maxima=maxima, u_limit=torque_limit)
+            for name, maxima in (("lqr", ROUND_MAXIMA), ("lqr-beam", BEAM_MAXIMA))
+            if name in (controller, "lqr")
+        }
+        self.lqr, self.design = self.lqrs.get(controller, self.lqrs["lqr"])
         self.kalman = BallKalman(A, B, camera_noise=ALPHA_NOISE, accel_noise=accel_noise)
         self.tip = TipKalman(A, B, camera_noise=ALPHA_NOISE)
         kp, ki, kd = pid_gains
@@ -123,6 +138,8 @@ class RoundBalanceBehaviour:
         self.kalman.reset(a0, 0.0, est.t, P0=np.diag([ALPHA_NOISE**2, 0.1**2]))
         x0 = np.array([est.theta - 0.5 * math.pi, est.theta_dot, a0, 0.0])
         self.tip.reset(x0, np.diag([1e-6, 1e-4, ALPHA_NOISE**2, 0.1**2]), est.t)
+        self.controller = self.requested
+        self.lqr, self.design = self.lqrs.get(self.controller, self.lqrs["lqr"])
         self.lqr.reset()
         self.pid.reset()
         self.linear.reset()
@@ -148,21 +165,39 @@ class RoundBalanceBehaviour:
         if new and est.ball_found and math.isfinite(est.alpha_measured):
             self.tip.correct(est.alpha_measured, est.t_capture, est.frame_seq)
             x = self.tip.x
-        if abs(x[2]) > ALPHA_LIMIT:
+        self._camera(est, new)  # kept current for the fallback
+        if abs(self.kalman.d) > ALPHA_LIMIT:
             return Action(torque=0.0, phase="balance_round", failed="ball fell off")
-        if abs(est.theta_dot) > BEAM_RATE_LIMIT:
-            failed = f"beam faster than {BEAM_RATE_LIMIT:g} rad/s: lqr-beam lost the ball"
-            return Action(torque=0.0, phase="balance_round", failed=failed)
+        if abs(est.theta_dot) > FALLBACK_RATE or abs(x[2]) > ALPHA_LIMIT:
+            return replace(self._fall_back(est, dt), note=FALLBACK_NOTE)
         self.tau = self.lqr.update(np.array([est.theta, est.theta_dot, x[2], x[3]]), 0.0, dt)
         return Action(torque=self.tau, phase="balance_round")
 
-    def _lqr(self, est: Estimate, new: bool, dt: float) -> Action:
+    def _fall_back(self, est: Estimate, dt: float) -> Action:
+        """Go on as ``lqr`` from this tick: its LQR takes over the integral of ``alpha``
+        (the same state of the same augmented model) and acts on the camera's filter."""
+        z = self.lqr.z
+        self.controller = "lqr"
+        self.lqr, self.design = self.lqrs["lqr"]
+        self.lqr.reset()
+        self.lqr.z = z
+        return self._lqr_act(est, dt)
+
+    def _camera(self, est: Estimate, new: bool) -> None:
+        """Advance the camera-only ``BallKalman`` to this tick and apply a new frame."""
         kf = self.kalman
         if est.t > kf.filter.t + 1e-9:  # the torque held since the last tick
             kf.predict(self.beam[0] - 0.5 * math.pi, self.beam[1], self.tau, est.t - kf.filter.t)
         self.beam = (est.theta, est.theta_dot)
         if new and est.ball_found and math.isfinite(est.alpha_measured):
             kf.correct(est.alpha_measured, est.t_capture, est.frame_seq)
+
+    def _lqr(self, est: Estimate, new: bool, dt: float) -> Action:
+        self._camera(est, new)
+        return self._lqr_act(est, dt)
+
+    def _lqr_act(self, est: Estimate, dt: float) -> Action:
+        kf = self.kalman
         if abs(kf.d) > ALPHA_LIMIT:
             return Action(torque=0.0, phase="balance_round", failed="ball fell off")
         x = np.array([est.theta, est.theta_dot, kf.d, kf.d_dot])
