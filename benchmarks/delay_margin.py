@@ -14,12 +14,13 @@ Under the table, the LQG floors (:func:`server.control.tip_limits.tip_floor`): t
 smallest rms alpha and rms psi (the ball's world angle) any controller can reach with
 that camera and latency on the linearized plant, with the rig's encoder. On the
 default plant with the default camera they are 0.21-0.29 and 0.07-0.10 rad, above the
-largest rms of every run that held here (printed), so no controller is to be expected
-to hold it there; with the identified b2 they are 0.005 and 0.001 rad. The targets are
-therefore the thesis's finding (the PID fails at 90 ms, on both plants) and our LQR
-holding with the default 30 ms latency on the plant where the floor allows it
-(identified b2), whose delay margin is printed; the default plant's rows stay in the
-table as measured.
+largest rms of every run on its own model that held here (printed), so no controller
+is to be expected to hold it there; with the identified b2 they are 0.005 and 0.001
+rad. The targets are therefore the thesis's finding (the PID fails at 90 ms, on both
+plants) and our LQR holding with the default 30 ms latency on the plant where the floor
+allows it (identified b2), whose delay margin is printed, lqr-beam too, and lqr-beam
+on a plant whose beam inertia is 5 % off its model (it falls back to lqr); the default
+plant's rows stay in the table as measured.
 
     .venv/bin/python benchmarks/delay_margin.py [--seeds N] [--duration S]
 """
@@ -116,7 +117,8 @@ def main() -> int:
                 held(params, controller, lat, s, args.duration, noise, simulated)
                 for s in range(args.seeds)
             ]
-            held_rms += [r for r in runs if r is not None]
+            if not scale:  # the floor is for a controller on the right model
+                held_rms += [r for r in runs if r is not None]
             rates[lat] = sum(r is not None for r in runs)
         results[label] = rates
         print(f"{label:<30}" + "".join(f"{rates[lat]:>6d}" for lat in LATENCIES))
@@ -151,13 +153,13 @@ def main() -> int:
             return f"holds at every latency tested (to {m * 1e3:.0f} ms)"
         return f"holds up to {m * 1e3:.0f} ms" if m >= 0 else "never holds"
 
-    ok = pid_fails_90 and ident >= 0.030
+    ok = pid_fails_90 and ident >= 0.030 and beam >= 0.030 and beam_off >= 0.030
     print(f"PID at 90 ms (the thesis's loop): {'fails' if pid_fails_90 else 'HOLDS'}, both plants")
     print(
         f"LQR + Kalman, default camera: identified b2 {says(ident)}; default {says(default)}; "
         f"default with the 0.05 mm camera {says(quiet)}; lqr-beam (the encoder also reads "
         f"the ball): identified b2 {says(beam)}, "
-        f"{says(beam_off)} if the plant's I1 is 5 % off its model"
+        f"{says(beam_off)} if the plant's I1 is 5 % off its model (falling back to lqr)"
     )
     a30, ia30 = worst["alpha"][0.030], floors[("alpha", "identified b2", NOISE)][0.030]
     p30 = worst["psi"][0.030]
@@ -166,7 +168,8 @@ def main() -> int:
         f"default plant, default camera, 30 ms: any controller has rms alpha >= {a30.rms:.3f} "
         f"and rms psi >= {p30.rms:.3f} rad (0-90 ms: {worst['alpha'][0.0].rms:.2f}-"
         f"{worst['alpha'][0.090].rms:.2f}, {worst['psi'][0.0].rms:.3f}-"
-        f"{worst['psi'][0.090].rms:.3f}); the runs that held here had at most {most[0]:.3f} "
+        f"{worst['psi'][0.090].rms:.3f}); the runs on their model that held had at most "
+        f"{most[0]:.3f} "
         f"and {most[1]:.3f} (second halves), so (alpha/{most[0]:.3f})^2 + (psi/{most[1]:.3f})^2 "
         f"is >= {index:.1f} for any controller there, <= 2 for every run that held: "
         + (
@@ -194,7 +197,8 @@ def main() -> int:
     )
     print(
         "target (PID fails at 90 ms; LQR holds at 30 ms on identified b2, the plant where the "
-        f"floor allows it): {'PASS' if ok else 'FAIL'}"
+        "floor allows it, and so does lqr-beam, with I1 5 % off by its fallback): "
+        f"{'PASS' if ok else 'FAIL'}"
     )
     return 0 if ok else 1
 
