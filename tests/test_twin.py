@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from server.commands import CommandError
-from server.control import manoeuvres
 from server.control.behaviour import Estimate
 from server.control.face_frame import FaceFrame
 from server.control.model_predictor import perfect_estimate
@@ -166,11 +165,10 @@ def test_in_a_manoeuvre_the_twin_predicts_from_the_behaviour_s_estimate_within_i
     assert events == []
 
 
-def test_a_beam_heavier_than_modelled_raises_the_twin_event_on_the_rounded_end(monkeypatch):
-    # the camera-only LQR balances on: the default lqr-beam reads the ball through the
-    # beam's model and stops at once on this beam (its 1 rad/s guard, before the twin's
-    # first 0.1 s horizon: tests/test_round_balance.py)
-    monkeypatch.setattr(manoeuvres, "TIP_CONTROLLER", "lqr")
+def test_a_beam_heavier_than_modelled_raises_the_twin_event_on_the_rounded_end():
+    # the default lqr-beam reads the ball through the beam's model: on this beam it
+    # falls back to the camera-only LQR at once (tests/test_tip_fallback.py), which
+    # balances on while the twin sees the rig leave its model
     params = PARAMS.replace(b2=IDENTIFIED_B2)
     _, judged, events = _manoeuvre(
         "balance-round", 3.0, params, params.replace(I1=1.25 * PARAMS.I1)
