@@ -166,6 +166,9 @@ def test_in_a_manoeuvre_the_twin_predicts_from_the_behaviour_s_estimate_within_i
 
 
 def test_a_beam_heavier_than_modelled_raises_the_twin_event_on_the_rounded_end():
+    # the default lqr-beam reads the ball through the beam's model: on this beam it
+    # falls back to the camera-only LQR at once (tests/test_tip_fallback.py), which
+    # balances on while the twin sees the rig leave its model
     params = PARAMS.replace(b2=IDENTIFIED_B2)
     _, judged, events = _manoeuvre(
         "balance-round", 3.0, params, params.replace(I1=1.25 * PARAMS.I1)
