@@ -7,6 +7,7 @@ import pytest
 
 from server.control.manoeuvres import manoeuvre_factories
 from server.control.onto_end import OntoEndBehaviour
+from server.control.round_balance import ALPHA_LIMIT
 from server.control.supervisor import Supervisor
 from server.control.tip_entry import TipEntry
 from server.headless import find_preset
@@ -18,8 +19,9 @@ IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
 #: The carry's own test: a camera with no position noise (30 ms frames, 30 ms latency).
 #: With the default 0.25 mm noise it fails most seeds (benchmarks/onto_end_success.py).
 QUIET = {"noise": 0.0}
-#: The emulated rig's seed of the carry test (the default camera).
-SEED = 3
+#: The emulated rig's seed of the carry test (the default camera), and how long it
+#: holds the ball on the tip after the carry, s.
+SEED, HELD = 0, 3.0
 
 
 def test_balance_round_requested_from_balance_is_the_carry():
@@ -44,7 +46,9 @@ def test_the_carry_from_balance_ends_balanced_on_the_tip():
     held = run["alpha"][tip]
     assert len(tip) * 0.005 >= 5.0  # balanced on the tip for 5 s after the carry
     assert {run.samples[i]["contact"] for i in tip} == {"rounded"}
-    assert np.abs(held).max() < 0.1
+    # handed over at the profile's end 0.13 rad off, the tip balancing brings it in: within
+    # 0.1 rad from 0.3 s on (where the carry's last gain used to hand over)
+    assert np.abs(held).max() < 0.2 and np.abs(held[60:]).max() < 0.1
     assert np.abs(run["theta"][tip][-200:] - np.pi / 2).max() < 0.1  # the beam upright
     assert run.final.contact == "rounded" and run.final.end == "right"
 
@@ -71,39 +75,23 @@ def _balance_preset():
                              "modes": ["hold", "balance", "balance_round"]})  # fmt: skip
 
 
-def test_the_carry_works_on_the_emulated_rig():
+def test_the_carry_holds_the_ball_on_the_tip_on_the_emulated_rig():
     """The real moteus driver, rendered frames with the camera's shake, noise and 5 ms
     blur, and the real detector: requested through the lab, the carry takes the ball over
-    the corner and onto the tip, where the tip balancing takes over (before the frames
-    were stamped at the blur's middle the estimate was 0.5 mm off towards the face at
-    the carry's speed and the feedback ran the beam off its profile)."""
-    from server.lab import LabCore
-    from server.loop import run_virtual
-    from server.rig.emulated import build_emulated_rig
-
-    x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
-    lab = LabCore(_balance_preset(), rig=build_emulated_rig(IDENTIFIED, seed=SEED, x0=x0),
-                  seed=SEED, params=IDENTIFIED)  # fmt: skip
-    rows: list[dict] = []
-    try:
-        run_virtual(lab, 2.0)
-        lab.apply({"type": "mode", "mode": "balance_round"})
-        run_virtual(lab, 12.0, rows.append, until=lambda s: s["t"] > 0 and _tip_for(rows, 1.0))
-        events = [e["message"] for e in lab.drain_events() if e["kind"] == "safety"]
-    finally:
-        lab.close()
-    assert not events
-    phases = [r["phase"] for r in rows if r["mode"] == "balance_round"]
+    the corner and onto the tip, and the tip balancing keeps it there 3 s (the emulated
+    rig's true ball, the telemetry's truth columns). Before the handover was seeded from
+    the carry's estimate at the profile's end, the carry's last gain swung the ball up to
+    0.5 rad off and the tip balancing, started from a stale frame at rest, lost it within
+    0.5 s (this seed: 0.17 s)."""
+    run = onto_end_trial(IDENTIFIED, SEED, 14.0, rig="emulated")
+    assert not run.failed
+    phases = [s["phase"] for s in run.samples if s["mode"] == "balance_round"]
     order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
     assert order == ["approach", "carry", "balance_round"]
-    tip = [r for r in rows if r["phase"] == "balance_round"]
-    assert len(tip) * 0.005 >= 1.0  # 1 s of tip balancing after the carry
-    assert {r["contact"] for r in tip} == {"rounded"}  # the true ball on the end all along
-    assert abs(tip[-1]["theta"] - np.pi / 2) < 0.2  # the beam upright
-
-
-def _tip_for(rows: list[dict], seconds: float) -> bool:
-    return sum(r["phase"] == "balance_round" for r in rows) * 0.005 >= seconds
+    tip = [s for s in run.samples if s["phase"] == "balance_round"][: round(HELD / 0.005)]
+    assert len(tip) * 0.005 >= HELD  # 3 s of tip balancing after the carry
+    assert {s["contact"] for s in tip} == {"rounded"}  # the true ball on the end all along
+    assert max(abs(s["alpha"]) for s in tip) < ALPHA_LIMIT
 
 
 def test_on_the_real_rig_the_carry_is_refused_with_what_to_do_instead():

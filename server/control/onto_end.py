@@ -6,7 +6,9 @@ face/end edge): ``approach`` (the face LQR parks the ball :data:`CORNER_GAP` fro
 right corner), ``carry`` (:class:`CarryTracker`: the beam turns from 0 to pi/2 on a fixed
 profile while the ball stays at the top of the end's circle, ``psi = theta + alpha -
 pi/2 = 0``, i.e. the ball's arc from the corner ``u = -theta R``), then ``balance_round``
-(:class:`~server.control.round_balance.RoundBalanceBehaviour`, started at the tip).
+(:class:`~server.control.round_balance.RoundBalanceBehaviour`) from the profile's end,
+its filters started from the carry's estimate of the ball (alpha and its rate, with
+:data:`HANDOVER_STD`), not from a stale frame at rest.
 
 Why the beam does not turn slowly (``docs/manoeuvres.md``, "Onto the end"): with the
 beam still, the ball's unstable mode on the end has no input near theta = 0.1 rad (its
@@ -67,9 +69,10 @@ BEAM_KP, BEAM_KD = 400.0, 40.0
 #: The ball's reference moves from where the beam alone carried it onto the top of the
 #: end's circle in this long, s.
 BLEND = 0.15
-#: After the profile the carry's last gain holds the ball this long before the tip
-#: balancing takes over, s.
-SETTLE = 0.3
+#: The error of the carry's estimate of the ball when the tip balancing takes over, rms
+#: alpha (rad) and alpha_dot (rad/s): 0.085 and 1.9 measured over 8 seeds of the
+#: simulated rig (the largest 0.17 and 3.1; the emulated rig's within those).
+HANDOVER_STD = (0.08, 2.0)
 #: The carry starts from the top face up: the beam within this of level, rad.
 LEVEL_TOL = 0.1
 
@@ -310,7 +313,19 @@ class OntoEndBehaviour:
             )
             return Action(torque=0.0, phase="carry", failed=f"ball {why}")
         tau = self.tracker.torque(k, e.theta, e.theta_dot, pl.seg, pl.s, pl.sd)
-        if k * self.tracker.period >= carry_duration() + SETTLE:  # at rest on the tip
-            self.tip.start(raw)
-            self.phase = "balance_round"
+        if k * self.tracker.period >= carry_duration():  # the profile's end: hand over
+            # at once: held on by the carry's last gain, the ball swung further off (0.03
+            # to 0.54 rad on the emulated rig in 0.3 s)
+            self._hand_over(raw)
         return Action(torque=tau, phase="carry")
+
+    def _hand_over(self, raw: Estimate) -> None:
+        """Start the tip balancing from the carry's own estimate of the ball, now (the
+        newest frame is 30-60 ms old and says nothing of the ball's rate)."""
+        st = self.predictor.plant.state
+        if st.contact == "rounded":
+            cov = np.diag([s**2 for s in HANDOVER_STD])
+            self.tip.start(raw, ball=(st.alpha, st.alpha_dot), ball_cov=cov)
+        else:
+            self.tip.start(raw)
+        self.phase = "balance_round"

@@ -118,11 +118,23 @@ class RoundBalanceBehaviour:
         self.beam = (0.5 * math.pi, 0.0)
         self.last_seen = math.nan
 
-    def start(self, est: Estimate) -> None:
+    def start(
+        self,
+        est: Estimate,
+        ball: tuple[float, float] | None = None,
+        ball_cov: np.ndarray | None = None,
+    ) -> None:
+        """Start at ``est``; the filters' ball from ``ball`` (``alpha`` rad, ``alpha_dot``
+        rad/s, with its 2x2 covariance ``ball_cov``: a manoeuvre's own estimate, now), else
+        the newest frame's ``alpha`` at rest (a ball placed on the tip)."""
         a0 = est.alpha_measured if math.isfinite(est.alpha_measured) else 0.0
-        self.kalman.reset(a0, 0.0, est.t, P0=np.diag([ALPHA_NOISE**2, 0.1**2]))
-        x0 = np.array([est.theta - 0.5 * math.pi, est.theta_dot, a0, 0.0])
-        self.tip.reset(x0, np.diag([1e-6, 1e-4, ALPHA_NOISE**2, 0.1**2]), est.t)
+        ball = (a0, 0.0) if ball is None else ball
+        cov = np.diag([ALPHA_NOISE**2, 0.1**2]) if ball_cov is None else ball_cov
+        self.kalman.reset(ball[0], ball[1], est.t, P0=cov)
+        x0 = np.array([est.theta - 0.5 * math.pi, est.theta_dot, *ball])
+        P0 = np.diag([1e-6, 1e-4, 0.0, 0.0])
+        P0[2:, 2:] = cov
+        self.tip.reset(x0, P0, est.t)
         self.lqr.reset()
         self.pid.reset()
         self.linear.reset()
