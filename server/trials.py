@@ -12,6 +12,7 @@ failed and why, and the plant's final state.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -137,6 +138,7 @@ def onto_end_trial(
     push: tuple[float, float] | None = None,
     after_failure: float = 0.0,
     rig: str = "sim",
+    watch: Callable[[LabCore], None] | None = None,
 ) -> Trial:
     """The ball balanced at d = 0 on the level beam (the LQR pipeline) for
     :data:`ONTO_END_BALANCE` s, then ``balance_round`` requested from ``balance`` (the carry
@@ -145,7 +147,8 @@ def onto_end_trial(
     sensor settings (default: the sensor model's); ``push``: ``(delay s, velocity m/s)``,
     the rig's push of the simulated ball that long after the carry starts; ``rig``:
     ``"sim"`` or ``"emulated"`` (the real moteus driver, the rendered camera and its
-    detector: ``sensor``'s ``noise`` is then the camera's shake, no push)."""
+    detector: ``sensor``'s ``noise`` is then the camera's shake, no push); ``watch``: called
+    with the lab after each tick (to read the rig's truth beside the behaviour's state)."""
     x0 = {"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.0, "d_dot": 0.0}
     preset = Preset.from_dict(
         {"name": "onto-end-trial", "pipeline": "lqr", "initial_mode": "balance",
@@ -173,6 +176,8 @@ def onto_end_trial(
             core.rig.push(push[1])
             push_at[0] = -math.inf  # pushed once
         out.samples.append(sample)
+        if watch is not None:
+            watch(core)
         for e in core.drain_events():
             if e["kind"] == "safety" and not out.failed:
                 out.failed, failed_at[0] = e["message"], t

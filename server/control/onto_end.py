@@ -71,7 +71,7 @@ BEAM_KP, BEAM_KD = 400.0, 40.0
 BLEND = 0.15
 #: The error of the carry's estimate of the ball when the tip balancing takes over, rms
 #: alpha (rad) and alpha_dot (rad/s): 0.085 and 1.9 measured over 8 seeds of the
-#: simulated rig (the largest 0.17 and 3.1; the emulated rig's within those).
+#: simulated rig (the largest 0.17 and 2.8; the emulated rig's, 7 seeds: 0.11 and 3.1).
 HANDOVER_STD = (0.08, 2.0)
 #: The carry starts from the top face up: the beam within this of level, rad.
 LEVEL_TOL = 0.1
