@@ -2,12 +2,15 @@
 whose ball has the friction the test set: log in, Start, watch the prompt, see b2 and
 the releases, try to write it (the simulated rig has no rig config), Done; Cancel during
 the releases stops them, and another teacher's page and an observer's (other browser
-contexts) see the measurement run and stop."""
+contexts) see the measurement run and stop. On the emulated rig, Write puts the measured
+b2 in use in the running lab, and a second page shows it."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import re
+from collections.abc import Iterator
 
 import pytest
 
@@ -20,17 +23,37 @@ from tests.test_browser_teacher import ARGS, CHROMIUM
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
 )
+#: the text of an element of the page, for wait_for_function
+TEXT = "([id, text]) => document.getElementById(id).textContent.startsWith(text)"
+#: the simulated rig whose ball has the friction the test set
+SIM = {"core_factory": functools.partial(functools.partial, sim_core)}
+
+
+@contextlib.contextmanager
+def _lab_and_browser(tmp_path, **options) -> Iterator[tuple]:
+    """The lab server of ``options`` (no 3D view) and Chromium: ``(lab, browser)``."""
+    from playwright.sync_api import sync_playwright
+
+    with _lab(tmp_path, viser_port=None, **options) as lab, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        try:
+            yield lab, browser
+        finally:
+            browser.close()
+
+
+def _pages(browser, n: int, errors: list[str]) -> list:
+    """``n`` pages, each in its own browser context (its own login), page errors kept."""
+    pages = []
+    for _ in range(n):
+        page = browser.new_context(viewport={"width": 1100, "height": 1000}).new_page()
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        pages.append(page)
+    return pages
 
 
 def test_teacher_measures_b2_on_the_page(tmp_path):
-    from playwright.sync_api import sync_playwright
-
-    factory = functools.partial(functools.partial, sim_core)
-    with (
-        _lab(tmp_path, viser_port=None, core_factory=factory) as lab,
-        sync_playwright() as p,
-    ):
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+    with _lab_and_browser(tmp_path, **SIM) as (lab, browser):
         page = browser.new_page(viewport={"width": 1100, "height": 1000})
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -64,7 +87,6 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
         state = lab.state()
         with lab.client() as http:  # why, if the lab is not where it should be
             events = [e["message"] for e in http.get("/api/events").json()]
-        browser.close()
     assert errors == []
     assert refused.startswith("tilts.0: must be within [-0.15, 0.15] rad"), refused
     assert "simulated rig the lab's own hands place and lift the ball" in hands
@@ -77,26 +99,11 @@ def test_teacher_measures_b2_on_the_page(tmp_path):
     assert state["mode"] == "hold" and not state["measuring"], events
 
 
-#: the text of an element of the page, for wait_for_function
-TEXT = "([id, text]) => document.getElementById(id).textContent.startsWith(text)"
-
-
 def test_cancel_stops_the_measurement_and_every_page_sees_it(tmp_path):
-    from playwright.sync_api import sync_playwright
-
-    factory = functools.partial(functools.partial, sim_core)
-    with (
-        _lab(tmp_path, viser_port=None, core_factory=factory) as lab,
-        sync_playwright() as p,
-    ):
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+    with _lab_and_browser(tmp_path, **SIM) as (lab, browser):
         errors: list[str] = []
-        pages = []
-        for _ in range(3):  # the measuring teacher, another teacher, an observer
-            page = browser.new_context(viewport={"width": 1100, "height": 1000}).new_page()
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            pages.append(page)
-        teacher, other, observer = pages
+        # the measuring teacher, another teacher, an observer
+        teacher, other, observer = _pages(browser, 3, errors)
         open_as_teacher(teacher, f"{lab.url}/calibration")
         open_as_teacher(other, f"{lab.url}/calibration")
         observer.goto(f"{lab.url}/calibration")
@@ -121,7 +128,6 @@ def test_cancel_stops_the_measurement_and_every_page_sees_it(tmp_path):
         state = lab.state()
         with lab.client() as http:  # why, if the lab is not where it should be
             events = [e["message"] for e in http.get("/api/events").json()]
-        browser.close()
     assert errors == []
     assert watching["prompt"].startswith("Release ") and " of 4 (tilt " in watching["prompt"]
     assert watching["start"] and watching["cancel"] == "Cancel", watching
@@ -130,3 +136,42 @@ def test_cancel_stops_the_measurement_and_every_page_sees_it(tmp_path):
     assert shown["result"] == "No b2: the measurement stopped before its last release.", shown
     assert not shown["start"] and shown["done"] == "Done", shown
     assert state["mode"] == "hold" and not state["measuring"] and state["safety"]["ok"], events
+
+
+def test_on_the_emulated_rig_write_puts_b2_in_use_and_every_page_shows_it(tmp_path):
+    """The real moteus library over the virtual CAN bus, the rendered camera: the teacher
+    measures b2 and presses Write; the page says the running lab uses it, and an
+    observer's page (no login) shows the lab's model on the new b2, without a restart."""
+    with _lab_and_browser(tmp_path, rig="emulated") as (lab, browser):
+        errors: list[str] = []
+        teacher, observer = _pages(browser, 2, errors)
+        open_as_teacher(teacher, f"{lab.url}/calibration")
+        observer.goto(f"{lab.url}/calibration")
+        observer.wait_for_function(TEXT, arg=["b2-in-use", "The lab's model uses b2 = "])
+        before = observer.inner_text("#b2-in-use")
+        teacher.fill("#b2-tilts", ", ".join(str(t) for t in TILTS))
+        teacher.click("#b2-start-btn")
+        teacher.wait_for_function(TEXT, arg=["b2-result", "b2 ="], timeout=120_000)
+        result = teacher.inner_text("#b2-result")
+        teacher.click("#b2-save-btn")
+        teacher.wait_for_function(  # past "Writing b2 ...": the server's answer
+            "/^(?!Writing).+/.test(document.getElementById('b2-saved').textContent)",
+            timeout=60_000,
+        )
+        saved = teacher.inner_text("#b2-saved")
+        observer.wait_for_function(  # its next refresh: the lab's new model
+            "old => document.getElementById('b2-in-use').textContent !== old", arg=before
+        )
+        after = observer.inner_text("#b2-in-use")
+        state = lab.state()
+        with lab.client() as http:  # why, if the lab is not where it should be
+            events = [e["message"] for e in http.get("/api/events").json()]
+    assert errors == []
+    b2 = float(re.match(r"b2 = (\S+) N m s/rad", result).group(1))
+    assert b2 == pytest.approx(Params.thesis().b2, rel=0.10)  # the emulated ball's
+    in_use = r"The lab's model uses b2 = (\S+) N m s/rad\."
+    assert float(re.fullmatch(in_use, before).group(1)) == pytest.approx(Params.thesis().b2)
+    assert float(re.fullmatch(in_use, after).group(1)) == pytest.approx(b2, rel=1e-3), after
+    used = re.search(r"the running lab uses b2 = (\S+) N m s/rad now", saved)
+    assert used and float(used.group(1)) == pytest.approx(b2, rel=1e-3), saved
+    assert state["b2"] == pytest.approx(b2, rel=1e-3) and state["mode"] == "hold", events
