@@ -132,6 +132,26 @@ def test_a_failing_reader_is_restarted_and_a_faulty_batch_is_skipped(
     assert httpx.get(f"{lab_server.url}/healthz").json()["ok"] is True
 
 
+def test_a_failing_state_round_is_reported_and_the_next_one_runs(
+    lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The 2 Hz round (lease expiry, every page's state) outlives one that raises: before,
+    the task ended silently and no page's state changed again."""
+    lab = _lab(lab_server)
+    expire, rounds = lab.auth.expire, []
+
+    def failing():
+        rounds.append(1)
+        if len(rounds) <= 3:  # the same failure three times: one event
+            raise ValueError("a bad lease")
+        return expire()
+
+    monkeypatch.setattr(lab.auth, "expire", failing)
+    assert _wait(lambda: len(rounds) > 5)  # it went on after the failures
+    messages = [e["message"] for e in httpx.get(f"{lab_server.url}/api/events").json()]
+    assert messages.count("the state update failed: ValueError: a bad lease") == 1
+
+
 def test_healthz_is_false_while_telemetry_is_stale(
     lab_server: LabServer, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -142,18 +142,22 @@ class Lab:
         return rig_params(self.config.rig, self.config.rig_config)
 
     def _prepare(
-        self, command: dict[str, Any], progress: Callable[[int, int, str], None] | None = None
+        self,
+        command: dict[str, Any],
+        progress: Callable[[int, int, str], None] | None = None,
+        params: Params | None = None,
     ) -> dict[str, Any]:
         """Worker thread: :func:`server.commands.prepare` (plan a throw, a preset's plans,
-        design a request's controllers); the lab's planners are imported here when first
-        needed, not at start nor on the event loop. A command it refuses is a
-        ``PresetError`` naming the field (a 422)."""
+        design a request's controllers) for the lab's model, or ``params`` (a new ball
+        friction's); the lab's planners are imported here when first needed, not at start
+        nor on the event loop. A command it refuses is a ``PresetError`` naming the field
+        (a 422)."""
         from server.commands import CommandError, LoopView, prepare
 
         status = self.runtime.status if self.runtime is not None else {}
         loop = LoopView(self.preset.pipeline, status.get("gains") or {}, 1 / self.config.rate_hz)
         try:
-            return prepare(command, self.params, progress, loop=loop)
+            return prepare(command, params or self.params, progress, loop=loop)
         except CommandError as exc:
             raise PresetError(exc.field, exc.message) from None
 
@@ -491,13 +495,27 @@ class Lab:
             self.emergency_stop(f"{why} during {mode}")
 
     async def housekeeping(self) -> None:
-        """Lease expiry (1 Hz check), the loop reader kept alive, and a state message to
-        every client at 2 Hz."""
+        """Lease expiry, the loop reader kept alive, and a state message to every client,
+        at 2 Hz. A failing round is reported once and the next one runs: every page's
+        state (and the lease's expiry) must not end with one bad value."""
+        failing = ""
         while True:
             await asyncio.sleep(0.5)
-            if self.runtime is not None and self.runtime.ensure_reader():
-                self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
-            if (lease := self.auth.expire()) is not None:
-                gone = "its page did not reconnect" if lease.detached is not None else "inactivity"
-                self.driver_lost(f"the driver lease expired ({gone})")
-            self.hub.broadcast(json.dumps({"type": "state", **self.state()}))
+            try:
+                self._housekeep()
+                failing = ""
+            except Exception as exc:  # reported on every page, then retried
+                why = f"{type(exc).__name__}: {exc}"
+                if why != failing:
+                    self.publish_event(
+                        {"kind": "error", "message": f"the state update failed: {why}"}
+                    )
+                failing = why
+
+    def _housekeep(self) -> None:
+        if self.runtime is not None and self.runtime.ensure_reader():
+            self.publish_event({"kind": "error", "message": "the loop reader was restarted"})
+        if (lease := self.auth.expire()) is not None:
+            gone = "its page did not reconnect" if lease.detached is not None else "inactivity"
+            self.driver_lost(f"the driver lease expired ({gone})")
+        self.hub.broadcast(json.dumps({"type": "state", **self.state()}))
