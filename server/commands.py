@@ -10,9 +10,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from server.control import designs
-from server.control.manoeuvres import PredictedThrow, throw_key
+from server.control.manoeuvres import PredictedThrow, manoeuvre_factories, throw_key
+from server.control.modes import Mode
 from server.control.revolve import final_balancer
-from server.control.supervisor import balance_behaviour
+from server.control.supervisor import Supervisor, balance_behaviour
 from server.control.turn_plan import PlanNotFound
 from server.control.turn_tracker import TrackerFamily
 from server.plans import Progress, family_for
@@ -68,6 +69,43 @@ def warm_revolve(
         return exc
 
 
+def exercise_supervisor(
+    preset: Preset,
+    params: Params,
+    period: float,
+    revolve: TrackerFamily | PlanNotFound | None,
+) -> Supervisor:
+    """The supervisor that runs ``preset`` on a loop of ``period`` s: the loop's
+    (:meth:`server.lab.LabCore.configure`) and the web side's design pass's."""
+    return Supervisor(
+        preset.pipeline,
+        preset.gain_values(),
+        params,
+        period,
+        camera_period=preset.sensor["frame_period"],
+        modes={Mode(m) for m in preset.modes},
+        behaviours=manoeuvre_factories(params, period, revolve),
+    )
+
+
+def exercise_requests(
+    preset: Preset, plans: dict[tuple[float, float], Any]
+) -> list[tuple[Mode, dict[str, Any]]]:
+    """The mode requests ``preset`` may make whose designs are known before they come:
+    each mode with its defaults, the carry onto the end, the program's throws (``plans``)
+    and revolves (their target on either face: the frame mirrors it)."""
+    modes = [Mode(m) for m in preset.modes if m != "throw"]  # a throw needs its plan
+    requests: list[tuple[Mode, dict[str, Any]]] = [(m, {}) for m in modes]
+    if {"balance", "balance_round"} <= set(preset.modes):  # the carry onto the end
+        requests.append((Mode.BALANCE_ROUND, {"entered_from": "balance"}))
+    for (release, target), plan in plans.items():
+        requests.append((Mode.THROW, {"release": release, "target": target, "plan": plan}))
+    for ev in preset.program:
+        if ev.mode == "revolve" and ev.target is not None:
+            requests += [(Mode.REVOLVE, {"target": s * ev.target}) for s in (1.0, -1.0)]
+    return requests
+
+
 def prepare(
     command: dict[str, Any],
     params: Params,
@@ -78,9 +116,9 @@ def prepare(
     in a worker thread): a throw is planned, a preset's program throws and revolve are
     planned (``progress`` hears how the revolve's planning goes), and the controller
     designs a request makes (:mod:`server.control.designs`) go with it as ``designs``:
-    a throw's, a revolve's at its target, a gains apply's and a preset's balance
-    (``loop``: the exercise's pipeline and gains now, the loop's period), which the loop
-    learns instead of designing them between two ticks.
+    a throw's, a revolve's at its target, a gains apply's, and a preset's every mode as
+    the loop's configure builds them (``loop``: the exercise's pipeline and gains now, the
+    loop's period), which the loop learns instead of designing them between two ticks.
 
     A throw that cannot be planned raises :class:`CommandError` naming the field.
     """
@@ -112,9 +150,10 @@ def prepare(
     if command.get("type") == "preset":
         preset = Preset.from_dict(command["preset"])
         revolve = warm_revolve(preset, params, progress)
-        with designs.recording() as made:  # its balance, as it starts or as its gains edit
-            if loop is not None:
-                balance_behaviour(preset.pipeline, preset.gain_values(), params, loop.period)
         plans = throw_plans(preset, params)
+        with designs.recording() as made:  # every mode it may request, as the loop will
+            if loop is not None:
+                supervisor = exercise_supervisor(preset, params, loop.period, revolve)
+                supervisor.prepare(exercise_requests(preset, plans))
         return {**command, "plans": plans, "revolve": revolve, "designs": made}
     return command

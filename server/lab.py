@@ -13,7 +13,13 @@ import math
 from typing import Any
 
 from server import limits
-from server.commands import CommandError, throw_plans, warm_revolve
+from server.commands import (
+    CommandError,
+    exercise_requests,
+    exercise_supervisor,
+    throw_plans,
+    warm_revolve,
+)
 from server.control import designs
 from server.control.behaviour import Estimate
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
@@ -125,15 +131,7 @@ class LabCore:
         """
         if revolve is None:
             revolve = warm_revolve(preset, self.params)
-        supervisor = Supervisor(
-            preset.pipeline,
-            preset.gain_values(),
-            self.params,
-            self.period,
-            camera_period=preset.sensor["frame_period"],
-            modes={Mode(m) for m in preset.modes},
-            behaviours=manoeuvre_factories(self.params, self.period, revolve),
-        )
+        supervisor = exercise_supervisor(preset, self.params, self.period, revolve)
         self._check_rig_takes(supervisor)  # refused before anything changes
         if hasattr(self, "preset") and isinstance(self.rig, SimRig):
             self.rig.set_sensor(**preset.sensor)
@@ -163,7 +161,7 @@ class LabCore:
         self.supervisor = supervisor
         self._check_rate(preset)
         self._guard_torque(preset)
-        supervisor.prepare(self._requests(preset))  # designed now, not in a tick
+        supervisor.prepare(exercise_requests(preset, self.plans))  # designed now, not in a tick
         supervisor.set_reference(preset.d_initial)
         if preset.initial_mode != "hold":
             try:
@@ -171,21 +169,6 @@ class LabCore:
             except ValueError as exc:  # refused for the torque constant: start in hold
                 if str(exc) != self.torque_refusal:
                     raise
-
-    def _requests(self, preset: Preset) -> list[tuple[Mode, dict[str, Any]]]:
-        """The mode requests ``preset`` may make whose designs are known now: each mode
-        with its defaults, the carry onto the end, the program's throws (planned) and
-        revolves (their target on either face: the frame mirrors it)."""
-        modes = [Mode(m) for m in preset.modes if m != "throw"]  # a throw needs its plan
-        requests: list[tuple[Mode, dict[str, Any]]] = [(m, {}) for m in modes]
-        if {"balance", "balance_round"} <= set(preset.modes):  # the carry onto the end
-            requests.append((Mode.BALANCE_ROUND, {"entered_from": "balance"}))
-        for (release, target), plan in self.plans.items():
-            requests.append((Mode.THROW, {"release": release, "target": target, "plan": plan}))
-        for ev in preset.program:
-            if ev.mode == "revolve" and ev.target is not None:
-                requests += [(Mode.REVOLVE, {"target": s * ev.target}) for s in (1.0, -1.0)]
-        return requests
 
     def _check_rig_takes(self, supervisor: Supervisor, gains: dict[str, Any] | None = None) -> None:
         """Refuse gains whose position-mode command this rig's motor would refuse (the

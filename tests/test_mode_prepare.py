@@ -44,13 +44,16 @@ def lab_for(name: str, initial: str, modes: list[str] | None = None) -> LabCore:
     return LabCore(Preset.from_dict(data))
 
 
-def from_web_side(lab: LabCore, command: dict[str, Any]) -> dict[str, Any]:
-    """``command`` prepared in a design memory of the web side's own, as the loop gets it."""
+def from_web_side(
+    lab: LabCore, command: dict[str, Any], params: Params | None = None
+) -> dict[str, Any]:
+    """``command`` prepared in a design memory of the web side's own, as the loop gets it
+    (for the lab's model, or ``params``)."""
     loop_memory = designs._designs
     designs._designs = OrderedDict()
     try:
         view = LoopView(lab.preset.pipeline, lab.status()["gains"], lab.period)
-        prepared = prepare(command, lab.params, loop=view)
+        prepared = prepare(command, params or lab.params, loop=view)
     finally:
         designs._designs = loop_memory
     return pickle.loads(pickle.dumps(prepared))
@@ -132,6 +135,38 @@ def test_a_teacher_s_edit_of_the_running_exercise_s_weights_is_designed_off_the_
     command = from_web_side(lab, {"type": "preset", "preset": data, "restart": False})
     assert designs_in_request(lab, command) == 0
     assert lab.supervisor.gains["q_d"] == 1.2e5
+
+
+def test_an_exercise_activated_from_the_web_side_is_designed_there() -> None:
+    """Every mode's design (balance, the tip entry, the carry, the program's throws) is
+    made by the web side's pass: the loop's configure, between two ticks, makes none."""
+    lab = lab_for("lqr", "balance")
+    run_virtual(lab, 1.0)
+    data = {**find_preset("throw").to_dict(), "modes": ALL, "initial_mode": "balance"}
+    command = from_web_side(lab, {"type": "preset", "preset": data, "restart": True})
+    assert designs_in_request(lab, command) == 0
+    assert lab.preset.name == "throw" and lab.supervisor.mode == Mode.BALANCE
+    carry = {"type": "mode", "mode": "balance_round"}  # from balance: designed there too
+    assert designs_in_request(lab, carry) == 0
+    assert lab.supervisor.mode == Mode.BALANCE_ROUND
+
+
+def test_a_new_ball_friction_goes_into_use_with_its_designs_made_off_the_tick() -> None:
+    """The calibration page's Write in hold: the web side plans and designs the exercise
+    for the new b2; the loop's rebuild designs nothing (it took 0.4-0.5 s in the loop
+    for an exercise with balance and balance_round)."""
+    lab = lab_for("lqr", "hold", ALL)
+    run_virtual(lab, 1.0)
+    params = lab.params.replace(b2=2.574e-6)
+    planned = from_web_side(lab, {"type": "preset", "preset": lab.preset.to_dict()}, params)
+    use = {"type": "ball_friction", "action": "use", "b2": params.b2, "preset": lab.preset.name,
+           **{k: planned[k] for k in ("plans", "revolve", "designs")}}  # fmt: skip
+    assert designs_in_request(lab, use) == 0
+    assert lab.params.b2 == params.b2 and lab.supervisor.mode == Mode.HOLD
+    before = designs.made
+    lab.apply({"type": "mode", "mode": "balance"})
+    run_virtual(lab, 0.5)
+    assert designs.made == before
 
 
 def test_a_gains_apply_not_prepared_still_takes_effect() -> None:

@@ -6,11 +6,12 @@ gains at a reference take 1-6 ms each here and several times that on a Raspberry
 Each is computed through :func:`cached`, keyed by everything it depends on (the
 parameters, the weights, the reference, the loop's period), so a design made once is
 taken from memory afterwards. :meth:`server.lab.LabCore.configure` builds the preset's
-behaviours once (``Supervisor.prepare``) so their designs are made there; a request
-whose design depends on what it asks (a gains apply's new weights, a throw's release
-and target, a revolve's target, a preset's balance) has it made on the web side by
-:func:`server.commands.prepare` under :func:`recording`, which sends the designs with
-the command for the loop to :func:`learn`.
+behaviours once (``Supervisor.prepare``); the web side runs the same pass for a preset
+it sends (an activation, an edit, a new ball friction), and a request whose design
+depends on what it asks (a gains apply's new weights, a throw's release and target, a
+revolve's target) has it made there too, by :func:`server.commands.prepare` under
+:func:`recording`, which sends the designs with the command for the loop to
+:func:`learn`: the loop's configure then takes them from memory.
 
 Cached values are shared: arrays in them are read-only (a caller that would change one
 gets an error, not another behaviour's design changed).

@@ -160,15 +160,14 @@ async def ball_friction_save(lab: Teacher) -> dict[str, Any]:
 async def _use(lab: Lab, b2: float) -> float:
     """Put ``b2`` in use in the running lab without a restart: the active exercise's
     throws and revolve are planned for it here, in a worker thread (the revolve's plans
-    may take minutes to solve; every page hears how far they are), then the loop
-    rebuilds its model from them between two ticks. Returns the b2 the loop uses."""
-    from server.commands import prepare
-
+    may take minutes to solve; every page hears how far they are) and its controllers
+    designed, then the loop rebuilds its model from them between two ticks, designing
+    nothing. Returns the b2 the loop uses."""
     params = lab.params.replace(b2=b2)
     command = {"type": "preset", "preset": lab.preset.to_dict()}
-    planned = await run_in_threadpool(prepare, command, params, lab._planning_progress)
+    planned = await run_in_threadpool(lab._prepare, command, lab._planning_progress, params)
     used = await call(lab, "use", timeout=10.0, command=_COMMAND, b2=b2,
                       plans=planned["plans"], revolve=planned["revolve"],
-                      preset=lab.preset.name)  # fmt: skip
+                      designs=planned["designs"], preset=lab.preset.name)  # fmt: skip
     lab.params = params  # the web side's planners and fits as the loop's model
     return used["b2"]
