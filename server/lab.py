@@ -22,6 +22,7 @@ from server.commands import (
 )
 from server.control import designs
 from server.control.behaviour import Estimate
+from server.control.face_frame import level_near
 from server.control.manoeuvres import manoeuvre_factories, rate_refusal, throw_key
 from server.control.modes import Mode, ModeError
 from server.control.supervisor import Supervisor
@@ -345,6 +346,8 @@ class LabCore:
             kwargs["plan"] = c["plan"]  # planned on the web side by prepare()
         if self.supervisor.mode == Mode.STOP and mode != "hold":
             raise CommandError("mode", "the rig is stopped: go to 'hold' first to re-arm it")
+        if mode == "balance":
+            self._check_tilt()
         if mode == "balance_round" and self.supervisor.mode == Mode.HOLD:
             self._clear_for_tip()
         if mode == "balance_round" and self.supervisor.mode == Mode.BALANCE:
@@ -377,6 +380,19 @@ class LabCore:
         self.twin.forget()
         self._events.append({"kind": "sim", "t": self.t, "message": f"{why}: the simulator "
                              "put it back where the exercise starts"})  # fmt: skip
+
+    def _check_tilt(self) -> None:
+        """Balance is refused with the beam beyond :data:`ANGLE_LIMIT` from the level of
+        the face nearest up (a revolve half way through its turn, say): it would stop the
+        rig in its first tick."""
+        theta = self._seen.theta if self._seen is not None else 0.0
+        tilt = theta - level_near(theta)
+        if abs(tilt) > ANGLE_LIMIT:
+            raise CommandError(
+                "mode", f"balance works with the beam within {math.degrees(ANGLE_LIMIT):.0f} "
+                f"deg of level and it is {math.degrees(tilt):+.0f} deg: wait for the turn to "
+                "end, or press hold to level the beam first",
+            )  # fmt: skip
 
     def _clear_for_tip(self) -> None:
         """Before ``balance_round`` turns the level beam upright to present the tip: the

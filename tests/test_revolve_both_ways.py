@@ -199,6 +199,27 @@ def test_the_angle_limit_on_the_turned_beam_is_measured_from_its_level(family):
         core.close()
 
 
+def test_balance_is_refused_half_way_through_the_turn(family):
+    """The beam beyond the angle limit from either level (the revolve turning it): a
+    balance press would stop the rig at once, so it is refused naming ``mode`` and the
+    limit, and the turn goes on to balance on the other face."""
+    core, log = _core(family), []
+    try:
+        core.apply({"type": "mode", "mode": "revolve"})
+        sample = _ticks(core, 0.005, log)
+        while abs(sample["theta"] - math.pi / 2) > 0.2:
+            sample = _ticks(core, 0.005, log)
+        with pytest.raises(CommandError, match=r"within 69 deg of level and it is [+-]\d+ deg"):
+            core.apply({"type": "mode", "mode": "balance"})
+        assert core.supervisor.mode == Mode.REVOLVE and core.safety["ok"]
+        sample = _ticks(core, 8.0, log)
+        assert core.safety["ok"] and abs(sample["theta"] - math.pi) < 0.05
+        core.apply({"type": "mode", "mode": "balance"})  # on the turned face: it balances
+        assert core.supervisor.mode == Mode.BALANCE
+    finally:
+        core.close()
+
+
 def test_the_throw_is_refused_on_the_turned_beam(family):
     """Its plans are for the top face up: refused naming ``mode``, the beam balancing on;
     an ``end`` that is not one is refused naming ``end``."""
