@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import shutil
 import time
+import warnings
 
 import httpx
 import pytest
@@ -117,17 +118,23 @@ def _press_revolve(page, lab: str, end: str) -> None:
             (st["mode"], st["allowed_modes"], st["safety"], _events(lab))
         ) from None
     page.select_option("#revolve-end", end)
+    _press_until_taken(page, "revolve")
+
+
+def _press_until_taken(page, mode: str, tries: int = 3) -> None:
+    """Press ``mode`` until the lab takes it, a second apart: each refusal must name its
+    field (the ball not yet still for a revolve, the beam mid-turn for balance)."""
     refusals = []
-    for _ in range(3):
+    for _ in range(tries):
         with page.expect_response("**/api/mode") as response:
-            page.click("#mode-buttons button[data-mode=revolve]")
+            page.click(f"#mode-buttons button[data-mode={mode}]")
         answer = response.value.json()
-        if answer.get("result", {}).get("mode") == "revolve":
+        if answer.get("result", {}).get("mode") == mode:
             return
         assert answer.get("field"), answer  # refused, naming why
         refusals.append(answer)
         page.wait_for_timeout(1000)
-    raise AssertionError(f"revolve refused three times: {refusals}")
+    raise AssertionError(f"{mode} refused {tries} times: {refusals}")
 
 
 def _click_strip(page, fraction: float) -> None:
@@ -175,9 +182,10 @@ def _strip_click_puts_the_ball_there(lab: str, student, level: float) -> None:
 
 def test_the_revolve_there_and_back_from_the_page(lab, student, observer):
     student.wait_for_selector("#revolve-args:not([hidden])")
-    with student.expect_response("**/api/mode"):
-        student.click("#mode-buttons button[data-mode=balance]")  # the program stops here
+    # the program stops here; refused while its revolve turns the beam past the limit
+    _press_until_taken(student, "balance", tries=8)
     start = _wait(lab, lambda s: s["mode"] == "balance" and s["safety"]["ok"], 20)
+    assert start["mode"] == "balance" and start["safety"]["ok"], _events(lab)
     # the exercise's program may have turned the beam already: balance on the face up
     level = math.pi * round(start["sample"]["theta"] / math.pi)
     _wait(lab, lambda s: abs(s["sample"]["theta"] - level) < 0.1, 20)
@@ -187,12 +195,14 @@ def test_the_revolve_there_and_back_from_the_page(lab, student, observer):
         observer.evaluate("window.shown = []")
         _press_revolve(student, lab, end)  # right: anticlockwise; left: clockwise
         _shown(observer, f"-> revolve: user request over the {end} end")  # the end chosen
-        observer.wait_for_function("() => app.state && app.state.mode === 'revolve'")
+        _sees_the_revolve(observer, lab)
         then = level + (math.pi if end == "right" else -math.pi)
-        turned = _wait(lab, lambda s, at=then: _balanced_at(at)(s) or not s["safety"]["ok"], 60)
-        why = (end, turned["mode"], turned["phase"], turned["sample"]["theta"], turned["safety"])
-        if not turned["safety"]["ok"] and not failed:  # once: re-arm as the page says, again
+        turned = _wait(lab, lambda s, at=then: _balanced_at(at)(s) or _ended(s), 60)
+        why = (end, turned["mode"], turned["phase"], turned["sample"]["theta"], turned["safety"],
+               _events(lab)[-6:])  # fmt: skip
+        if not _balanced_at(then)(turned) and not failed:  # once: re-arm as the page says
             failed.append(why)
+            warnings.warn(f"a revolve failed, the second try goes on: {why}", stacklevel=1)
             _press(student, "hold")  # the simulator puts the ball back where it starts
             _press(student, "balance")
             level = 0.0
@@ -220,6 +230,25 @@ def test_the_revolve_there_and_back_from_the_page(lab, student, observer):
         _shown(observer, "mode balance")
         if seen == -1:
             _strip_click_puts_the_ball_there(lab, student, then)
+
+
+def _ended(state: dict) -> bool:
+    """The revolve ended without balancing on the other face: stopped, or left for hold
+    (it lost the ball, its driver's page went, the loop's watchdog tripped)."""
+    return not state["safety"]["ok"] or state["mode"] not in ("revolve", "balance")
+
+
+def _sees_the_revolve(observer, lab: str) -> None:
+    """The observer's page shows the revolve under way, or the event that ended it (a
+    revolve stopped within the half second between two state messages is never in one)."""
+    try:
+        observer.wait_for_function(
+            "() => (app.state && app.state.mode === 'revolve')"
+            " || window.shown.some(s => / revolve -> (stop|hold)/.test(s))"
+        )
+    except PlaywrightTimeout:
+        shown = observer.evaluate("window.shown")
+        raise AssertionError((_state(lab)["mode"], _events(lab), shown)) from None
 
 
 def _press(page, mode: str) -> None:
