@@ -202,3 +202,46 @@ def test_the_exercise_program_is_recorded_and_graded(lab_server):
     )
     assert f"the program's recording {third} was not kept: the exercise changed" in events
     assert f"recording {rec_id} stopped: the program finished" in events
+
+
+def test_every_page_s_state_says_how_far_an_activation_s_planning_is(lab_server, monkeypatch):
+    """A revolve's turns may take half a minute to plan for a new model: meanwhile the
+    state's ``planning`` says how far it is (the pages show it), and null once done."""
+    import threading
+
+    import server.commands
+    from server.plans import family_for
+
+    release = threading.Event()
+
+    def slow(params, progress=None):  # the planner as it reports, held at its first turn
+        progress(1, 7, "revolve: planning the turn for 0.5 b2")
+        assert release.wait(30)
+        return family_for(params)
+
+    monkeypatch.setattr(server.commands, "family_for", slow)
+    with lab_server.client() as http:
+        teacher = _teacher(http)
+        preset = http.get("/api/presets/test-balance").json()
+        preset.update(name="turning", modes=[*preset["modes"], "revolve"])
+        assert http.put("/api/presets/turning", json=preset, headers=teacher).status_code == 200
+        before = http.get("/api/state").json()["planning"]
+        answer: list = []
+        thread = threading.Thread(target=lambda: answer.append(
+            http.post("/api/presets/turning/activate", headers=teacher, timeout=60)))  # fmt: skip
+        thread.start()
+        try:
+            for _ in range(100):
+                planning = http.get("/api/state").json()["planning"]
+                if planning and planning["total"]:
+                    break
+                time.sleep(0.05)
+        finally:
+            release.set()
+            thread.join(60)
+        after = http.get("/api/state").json()
+        http.post("/api/presets/test-balance/activate", headers=teacher)
+    assert before is None
+    assert planning == {"done": 1, "total": 7, "message": "revolve: planning the turn for 0.5 b2"}
+    assert answer[0].status_code == 200, answer[0].text
+    assert after["planning"] is None and after["preset"] == "turning"

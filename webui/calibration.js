@@ -11,6 +11,7 @@ const cal = {
   busy: false, // a move/capture is running
   frameUrl: null,
   sliderTimer: null,
+  saving: false, // Write to rig config waits for the exercise's plans
 };
 
 const tapi = (method, path, body) => request(method, path, body, cal.teacher);
@@ -51,6 +52,7 @@ async function refresh() {
     $("rig").textContent = rigLabel(cal.lab);
     $("b2-in-use").textContent = cal.lab.b2 == null ? ""
       : `The lab's model uses b2 = ${cal.lab.b2.toExponential(3)} N m s/rad.`;
+    if (cal.saving) $("b2-saved").textContent = savingText(cal.lab.planning);
   } catch (_) { /* the status call below reports */ }
   if (!cal.teacher) return showObserver();
   try {
@@ -344,13 +346,24 @@ $("b2-cancel-btn").onclick = async () => {
   }
 };
 
+// While Write waits: how far the exercise's planning for the new b2 is (a revolve's
+// turns may take half a minute), from the lab's state.
+function savingText(planning) {
+  const base = "Writing b2 and planning the exercise's manoeuvres for it";
+  if (!planning || !planning.total) return `${base}...`;
+  return `${base}: ${planning.message} (${planning.done}/${planning.total})`;
+}
+
 $("b2-save-btn").onclick = async () => {
-  $("b2-saved").textContent = "Writing b2 and planning the exercise's manoeuvres for it...";
+  cal.saving = true;
+  $("b2-saved").textContent = savingText(null);
   try {
     const res = await tapi("POST", "/api/calibration/ball-friction/save");
     $("b2-saved").textContent = `Written to ${res.saved.path} ([model] b2); the running lab uses b2 = ${res.saved.in_use.toExponential(3)} N m s/rad now.`;
   } catch (err) {
     $("b2-saved").textContent = err.message;
+  } finally {
+    cal.saving = false;
   }
 };
 

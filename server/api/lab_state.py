@@ -113,6 +113,9 @@ class Lab:
         self.events: deque[dict[str, Any]] = deque(maxlen=50)
         self.scene: Any = None
         self.scene_note = ""  # what the page shows instead of the 3D view, if anything
+        #: how far the exercise's planning for a preset or a new b2 is, while it runs
+        #: (``done``, ``total``, ``message``; None when none runs): every page's state
+        self.planning: dict[str, Any] | None = None
         self._scene_start: threading.Thread | None = None
         self.start_finished = threading.Event()  # what follows the address is done too
         self.runtime: LoopRuntime | None = None
@@ -378,6 +381,7 @@ class Lab:
             "teacher_enabled": self.auth.teacher_enabled,
             "viser_port": self.scene.port if self.scene is not None else None,
             "viser_note": self.scene_note,
+            "planning": self.planning,
             "preset_errors": self.store.errors,
             "clients": len(self.hub.clients),
             "version": version(),
@@ -448,21 +452,34 @@ class Lab:
         return json_safe(result)
 
     def _planning_progress(self, done: int, total: int, message: str) -> None:
-        """From the planning thread: tell every page how far the revolve's planning is."""
+        """From the planning thread: tell every page how far the revolve's planning is
+        (an event, and :attr:`planning` in the state)."""
         event = {"kind": "planning", "message": f"{message} ({done}/{total})",
                  "done": done, "total": total}  # fmt: skip
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self.publish_event, event)
+            self.loop.call_soon_threadsafe(self._planned_so_far, event, message)
+
+    def _planned_so_far(self, event: dict[str, Any], message: str) -> None:
+        if self.planning is not None:  # not one that has ended meanwhile
+            self.planning = {"done": event["done"], "total": event["total"], "message": message}
+        self.publish_event(event)
+
+    async def plan_preset(self, command: dict[str, Any], params: Params | None = None) -> dict:
+        """:meth:`_prepare` of a preset command (for the lab's model, or ``params``) in a
+        worker thread, every page's state showing how far it is (:attr:`planning`)."""
+        self.planning = {"done": 0, "total": 0, "message": "planning the exercise"}
+        try:
+            return await run_in_threadpool(self._prepare, command, self._planning_progress, params)
+        finally:
+            self.planning = None
 
     async def activate(self, preset: Preset, restart: bool = True) -> str:
         """Make ``preset`` the exercise; ``restart=False`` (the active one, edited) keeps the
         run going with the new gains and limits instead of starting it afresh. Returns a
         warning for the teacher ("" if none): a revolve with no plan is disabled, and why."""
         assert self.runtime is not None
-        cmd = await run_in_threadpool(
-            self._prepare, {"type": "preset", "preset": preset.to_dict(), "restart": restart},
-            self._planning_progress,
-        )  # fmt: skip
+        command = {"type": "preset", "preset": preset.to_dict(), "restart": restart}
+        cmd = await self.plan_preset(command)
         fut = self.runtime.submit(cmd)
         if restart:
             self.end_timed_run("the exercise changed", keep=False)

@@ -165,7 +165,7 @@ async def _use(lab: Lab, b2: float) -> float:
     nothing. Returns the b2 the loop uses."""
     params = lab.params.replace(b2=b2)
     command = {"type": "preset", "preset": lab.preset.to_dict()}
-    planned = await run_in_threadpool(lab._prepare, command, lab._planning_progress, params)
+    planned = await lab.plan_preset(command, params)
     used = await call(lab, "use", timeout=10.0, command=_COMMAND, b2=b2,
                       plans=planned["plans"], revolve=planned["revolve"],
                       designs=planned["designs"], preset=lab.preset.name)  # fmt: skip
