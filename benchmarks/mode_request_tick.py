@@ -17,7 +17,9 @@ Each request is run ``--repeat`` times; the best is kept
 
 Target: the accepting tick costs at most :data:`TARGET_MS` more than the median tick,
 a fifth of the 200 Hz loop's 5 ms (a Raspberry Pi 4, some 3-5 times slower on such
-python code, then stays within the tick).
+python code, then stays within the tick). A rebuild of the whole exercise in hold (an
+activation, a new ball friction b2 from the calibration page) has :data:`REBUILD_MS`:
+the beam is held level, and one tick late by a tick is no missed deadline.
 
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/mode_request_tick.py [--repeat N]``;
 exits 1 on a miss.
@@ -35,6 +37,9 @@ from typing import Any
 
 #: The accepting tick's cost beyond the median tick at most, ms.
 TARGET_MS = 1.0
+#: The same for a rebuild of the exercise in hold (its requests in :data:`REBUILDS`), ms.
+REBUILD_MS = 5.0
+REBUILDS = ("activate", "b2 in use")
 #: Ticks measured after the accepting one (0.5 s at 200 Hz: a drop's release is in them).
 AFTER = 100
 _ALL = ["hold", "balance", "balance_round", "throw", "revolve", "stop"]
@@ -55,7 +60,23 @@ REQUESTS: tuple[tuple[str, str, list[str] | None, str, float, dict[str, Any]], .
     ("drop", "lqr", None, "hold", 0.5, {"type": "drop", "d": 0.03}),
     ("calibrate", "lqr", None, "hold", 0.5, {"type": "ball_friction", "action": "start"}),
     ("stop", "lqr", None, "balance", 1.0, {"type": "mode", "mode": "stop"}),
+    # the exercise itself: another (its every mode) activated, a new b2 put in use
+    ("activate", "lqr", None, "hold", 0.5, {"type": "preset", "preset": "throw"}),
+    ("b2 in use", "lqr", _ALL, "hold", 0.5,
+     {"type": "ball_friction", "action": "use", "b2": 2.574e-6, "preset": "lqr"}),
 )  # fmt: skip
+
+
+def exercise(index: int):
+    """``REQUESTS[index]``'s exercise: its preset with the modes and initial mode given."""
+    from server.headless import find_preset
+    from server.presets import Preset
+
+    _, name, modes, initial, *_ = REQUESTS[index]
+    data = {**find_preset(name).to_dict(), "initial_mode": initial}
+    if modes is not None:
+        data["modes"] = modes
+    return Preset.from_dict(data)
 
 
 def prepared(index: int) -> dict[str, Any]:
@@ -66,25 +87,28 @@ def prepared(index: int) -> dict[str, Any]:
     from server.headless import find_preset
     from sim import Params
 
-    _, name, *_, command = REQUESTS[index]
-    preset = find_preset(name)
+    command, preset, params = REQUESTS[index][-1], exercise(index), Params.thesis()
     loop = LoopView(preset.pipeline, preset.gain_values(), 1 / 200.0)
-    return prepare(command, Params.thesis(), loop=loop)
+    if command["type"] == "preset":  # the other exercise, with every mode
+        other = {**find_preset(command["preset"]).to_dict(), "modes": _ALL}
+        return prepare({**command, "preset": other}, params, loop=loop)
+    if command["type"] == "ball_friction":  # planned and designed as its router does
+        planned = prepare(
+            {"type": "preset", "preset": preset.to_dict()}, params.replace(b2=command["b2"]),
+            loop=loop,
+        )  # fmt: skip
+        return {**command, **{k: planned[k] for k in ("plans", "revolve", "designs")}}
+    return prepare(command, params, loop=loop)
 
 
 def measure(index: int, command: dict[str, Any]) -> tuple[float, float, float]:
     """Apply ``command`` once in ``REQUESTS[index]``'s exercise: (accept, worst after,
     median before), s of CPU."""
-    from server.headless import find_preset
     from server.lab import LabCore
     from server.loop import run_virtual
-    from server.presets import Preset
 
-    _, name, modes, initial, settle, _ = REQUESTS[index]
-    data = {**find_preset(name).to_dict(), "initial_mode": initial}
-    if modes is not None:
-        data["modes"] = modes
-    lab = LabCore(Preset.from_dict(data))
+    settle = REQUESTS[index][4]
+    lab = LabCore(exercise(index))
     run_virtual(lab, settle - 0.5)
     before = []
     for _ in range(100):
@@ -108,7 +132,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--only", nargs="*", default=[], help="the requests to run, by name")
     args = ap.parse_args()
-    worst_name, worst_extra = "", -1.0
+    worst_name, worst_extra, missed = "", -1.0, []
     spawn = multiprocessing.get_context("spawn")
     for i, (label, *_) in enumerate(REQUESTS):
         if args.only and label not in args.only:
@@ -120,20 +144,22 @@ def main() -> int:
                 runs.append(pool.submit(measure, i, command).result())
         accept, after, base = (min(r[k] for r in runs) for k in range(3))
         extra = accept - base
-        if extra > worst_extra:
+        target = REBUILD_MS if label in REBUILDS else TARGET_MS
+        if 1e3 * extra > target:
+            missed.append(label)
+        if extra > worst_extra and label not in REBUILDS:
             worst_name, worst_extra = label, extra
         print(
             f"{label:15s} accept {1e3 * accept:6.2f} ms, worst of the next {AFTER} "
             f"{1e3 * after:6.2f} ms, median before {1e3 * base:5.2f} ms: "
-            f"+{1e3 * extra:6.2f} ms"
+            f"+{1e3 * extra:6.2f} ms (target <= {target:g} ms)"
         )
-    ok = 1e3 * worst_extra <= TARGET_MS
     print(
         f"SUMMARY mode-request tick: worst +{1e3 * worst_extra:.2f} ms over the median tick "
-        f"({worst_name}; target <= {TARGET_MS:g} ms, a fifth of the 5 ms tick): "
-        f"{'OK' if ok else 'MISSED'}"
+        f"({worst_name}; target <= {TARGET_MS:g} ms, a fifth of the 5 ms tick; rebuilds in "
+        f"hold <= {REBUILD_MS:g} ms): {'MISSED ' + ', '.join(missed) if missed else 'OK'}"
     )
-    return 0 if ok else 1
+    return 1 if missed else 0
 
 
 if __name__ == "__main__":

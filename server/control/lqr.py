@@ -89,14 +89,9 @@ class LQRController:
         self.Kx, self.ki = K[0, :n], float(K[0, n])
         self.output, self.x_eq, self.u_eq = output, np.asarray(x_eq, float), float(u_eq)
         self.u_limit, self.integral_limit = float(u_limit), float(integral_limit)
-        # steady state for a unit output reference: A x + B u = 0, x[output] = 1
-        M = np.zeros((n + 1, n + 1))
-        M[:n, :n], M[:n, n] = A, B.reshape(-1)
-        M[n, output] = 1.0
-        rhs = np.zeros(n + 1)
-        rhs[n] = 1.0
-        sol = np.linalg.lstsq(M, rhs, rcond=None)[0]
-        self.x_per_ref, self.u_per_ref = sol[:n], float(sol[n])
+        self.x_per_ref, self.u_per_ref = designs.cached(
+            designs.key_of("steady_state", A, B, output), lambda: _steady_state(A, B, output)
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -120,6 +115,18 @@ class LQRController:
             self.z = min(max(self.z + err * dt, -lim), lim)
         self.u = u
         return u
+
+
+def _steady_state(A: np.ndarray, B: np.ndarray, output: int) -> tuple[np.ndarray, float]:
+    """The state and input per unit output reference: ``A x + B u = 0``, ``x[output] = 1``."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = A, np.asarray(B).reshape(-1)
+    M[n, output] = 1.0
+    rhs = np.zeros(n + 1)
+    rhs[n] = 1.0
+    sol = np.linalg.lstsq(M, rhs, rcond=None)[0]
+    return sol[:n], float(sol[n])
 
 
 def design_tracking_lqr(
