@@ -32,6 +32,7 @@ and the spin ``th' + phi'`` with ``phi = d/r2 + th`` counts the beam's rotation 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -303,3 +304,11 @@ class Dynamics:
             + 0.5 * p.I2 * w * w
             + self.m2g * y
         )
+
+
+@functools.lru_cache(maxsize=64)
+def dynamics(params: Params, model: str = "exact") -> Dynamics:
+    """The :class:`Dynamics` of ``params`` and ``model``, built once and shared (it is
+    read-only): the loop builds plants, predictors and balancers on a mode request and a
+    new b2, and each built its own closures again."""
+    return Dynamics(params, model)

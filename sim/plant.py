@@ -25,7 +25,7 @@ from typing import Any
 from scipy.optimize import brentq
 
 from sim.geometry import FLAT_SEGMENTS, SEGMENT_NAMES
-from sim.model import Dynamics, rk4
+from sim.model import dynamics, rk4
 from sim.params import Params
 from sim.state import NAN, Event, State, make_state
 
@@ -54,7 +54,7 @@ class Plant:
         if kernel not in KERNELS:
             raise ValueError(f"kernel: must be one of {', '.join(KERNELS)}, got {kernel!r}")
         self.params = params or Params.thesis()
-        self.dyn = Dynamics(self.params, model)
+        self.dyn = dynamics(self.params, model)
         self.path = self.dyn.path
         self.max_step = max_step
         self._bounds = self.path.bounds

@@ -19,7 +19,7 @@ from server.control.discrete import dlqr, zoh
 from server.control.path_linearization import equilibrium_torque, linearize_at
 from server.control.timing import LOOP_PERIOD
 from sim import Params
-from sim.model import Dynamics
+from sim.model import dynamics
 
 
 def face_coordinate(est: Estimate, face: str) -> tuple[float, float]:
@@ -68,7 +68,7 @@ class FaceBalancer:
         self.ref_accel = ref_accel
         self.period = period
         self.params = params or Params.thesis()
-        self.dyn = Dynamics(self.params)
+        self.dyn = dynamics(self.params)
         self.face = face
         self.seg = 0 if face == "top" else 2
         self.theta0 = 0.0 if face == "top" else math.pi

@@ -42,7 +42,7 @@ from server.control.revolve import torque_bounds
 from server.control.round_balance import ALPHA_LIMIT, CONTROLLERS, RoundBalanceBehaviour
 from server.control.timing import LOOP_PERIOD
 from sim import Params, Plant
-from sim.model import Dynamics
+from sim.model import dynamics
 from sim.sensors import Frame
 from sim.state import State
 
@@ -118,7 +118,7 @@ class CarryTracker:
     """
 
     def __init__(self, params: Params, period: float = LOOP_PERIOD) -> None:
-        self.dyn = dyn = Dynamics(params)
+        self.dyn = dyn = dynamics(params)
         self.period = period
         q = np.diag([1 / m**2 for m in CARRY_MAXIMA[:4]])
         r = np.array([[1 / CARRY_MAXIMA[4] ** 2]])

@@ -30,7 +30,7 @@ from server.control.model_predictor import ModelPredictor
 from server.control.turn_plan import START_GAP
 from server.control.turn_tracker import TrackerFamily
 from sim import Params
-from sim.model import Dynamics
+from sim.model import Dynamics, dynamics
 from sim.sensors import Frame
 from sim.state import State
 
@@ -105,7 +105,7 @@ class RevolveBehaviour:
             raise ValueError(f"final_d: must be within (-{half:g}, {half:g}) m, got {final_d!r}")
         self.family = family
         self.tracker = self.family.at(1.0)  # until the approach has fitted the friction
-        self.dyn = Dynamics(p)
+        self.dyn = dynamics(p)
         self.start_d, self.final_d = 0.5 * p.d1 - CORNER_GAP, final_d
         # the set point's rate ramps: a step in it would kick the ball over the corner
         self.top = FaceBalancer(p, "top", ref_accel=APPROACH_ACCEL)
