@@ -92,7 +92,7 @@ def prepared(index: int) -> dict[str, Any]:
     if command["type"] == "preset":  # the other exercise, with every mode
         other = {**find_preset(command["preset"]).to_dict(), "modes": _ALL}
         return prepare({**command, "preset": other}, params, loop=loop)
-    if command["type"] == "ball_friction":  # planned and designed as its router does
+    if command.get("action") == "use":  # a new b2: planned and designed as its router does
         planned = prepare(
             {"type": "preset", "preset": preset.to_dict()}, params.replace(b2=command["b2"]),
             loop=loop,

@@ -161,6 +161,7 @@ def test_a_new_ball_friction_goes_into_use_with_its_designs_made_off_the_tick() 
     planned = from_web_side(lab, {"type": "preset", "preset": lab.preset.to_dict()}, params)
     use = {"type": "ball_friction", "action": "use", "b2": params.b2, "preset": lab.preset.name,
            **{k: planned[k] for k in ("plans", "revolve", "designs")}}  # fmt: skip
+    assert ("carry_tracker", params, lab.period) in planned["designs"]  # 60 ms, sent along
     assert designs_in_request(lab, use) == 0
     assert lab.params.b2 == params.b2 and lab.supervisor.mode == Mode.HOLD
     before = designs.made

@@ -27,11 +27,11 @@ keeps one per parameter set in memory: building it takes about 0.2 s).
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
 
+from server.control import designs
 from server.control.behaviour import Action, Estimate
 from server.control.discrete import dlqr, zoh
 from server.control.face_balancer import FaceBalancer
@@ -118,6 +118,7 @@ class CarryTracker:
     """
 
     def __init__(self, params: Params, period: float = LOOP_PERIOD) -> None:
+        self.params = params
         self.dyn = dyn = dynamics(params)
         self.period = period
         q = np.diag([1 / m**2 for m in CARRY_MAXIMA[:4]])
@@ -161,6 +162,14 @@ class CarryTracker:
             S = q + Phi.T @ S @ (Phi - Gam @ K)
             S = 0.5 * (S + S.T)
 
+    def __getstate__(self) -> dict:
+        """Pickled without its model (closures): the web side sends the tracker to the
+        loop with a command, which takes its own shared model of the parameters."""
+        return {k: v for k, v in self.__dict__.items() if k != "dyn"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, dyn=dynamics(state["params"]))
+
     @property
     def steps(self) -> int:
         return len(self.ref)
@@ -200,10 +209,10 @@ class CarryTracker:
         return min(max(tau, lo), hi)
 
 
-@functools.lru_cache(maxsize=4)
 def carry_tracker(params: Params, period: float = LOOP_PERIOD) -> CarryTracker:
-    """The :class:`CarryTracker` of ``params`` at the loop's ``period`` (s), built once."""
-    return CarryTracker(params, period)
+    """The :class:`CarryTracker` of ``params`` at the loop's ``period`` (s), built once
+    (:mod:`~server.control.designs`: 60 ms, made on the web side for a new b2)."""
+    return designs.cached(("carry_tracker", params, period), lambda: CarryTracker(params, period))
 
 
 class OntoEndBehaviour:
