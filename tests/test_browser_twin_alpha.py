@@ -2,7 +2,8 @@
 balance running on the simulated rig and the preset's twin off, the trace has no data
 and draws nothing; the teacher switches the twin on in the page's preset editor (the
 run goes on) and the trace fills with the model's ball angle and draws in the model's
-colour beside the camera's."""
+colour beside the camera's, on the teacher's page and on a student's page open beside
+it."""
 
 from __future__ import annotations
 
@@ -79,10 +80,17 @@ def test_the_alpha_model_trace_switched_on_shows_the_model_on_the_tip(lab):
         page.fill("#password", TEACHER_PASSWORD)
         page.click("#login-form button")
         page.wait_for_selector("#teacher-tools:not([hidden])")
+        # a student's page beside the teacher's (another browser context, not logged in)
+        other = browser.new_context(viewport={"width": 1280, "height": 1100}).new_page()
+        other.on("pageerror", lambda exc: errors.append(str(exc)))
+        other.goto(lab)
+        other.wait_for_selector("#conn.on")
         # the ball on the tip: the camera's alpha flows, the model's is switched off
         page.wait_for_function(f"({FINITE})('alpha_measured') > 200", timeout=60_000)
+        other.wait_for_function(f"({FINITE})('alpha_measured') > 200", timeout=60_000)
         off = {"model": page.evaluate(f"({FINITE})('alpha_twin')"),
-               "pixels": page.locator("#plot-alpha canvas").evaluate(MODEL_PIXELS)}  # fmt: skip
+               "pixels": page.locator("#plot-alpha canvas").evaluate(MODEL_PIXELS),
+               "other": other.evaluate(f"({FINITE})('alpha_twin')")}  # fmt: skip
         page.select_option("#preset-select", "tip-no-twin")
         page.click("#preset-edit")
         assert not page.is_checked(_field("twin"))
@@ -97,9 +105,16 @@ def test_the_alpha_model_trace_switched_on_shows_the_model_on_the_tip(lab):
               "state": page.evaluate("app.state.mode"),
               "alpha": page.evaluate("[app.buf.alpha_measured.at(-1), app.buf.alpha_twin.at(-1)]"),
               "legend": page.inner_text("#plot-alpha .plot-legend").split("\n")}  # fmt: skip
+        # the student's page, not reloaded, draws the model's trace too
+        other.wait_for_function(f"({FINITE})('alpha_twin') > 200", timeout=60_000)
+        other.wait_for_function(f"({MODEL_PIXELS})(document.querySelector('#plot-alpha canvas'))"
+                                " > 100")  # fmt: skip
+        seen = {"role": other.inner_text("#role"),
+                "legend": other.inner_text("#plot-alpha .plot-legend").split("\n")}  # fmt: skip
         browser.close()
     assert errors == []
-    assert off == {"model": 0, "pixels": 0}, off
+    assert off == {"model": 0, "pixels": 0, "other": 0}, off
+    assert seen == {"role": "observer", "legend": ["α camera", "α true (sim)", "α model"]}
     assert on["state"] == "balance_round", on
     assert on["legend"] == ["α camera", "α true (sim)", "α model"]
     camera, model = on["alpha"]
