@@ -212,13 +212,24 @@ def _measure(http, teacher: dict, limit: float = 60.0) -> dict:
     assert http.post("/api/mode", json={"mode": "hold"}, headers=teacher).status_code == 200
     r = http.post("/api/calibration/ball-friction/start", json={"tilts": TILTS}, headers=teacher)
     assert r.status_code == 200, r.text
-    end = time.monotonic() + limit
-    while (status := http.get("/api/calibration/ball-friction", headers=teacher).json())[
-        "result"
-    ] is None:
-        assert time.monotonic() < end, status
+    return _fitted(http, teacher, limit)
+
+
+def _fitted(http, teacher: dict, limit: float = 60.0) -> dict:
+    """Poll the measurement's status, as the page does, until its fit is there. A 503
+    (the loop did not answer within 2 s: a machine loaded past its cores) is polled
+    again, as the page shows it and polls again; any other answer must be the status."""
+    end, busy = time.monotonic() + limit, []
+    while True:
+        r = http.get("/api/calibration/ball-friction", headers=teacher)
+        if r.status_code == 503 and "did not answer in time" in r.text:
+            busy.append(r.text)
+        else:
+            assert r.status_code == 200, r.text
+            if (status := r.json())["result"] is not None:
+                return status
+        assert time.monotonic() < end, (r.text, len(busy))
         time.sleep(0.2)
-    return status
 
 
 def test_students_and_observers_are_refused(b2_server):
@@ -277,12 +288,7 @@ def test_the_page_measures_the_b2_the_test_set(b2_server):
             assert r.status_code == 422, r.text
             assert "ball-friction measurement is in progress" in r.json()["message"]
         http.delete("/api/driver", headers=driver)
-        end = time.monotonic() + 60
-        while (status := http.get("/api/calibration/ball-friction", headers=teacher).json())[
-            "result"
-        ] is None:
-            assert time.monotonic() < end, status
-            time.sleep(0.2)
+        status = _fitted(http, teacher)
         saved = http.post("/api/calibration/ball-friction/save", headers=teacher)
         forgotten = http.post("/api/calibration/ball-friction/cancel", headers=teacher).json()
         events = [e["message"] for e in http.get("/api/events").json()]
