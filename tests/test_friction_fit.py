@@ -15,9 +15,12 @@ DEFAULT = Params.thesis()
 DT = 0.005
 
 
-def _fit(scale: float, noise: float, tilt: float = 0.03, seed: int = 0) -> FrictionFit:
+def _fit(
+    scale: float, noise: float, tilt: float = 0.03, seed: int = 0, late: int = 0
+) -> FrictionFit:
     """A plant with ``scale`` times the model's b2 under a slow tilt wave; frames every
-    30 ms of the ball's d with ``noise`` m of Gaussian noise; the fit on the nominal model."""
+    30 ms of the ball's d with ``noise`` m of Gaussian noise, each reaching the fit
+    ``late`` ticks after its capture (the camera's latency); the fit on the nominal model."""
     plant = Plant(
         DEFAULT.replace(b2=DEFAULT.b2 * scale),
         x0={"contact": "flat", "theta": 0.0, "theta_dot": 0.0, "d": 0.05, "d_dot": 0.0},
@@ -26,7 +29,8 @@ def _fit(scale: float, noise: float, tilt: float = 0.03, seed: int = 0) -> Frict
     rng = np.random.default_rng(seed)
     st = plant.state
     fit.start(0.0, st.theta, st.theta_dot)
-    for k in range(1, 400):
+    frames: dict[int, tuple[float, float]] = {}  # by the tick they reach the fit
+    for k in range(1, 400 + late):
         t = k * DT
         # torque that drives the beam along theta = tilt sin(2 pi t / 2 s) (PD on it)
         ref = tilt * math.sin(math.pi * t)
@@ -34,8 +38,10 @@ def _fit(scale: float, noise: float, tilt: float = 0.03, seed: int = 0) -> Frict
         plant.step(0.5 * (ref - st.theta) + 0.05 * (rate - st.theta_dot), DT)
         st = plant.state
         fit.tick(t, st.theta, st.theta_dot)
-        if k % 6 == 0:
-            fit.frame(t, st.d + noise * rng.normal())
+        if k % 6 == 0 and k < 400:
+            frames[k + late] = (t, st.d + noise * rng.normal())
+        if k in frames:
+            fit.frame(*frames.pop(k))
     return fit
 
 
@@ -71,3 +77,22 @@ def test_a_ball_that_does_not_follow_the_model_is_not_fitted_at_the_grids_edge()
         fit.tick(k * DT, 0.05, 0.0)  # tilted one way: the ball should roll towards -d
         fit.frame(k * DT, 0.05 + 0.0001 * k)  # it moves steadily towards +d
     assert fit.scale() is None
+
+
+def test_frames_that_come_late_fit_as_if_they_came_at_their_capture():
+    """A frame goes into the fit when it comes (the camera's latency after its capture),
+    at its own capture time: the estimate is the one of frames that came at once."""
+    at_once = _fit(1.1, noise=0.00025)
+    late = _fit(1.1, noise=0.00025, late=7)
+    assert late.n_frames == at_once.n_frames
+    assert late.scale() == pytest.approx(at_once.scale(), rel=1e-9)
+
+
+def test_a_frame_captured_after_the_newest_tick_counts_from_the_next_tick():
+    fit = FrictionFit(Dynamics(DEFAULT))
+    fit.start(0.0, 0.0, 0.0)
+    fit.tick(DT, 0.0, 0.0)
+    fit.frame(1.5 * DT, 0.05)  # stamped between this tick and the next
+    assert fit.n_frames == 0
+    fit.tick(2 * DT, 0.0, 0.0)
+    assert fit.n_frames == 1

@@ -20,6 +20,7 @@ with the nominal mass.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -37,6 +38,8 @@ class FrictionFit:
 
     ``start(t, theta, theta_dot)`` begins at a tick, ``tick(t, theta, theta_dot)`` adds
     each later one, ``frame(t_capture, d)`` a camera measurement of the ball's place.
+    Each frame goes into every scale's normal equations as it comes (a few microseconds),
+    so :meth:`scale`, called in the tick that starts the turn, only solves them.
     """
 
     def __init__(self, dyn: Dynamics) -> None:
@@ -46,8 +49,16 @@ class FrictionFit:
         self._bee = self._be * k.e
         self.ticks: list[tuple[float, float, float]] = []
         self.paths: list[np.ndarray] = []  # per tick: s of (particular, unit s0, unit v0)
-        self.frames: list[tuple[float, float]] = []
+        self._times: list[float] = []
         self._y: tuple[np.ndarray, np.ndarray] | None = None
+        self._clear()
+
+    def _clear(self) -> None:
+        m = len(SCALES)
+        self._pending: list[tuple[float, float]] = []  # frames captured after the last tick
+        self._ata, self._atr, self._rr = np.zeros((m, 2, 2)), np.zeros((m, 2)), np.zeros(m)
+        self.n_frames = 0
+        self._d_range = (math.inf, -math.inf)
 
     def start(self, t: float, theta: float, theta_dot: float) -> None:
         k, m = self.k, len(SCALES)
@@ -56,7 +67,8 @@ class FrictionFit:
         s[1] = 1.0
         w[2] = k.m22
         self._y = (s, w)
-        self.ticks, self.paths, self.frames = [(t, theta, theta_dot)], [s.copy()], []
+        self.ticks, self.paths, self._times = [(t, theta, theta_dot)], [s.copy()], [t]
+        self._clear()
 
     def _rate(self, s: np.ndarray, w: np.ndarray, th: float, thd: float):
         """``(s_dot, w_dot)``; ``w`` is the ball row's momentum ``m12 theta_dot + m22 s_dot``.
@@ -87,11 +99,32 @@ class FrictionFit:
         self._y = (s, w)
         self.ticks.append((t, theta, theta_dot))
         self.paths.append(s)
+        self._times.append(t)
+        if self._pending:
+            waiting, self._pending = self._pending, []
+            for frame in waiting:
+                self.frame(*frame)
 
     def frame(self, t_capture: float, d: float) -> None:
-        """A camera frame of the ball at ``d`` m on the top face, captured at ``t_capture``."""
-        if self._y is not None and math.isfinite(d) and t_capture >= self.ticks[0][0]:
-            self.frames.append((t_capture, d))
+        """A camera frame of the ball at ``d`` m on the top face, captured at ``t_capture``:
+        added to the fit once a tick at or after its capture is in."""
+        if self._y is None or not math.isfinite(d) or t_capture < self._times[0]:
+            return
+        if t_capture > self._times[-1] or len(self._times) < 2:
+            self._pending.append((t_capture, d))
+            return
+        times = self._times
+        i = min(max(bisect.bisect_left(times, t_capture), 1), len(times) - 1)
+        f = (t_capture - times[i - 1]) / (times[i] - times[i - 1])
+        at = self.paths[i - 1] * (1 - f) + self.paths[i] * f  # (3, M): the paths then
+        A = at[1:]  # (2, M): the initial place's and rate's paths
+        r = (d - self.k.x0) / self.k.tx - at[0]  # (M,): what they must explain
+        self._ata += np.einsum("im,jm->mij", A, A)
+        self._atr += (A * r).T
+        self._rr += r * r
+        self.n_frames += 1
+        lo, hi = self._d_range
+        self._d_range = (min(lo, d), max(hi, d))
 
     def scale(self) -> float | None:
         """The fitted b2 as a multiple of the nominal, or None if the data cannot tell.
@@ -100,26 +133,12 @@ class FrictionFit:
         :data:`MIN_FRAMES` frames, less than :data:`MIN_TRAVEL` of travel, or the best
         fit at the grid's edge.
         """
-        t_last = self.ticks[-1][0] if self.ticks else -math.inf
-        frames = [(tc, d) for tc, d in self.frames if tc <= t_last]
-        if len(frames) < MIN_FRAMES:
+        lo, hi = self._d_range
+        if self.n_frames < MIN_FRAMES or hi - lo < MIN_TRAVEL:
             return None
-        tc, d = np.array(frames).T
-        if np.ptp(d) < MIN_TRAVEL:
-            return None
-        times = np.array([t for t, _, _ in self.ticks])
-        i = np.clip(np.searchsorted(times, tc), 1, len(times) - 1)
-        f = ((tc - times[i - 1]) / (times[i] - times[i - 1]))[:, None, None]
-        before, after = (np.array([self.paths[k] for k in ks]) for ks in (i - 1, i))
-        at = before * (1 - f) + after * f  # (frames, 3, M): the paths at the captures
-        s = (d - self.k.x0) / self.k.tx
-        A = at[:, 1:, :]  # (frames, 2, M): the initial place's and rate's paths
-        r = s[:, None] - at[:, 0, :]  # (frames, M): what they must explain
-        # every scale's two-parameter least squares at once (normal equations)
-        coef = np.linalg.solve(
-            np.einsum("fim,fjm->mij", A, A), np.einsum("fim,fm->mi", A, r)[..., None]
-        )[..., 0]
-        res = np.sum((r - np.einsum("fim,mi->fm", A, coef)) ** 2, axis=0)
+        # every scale's two-parameter least squares at once (its normal equations)
+        coef = np.linalg.solve(self._ata, self._atr[..., None])[..., 0]
+        res = self._rr - np.einsum("mi,mi->m", coef, self._atr)
         j = int(np.argmin(res))
         if j in (0, len(SCALES) - 1):
             return None
