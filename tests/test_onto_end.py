@@ -17,7 +17,7 @@ from sim.params import IDENTIFIED_B2
 
 IDENTIFIED = Params.thesis().replace(b2=IDENTIFIED_B2)
 #: The carry's own test: a camera with no position noise (30 ms frames, 30 ms latency).
-#: With the default 0.25 mm noise it fails most seeds (benchmarks/onto_end_success.py).
+#: The default 0.25 mm noise: LOST_BEFORE below (benchmarks/onto_end_success.py: 96 %).
 QUIET = {"noise": 0.0}
 #: The emulated rig's seed of the carry test (the default camera), and how long it
 #: holds the ball on the tip after the carry, s.
@@ -46,11 +46,28 @@ def test_the_carry_from_balance_ends_balanced_on_the_tip():
     held = run["alpha"][tip]
     assert len(tip) * 0.005 >= 5.0  # balanced on the tip for 5 s after the carry
     assert {run.samples[i]["contact"] for i in tip} == {"rounded"}
-    # handed over at the profile's end 0.13 rad off, the tip balancing brings it in: within
+    # handed over at the profile's end 0.12 rad off, the tip balancing brings it in: within
     # 0.1 rad from 0.3 s on (where the carry's last gain used to hand over)
     assert np.abs(held).max() < 0.2 and np.abs(held[60:]).max() < 0.1
     assert np.abs(run["theta"][tip][-200:] - np.pi / 2).max() < 0.1  # the beam upright
     assert run.final.contact == "rounded" and run.final.end == "right"
+
+
+#: Seeds of the simulated rig (the default camera) whose ball fell off the tip within
+#: 0.2 s of the handover while the carry estimated the ball with the approach's rate gain.
+LOST_BEFORE = (1, 2, 6)
+
+
+@pytest.mark.parametrize("seed", LOST_BEFORE)
+def test_the_carry_with_the_default_camera_delivers_a_ball_the_tip_keeps(seed):
+    """The carry's estimator follows the ball's rate on the end (CARRY_GAINS): the ball
+    arrives near the tip and is held there 5 s, within 0.6 rad all along."""
+    run = onto_end_trial(IDENTIFIED, seed, 16.0)
+    tip = [i for i, s in enumerate(run.samples) if s["phase"] == "balance_round"]
+    assert not run.failed
+    assert len(tip) * 0.005 >= 5.0
+    assert {run.samples[i]["contact"] for i in tip} == {"rounded"}
+    assert np.abs(run["alpha"][tip[:1000]]).max() < 0.6
 
 
 def test_a_push_in_the_carry_goes_to_hold_with_the_beam_level():

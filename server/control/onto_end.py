@@ -8,7 +8,9 @@ profile while the ball stays at the top of the end's circle, ``psi = theta + alp
 pi/2 = 0``, i.e. the ball's arc from the corner ``u = -theta R``), then ``balance_round``
 (:class:`~server.control.round_balance.RoundBalanceBehaviour`) from the profile's end,
 its filters started from the carry's estimate of the ball (alpha and its rate, with
-:data:`HANDOVER_STD`), not from a stale frame at rest.
+:data:`HANDOVER_STD`), not from a stale frame at rest. In the carry the predictor's
+alpha-beta step runs with :data:`CARRY_GAINS`, fast enough for the ball's unstable mode
+on the end.
 
 Why the beam does not turn slowly (``docs/manoeuvres.md``, "Onto the end"): with the
 beam still, the ball's unstable mode on the end has no input near theta = 0.1 rad (its
@@ -70,9 +72,20 @@ BEAM_KP, BEAM_KD = 400.0, 40.0
 #: end's circle in this long, s.
 BLEND = 0.15
 #: The error of the carry's estimate of the ball when the tip balancing takes over, rms
-#: alpha (rad) and alpha_dot (rad/s): 0.085 and 1.9 measured over 8 seeds of the
-#: simulated rig (the largest 0.17 and 2.8; the emulated rig's, 7 seeds: 0.11 and 3.1).
+#: alpha (rad) and alpha_dot (rad/s): 0.085 and 1.9 measured with the approach's gains
+#: (8 seeds of the simulated rig), kept as a wide prior: with CARRY_GAINS the error is
+#: 0.013 and 0.39 (20 seeds), and seeding with that changed nothing measured (held 96 %).
 HANDOVER_STD = (0.08, 2.0)
+#: The carry's gains of its ModelPredictor's alpha-beta step (position, rate per frame
+#: period; the approach keeps the predictor's defaults, with which the face LQR parks the
+#: ball). On the end the ball's unstable mode (15.7 rad/s with the identified b2) grows
+#: 1.6 times a 30 ms frame: with the default rate gain 0.15 the estimate's rate was up to
+#: 3.5 rad/s off the ball's, the carry's feedback drove the beam along the balanced family
+#: (the ball on top of the circle, the beam as far off upright) and handed the ball over up
+#: to 0.7 rad off the tip, now 0.02-0.32 rad (benchmarks/carry_handover.py, seeds 0-19 of
+#: the simulated rig). Held 5 s (benchmarks/onto_end_success.py, 50 seeds): 36 % before,
+#: 96 % for rate gains 0.25 to 0.45; the emulated rig, 8 seeds: 62 % before, 100 %.
+CARRY_GAINS = (0.6, 0.3)
 #: The carry starts from the top face up: the beam within this of level, rad.
 LEVEL_TOL = 0.1
 
@@ -242,6 +255,7 @@ class OntoEndBehaviour:
         )
         self.face = self.faces[0]
         self.predictor = ModelPredictor(params, period)
+        self.approach_gains = (self.predictor.gain, self.predictor.rate_gain)
         half = 0.5 * params.d1
         self.park_d, self.corner_d = half - PARK_GAP, half - CORNER_GAP
         self.faces[0].design(self.park_d)  # now, not in the ticks that move to them
@@ -254,6 +268,7 @@ class OntoEndBehaviour:
         d = est.d_measured if math.isfinite(est.d_measured) else 0.0
         self.off_level = abs(math.remainder(est.theta, 2 * math.pi)) > LEVEL_TOL
         self.predictor.start(State("flat", est.theta, est.theta_dot, d=d, d_dot=0.0), est.t)
+        self.predictor.gain, self.predictor.rate_gain = self.approach_gains
         self.face = self.faces[0]
         self.face.set_reference(self.park_d, ramp_from=d)
         self.face.reset()
@@ -300,6 +315,7 @@ class OntoEndBehaviour:
                 self.good_since = math.nan
             else:
                 self.phase, self.since, self.k, self.over = "carry", e.t, 0, False
+                self.predictor.gain, self.predictor.rate_gain = CARRY_GAINS
         elif e.t - self.since > self.APPROACH_TIMEOUT:
             return Action(torque=0.0, phase="approach", failed="approach timed out")
         return Action(torque=tau, d_ref=goal, phase="approach")
