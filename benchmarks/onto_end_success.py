@@ -17,9 +17,10 @@ noise walk the ball along the balanced family beyond 0.1 rad within 5 s (docs/
 manoeuvres.md), so *held* is the figure the target is on. ``--noise`` sets the camera's
 noise (m; default the sensor model's 0.25 mm; the emulated camera's shake): the carry's
 own limit. Targets, on
-*held* with the identified b2, what this carry reaches (:data:`TARGETS`): 30 % with
-the default camera, 80 % with a 0.05 mm one (measured 36 % and 88 % over 50 seeds;
-other noises and the emulated rig are not judged). The default
+*held* with the identified b2, what this carry reaches (:data:`TARGETS`): 90 % with
+the default camera, 95 % with a 0.05 mm one (measured 96 % and 100 % over 50 seeds;
+36 % and 88 % before the carry's estimator had its own gains; other noises and the
+emulated rig are not judged). The default
 b2 has none: its ball is not taken over the corner at all.
 
     .venv/bin/python benchmarks/onto_end_success.py [--seeds N] [--noise M]
@@ -43,7 +44,7 @@ from sim.params import IDENTIFIED_B2
 
 #: Held 5 s on the end after the carry, of the seeds with the identified b2, by the
 #: camera's noise (m; None: the sensor model's 0.25 mm).
-TARGETS = {None: 0.3, 0.00005: 0.8}
+TARGETS = {None: 0.9, 0.00005: 0.95}
 HOLD = 5.0  # s on the end after the carry
 TIP = 0.1  # rad: "on the tip"
 NOMINAL = {
