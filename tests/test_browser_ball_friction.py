@@ -3,13 +3,15 @@ whose ball has the friction the test set: log in, Start, watch the prompt, see b
 the releases, try to write it (the simulated rig has no rig config), Done; Cancel during
 the releases stops them, and another teacher's page and an observer's (other browser
 contexts) see the measurement run and stop. On the emulated rig, Write puts the measured
-b2 in use in the running lab, and a second page shows it."""
+b2 in use in the running lab, and a second page shows it and how far the planning for it
+is."""
 
 from __future__ import annotations
 
 import contextlib
 import functools
 import re
+import threading
 from collections.abc import Iterator
 
 import pytest
@@ -138,10 +140,29 @@ def test_cancel_stops_the_measurement_and_every_page_sees_it(tmp_path):
     assert state["mode"] == "hold" and not state["measuring"] and state["safety"]["ok"], events
 
 
-def test_on_the_emulated_rig_write_puts_b2_in_use_and_every_page_shows_it(tmp_path):
+def _held_planner(monkeypatch, release: threading.Event) -> None:
+    """The web side's planning for a preset reports a first step of seven and waits for
+    ``release`` (a revolve's turns take half a minute to plan), then plans as it does."""
+    import server.commands
+
+    real = server.commands.warm_revolve
+
+    def held(preset, params, progress=None):
+        if progress is not None:  # the web side's, not the loop's own configure
+            progress(1, 7, "revolve: planning the turn for 0.5 b2")
+            assert release.wait(60)
+        return real(preset, params, progress)
+
+    monkeypatch.setattr(server.commands, "warm_revolve", held)
+
+
+def test_on_the_emulated_rig_write_puts_b2_in_use_and_every_page_shows_it(tmp_path, monkeypatch):
     """The real moteus library over the virtual CAN bus, the rendered camera: the teacher
-    measures b2 and presses Write; the page says the running lab uses it, and an
-    observer's page (no login) shows the lab's model on the new b2, without a restart."""
+    measures b2 and presses Write; while the exercise is planned for it both pages say how
+    far (the planner held at its first step), then the page says the running lab uses it,
+    and an observer's page (no login) shows the lab's model on the new b2, without a
+    restart."""
+    release = threading.Event()
     with _lab_and_browser(tmp_path, rig="emulated") as (lab, browser):
         errors: list[str] = []
         teacher, observer = _pages(browser, 2, errors)
@@ -153,20 +174,36 @@ def test_on_the_emulated_rig_write_puts_b2_in_use_and_every_page_shows_it(tmp_pa
         teacher.click("#b2-start-btn")
         teacher.wait_for_function(TEXT, arg=["b2-result", "b2 ="], timeout=120_000)
         result = teacher.inner_text("#b2-result")
-        teacher.click("#b2-save-btn")
+        _held_planner(monkeypatch, release)
+        try:
+            teacher.click("#b2-save-btn")
+            step = "revolve: planning the turn for 0.5 b2 (1/7)"
+            writing = f"Writing b2 and planning the exercise's manoeuvres for it: {step}"
+            teacher.wait_for_function(TEXT, arg=["b2-saved", writing])
+            observer.wait_for_function(
+                "t => document.getElementById('b2-in-use').textContent.includes(t)",
+                arg=f"Planning the exercise for it: {step}.",
+            )
+            planning = {"teacher": teacher.inner_text("#b2-saved"),
+                        "observer": observer.inner_text("#b2-in-use")}  # fmt: skip
+        finally:
+            release.set()
         teacher.wait_for_function(  # past "Writing b2 ...": the server's answer
             "/^(?!Writing).+/.test(document.getElementById('b2-saved').textContent)",
             timeout=60_000,
         )
         saved = teacher.inner_text("#b2-saved")
-        observer.wait_for_function(  # its next refresh: the lab's new model
-            "old => document.getElementById('b2-in-use').textContent !== old", arg=before
+        observer.wait_for_function(  # its next refresh: the lab's new model, planned
+            "old => { const t = document.getElementById('b2-in-use').textContent;"
+            " return t !== old && !t.includes('Planning'); }",
+            arg=before,
         )
         after = observer.inner_text("#b2-in-use")
         state = lab.state()
         with lab.client() as http:  # why, if the lab is not where it should be
             events = [e["message"] for e in http.get("/api/events").json()]
     assert errors == []
+    assert planning["observer"].startswith("The lab's model uses b2 = "), planning
     b2 = float(re.match(r"b2 = (\S+) N m s/rad", result).group(1))
     assert b2 == pytest.approx(Params.thesis().b2, rel=0.10)  # the emulated ball's
     in_use = r"The lab's model uses b2 = (\S+) N m s/rad\."

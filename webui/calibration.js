@@ -50,8 +50,11 @@ async function refresh() {
     cal.lab = await request("GET", "/api/state");
     $("mode").textContent = `mode ${cal.lab.mode || "?"}`;
     $("rig").textContent = rigLabel(cal.lab);
-    $("b2-in-use").textContent = cal.lab.b2 == null ? ""
+    const inUse = cal.lab.b2 == null ? ""
       : `The lab's model uses b2 = ${cal.lab.b2.toExponential(3)} N m s/rad.`;
+    const progress = planningProgress(cal.lab.planning);
+    // every page: the lab is busy planning (a Write, another teacher's activation)
+    $("b2-in-use").textContent = progress ? `${inUse} Planning the exercise for it: ${progress}.` : inUse;
     if (cal.saving) $("b2-saved").textContent = savingText(cal.lab.planning);
   } catch (_) { /* the status call below reports */ }
   if (!cal.teacher) return showObserver();
@@ -346,12 +349,18 @@ $("b2-cancel-btn").onclick = async () => {
   }
 };
 
-// While Write waits: how far the exercise's planning for the new b2 is (a revolve's
-// turns may take half a minute), from the lab's state.
+// How far the exercise's planning is (a revolve's turns may take half a minute), from
+// the lab's state: "" when none runs or it has not counted its steps yet.
+function planningProgress(planning) {
+  if (!planning || !planning.total) return "";
+  return `${planning.message} (${planning.done}/${planning.total})`;
+}
+
+// While Write waits for the exercise's planning for the new b2.
 function savingText(planning) {
   const base = "Writing b2 and planning the exercise's manoeuvres for it";
-  if (!planning || !planning.total) return `${base}...`;
-  return `${base}: ${planning.message} (${planning.done}/${planning.total})`;
+  const progress = planningProgress(planning);
+  return progress ? `${base}: ${progress}` : `${base}...`;
 }
 
 $("b2-save-btn").onclick = async () => {
