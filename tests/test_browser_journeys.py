@@ -13,6 +13,7 @@ drives (the student's page updates, the run goes on), and the page's screenshots
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import shutil
@@ -137,6 +138,23 @@ def _follow_the_page(page, lab: str) -> str:
     raise AssertionError(f"4 presses of what the page said did not run the exercise: {hint!r}")
 
 
+def _to_balance(page, lab: str) -> None:
+    """Into balance as a student would: press it while the page offers it; a manoeuvre
+    under way (the program's throw, whose button is off meanwhile) ends in balance by
+    itself, and balance cannot be pressed again once it runs."""
+    button = "#mode-buttons button[data-mode=balance]"
+    for _ in range(20):
+        if _state(lab)["mode"] == "balance":
+            return
+        if not page.is_disabled(button):
+            # switched off between the look and the press: look again
+            with contextlib.suppress(PlaywrightTimeout):
+                page.click(button, timeout=2000)
+        page.wait_for_timeout(300)
+    state = _state(lab)
+    assert state["mode"] == "balance", (state["mode"], state["allowed_modes"], state["safety"])
+
+
 @pytest.mark.parametrize("name", _presets())
 def test_journey_through_the_preset(lab, pages, name):
     teacher, student, observer = pages["teacher"], pages["student"], pages["observer"]
@@ -208,9 +226,7 @@ def test_journey_through_the_preset(lab, pages, name):
 
     # -- reference: the slider, seen by the observer ----------------------------------------
     if "balance" in preset.modes:
-        if _state(lab)["mode"] != "balance":
-            student.click("#mode-buttons button[data-mode=balance]")
-            _wait(lab, lambda s: s["mode"] == "balance")
+        _to_balance(student, lab)
         mm = round(min(max(20.0, preset.d_min * 1000), preset.d_max * 1000))
         student.fill("#ref-slider", str(mm))
         state = _wait(lab, lambda s: math.isclose(s["reference"]["d"], mm / 1000))
