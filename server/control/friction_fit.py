@@ -49,7 +49,6 @@ class FrictionFit:
         self._bee = self._be * k.e
         self.ticks: list[tuple[float, float, float]] = []
         self.paths: list[np.ndarray] = []  # per tick: s of (particular, unit s0, unit v0)
-        self._times: list[float] = []
         self._y: tuple[np.ndarray, np.ndarray] | None = None
         self._clear()
 
@@ -67,7 +66,7 @@ class FrictionFit:
         s[1] = 1.0
         w[2] = k.m22
         self._y = (s, w)
-        self.ticks, self.paths, self._times = [(t, theta, theta_dot)], [s.copy()], [t]
+        self.ticks, self.paths = [(t, theta, theta_dot)], [s.copy()]
         self._clear()
 
     def _rate(self, s: np.ndarray, w: np.ndarray, th: float, thd: float):
@@ -99,7 +98,6 @@ class FrictionFit:
         self._y = (s, w)
         self.ticks.append((t, theta, theta_dot))
         self.paths.append(s)
-        self._times.append(t)
         if self._pending:
             waiting, self._pending = self._pending, []
             for frame in waiting:
@@ -108,14 +106,15 @@ class FrictionFit:
     def frame(self, t_capture: float, d: float) -> None:
         """A camera frame of the ball at ``d`` m on the top face, captured at ``t_capture``:
         added to the fit once a tick at or after its capture is in."""
-        if self._y is None or not math.isfinite(d) or t_capture < self._times[0]:
+        ticks = self.ticks
+        if self._y is None or not math.isfinite(d) or t_capture < ticks[0][0]:
             return
-        if t_capture > self._times[-1] or len(self._times) < 2:
+        if t_capture > ticks[-1][0] or len(ticks) < 2:
             self._pending.append((t_capture, d))
             return
-        times = self._times
-        i = min(max(bisect.bisect_left(times, t_capture), 1), len(times) - 1)
-        f = (t_capture - times[i - 1]) / (times[i] - times[i - 1])
+        i = bisect.bisect_left(ticks, t_capture, key=lambda tick: tick[0])
+        i = min(max(i, 1), len(ticks) - 1)
+        f = (t_capture - ticks[i - 1][0]) / (ticks[i][0] - ticks[i - 1][0])
         at = self.paths[i - 1] * (1 - f) + self.paths[i] * f  # (3, M): the paths then
         A = at[1:]  # (2, M): the initial place's and rate's paths
         r = (d - self.k.x0) / self.k.tx - at[0]  # (M,): what they must explain
